@@ -1,0 +1,38 @@
+"""Exceptions raised on bad input or failed work.
+
+Every error's ``str()`` is a single line naming the file (where there is one) and the problem;
+the CLI prints it and exits with code 2. Library code raises these and never prints.
+"""
+
+from __future__ import annotations
+
+import os
+
+
+class FaceStimError(Exception):
+    """Base class: bad input or a stage that cannot produce a valid result."""
+
+    def __init__(self, message: str, path: str | os.PathLike | None = None):
+        self.path = None if path is None else os.fspath(path)
+        self.problem = message
+        super().__init__(f"{self.path}: {message}" if self.path else message)
+
+
+class InputError(FaceStimError):
+    """A file or argument a user gave cannot be used."""
+
+
+class ScanError(InputError):
+    """A scan file is unreadable, empty, truncated or holds non-finite coordinates."""
+
+
+class LandmarkError(InputError):
+    """A landmark file is unreadable, incomplete, uses an unknown name or is off the surface."""
+
+
+class AssetError(FaceStimError):
+    """A pinned data asset (the CC0 default cohort wheel) is missing or corrupt."""
+
+
+class ValidationError(FaceStimError):
+    """A USD layer written by a stage does not validate."""

@@ -1,0 +1,1 @@
+"""Codeless USD schema plugin for facestim (data package; see README.md here)."""
