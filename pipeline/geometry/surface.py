@@ -1,0 +1,72 @@
+"""Surfaces from scans: range-grid triangulation and point-to-surface distances (numpy/scipy/trimesh)."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+
+def triangulate_grid(grid_index: np.ndarray, grid_shape: tuple[int, int], points: np.ndarray,
+                     max_edge_factor: float = 4.0) -> np.ndarray:
+    """Triangulate a point cloud that lies on a range-image grid.
+
+    Each 2 x 2 pixel cell whose corners are valid becomes two triangles (three valid corners make
+    one). Triangles with an edge longer than ``max_edge_factor`` x the median grid edge are dropped
+    (depth discontinuities at silhouettes must not be bridged).
+
+    grid_index : (n, 2) int (row, col) of each point; grid_shape : (rows, cols); points : (n, 3)
+    Returns (m, 3) int64 indices into ``points``.
+    """
+    rows, cols = grid_shape
+    lookup = np.full((rows + 1, cols + 1), -1, np.int64)
+    lookup[grid_index[:, 0], grid_index[:, 1]] = np.arange(len(grid_index))
+    a = lookup[:-1, :-1].ravel()
+    b = lookup[:-1, 1:].ravel()
+    c = lookup[1:, :-1].ravel()
+    d = lookup[1:, 1:].ravel()
+    # a b      split along the b-c diagonal, or (three-corner cells only) along a-d;
+    # c d      a missing corner invalidates all but one of the four, so no triangle repeats
+    candidates = np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1),
+                                 np.stack([a, c, d], 1), np.stack([a, d, b], 1)])
+    full = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
+    valid = (candidates >= 0).all(axis=1)
+    # where all four corners exist use the b-c diagonal only; otherwise any valid triple
+    n = len(a)
+    use = valid.copy()
+    use[2 * n:] &= ~np.tile(full, 2)
+    tris = candidates[use]
+    if len(tris) == 0:
+        return np.zeros((0, 3), np.int64)
+    edges = np.stack([np.linalg.norm(points[tris[:, i]] - points[tris[:, (i + 1) % 3]], axis=1)
+                      for i in range(3)], axis=1)
+    limit = max_edge_factor * np.median(edges)
+    return tris[(edges < limit).all(axis=1)].astype(np.int64)
+
+
+def distance_to_surface(queries: np.ndarray, vertices: np.ndarray, faces: np.ndarray | None,
+                        k: int = 12) -> np.ndarray:
+    """Distance from each query point to a triangle mesh (or, without faces, to the nearest point).
+
+    Exact for the triangles incident to the ``k`` nearest vertices of each query, which is the
+    true distance for any query closer to the surface than the local vertex spacing.
+    queries : (q, 3); vertices : (n, 3); faces : (m, 3) or None -> (q,) same units.
+    """
+    queries = np.asarray(queries, np.float64).reshape(-1, 3)
+    tree = cKDTree(vertices)
+    dist, near = tree.query(queries, k=min(k, len(vertices)))
+    dist = np.atleast_2d(dist.T).T if dist.ndim == 1 else dist
+    near = near.reshape(len(queries), -1)
+    if faces is None or len(faces) == 0:
+        return dist.reshape(len(queries), -1)[:, 0]
+    vertex_faces = trimesh.Trimesh(vertices, faces, process=False).vertex_faces
+    out = np.empty(len(queries))
+    for i, q in enumerate(queries):
+        cand = np.unique(vertex_faces[near[i]])
+        cand = cand[cand >= 0]
+        if len(cand) == 0:
+            out[i] = dist.reshape(len(queries), -1)[i, 0]
+            continue
+        closest = trimesh.triangles.closest_point(vertices[faces[cand]], np.repeat(q[None], len(cand), 0))
+        out[i] = np.linalg.norm(closest - q, axis=1).min()
+    return out
