@@ -1,0 +1,161 @@
+"""Creating, saving (atomically) and opening USD layers with the facestim conventions.
+
+Conventions (DESIGN.md "USD conventions"): millimetres (``metersPerUnit = 0.001``), ``upAxis = Y``,
+a ``defaultPrim`` on every layer; large arrays go to ``.usdc``, small override layers may be
+``.usda``. Stages are built in memory and written with :func:`save_stage`, which writes a
+temporary file in the destination folder and ``os.replace``-s it, so a reader never sees a
+half-written layer and a failed save leaves the previous file (or nothing) in place.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import secrets
+from pathlib import Path
+
+from pxr import Sdf, Tf, Usd, UsdGeom
+
+from pipeline.errors import InputError, ValidationError
+
+logger = logging.getLogger(__name__)
+
+METERS_PER_UNIT = 0.001
+UP_AXIS = UsdGeom.Tokens.y
+#: Extensions save_stage accepts (.usd is written as crate, USD's default for that extension).
+LAYER_EXTENSIONS = (".usda", ".usdc", ".usd")
+
+
+def _check_extension(path: Path) -> None:
+    if path.suffix.lower() not in LAYER_EXTENSIONS:
+        raise ValueError(f"{path}: a USD layer file must end in {', '.join(LAYER_EXTENSIONS)}")
+
+
+def new_stage(path: str | os.PathLike | None = None) -> Usd.Stage:
+    """An empty in-memory stage with metersPerUnit 0.001 and upAxis Y, for :func:`save_stage`.
+
+    ``path`` (optional) is the file it will be saved to: its extension picks the in-memory
+    layer's format and its name tags the anonymous layer in messages. Nothing is written.
+    """
+    tag = ".usda"
+    if path is not None:
+        path = Path(path)
+        _check_extension(path)
+        tag = path.name
+    stage = Usd.Stage.CreateInMemory(tag)
+    UsdGeom.SetStageMetersPerUnit(stage, METERS_PER_UNIT)
+    UsdGeom.SetStageUpAxis(stage, UP_AXIS)
+    return stage
+
+
+def set_default_prim(stage: Usd.Stage, prim: Usd.Prim | Sdf.Path | str) -> Usd.Prim:
+    """Make ``prim`` (a root prim, or its path) the stage's defaultPrim; returns the prim."""
+    if not isinstance(prim, Usd.Prim):
+        prim = stage.GetPrimAtPath(Sdf.Path(str(prim)))
+    if not prim or not prim.GetPath().IsRootPrimPath():
+        raise ValueError(f"defaultPrim must be an existing root prim, got {prim}")
+    stage.SetDefaultPrim(prim)
+    return prim
+
+
+def _temp_path(path: Path) -> Path:
+    """A fresh hidden name next to ``path`` ending in the same extension (format by extension)."""
+    return path.with_name(f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
+
+
+def _export(layer: Sdf.Layer, target: Path) -> None:
+    """Write ``layer`` to ``target``; raises OSError when USD reports failure."""
+    try:
+        ok = layer.Export(str(target))
+    except Tf.ErrorException as exc:
+        raise OSError(f"{target}: USD could not write the layer: {str(exc).strip().splitlines()[-1]}") from exc
+    if not ok:
+        raise OSError(f"{target}: USD could not write the layer")
+
+
+def save_stage(stage: Usd.Stage, path: str | os.PathLike, validate: bool = False) -> Path:
+    """Write the stage's root layer to ``path`` atomically; returns the path.
+
+    The layer is exported to a temporary file in the same folder (same extension, so the
+    same format) and moved over ``path`` with ``os.replace``. With ``validate`` the temporary
+    file is validated first (:func:`pipeline.usd.validate.validation_errors`), so an invalid
+    layer never appears at ``path``. On any exception the temporary file is removed and
+    ``path`` is untouched. A layer already open at ``path`` in this process is reloaded so
+    later opens see the new content. Raises ValidationError when the root layer has no
+    defaultPrim or does not validate, ValueError for a non-USD extension, OSError when
+    writing fails.
+    """
+    path = Path(path)
+    _check_extension(path)
+    layer = stage.GetRootLayer()
+    if not layer.defaultPrim:
+        raise ValidationError("layer has no defaultPrim (every facestim layer sets one)", path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temp_path(path)
+    try:
+        _export(layer, tmp)
+        if validate:
+            _raise_if_invalid(tmp, path)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _reload_if_open(path)
+    logger.debug("saved %s", path)
+    return path
+
+
+def _raise_if_invalid(written: Path, path: Path) -> None:
+    """Raise ValidationError naming ``path`` if the file ``written`` does not validate."""
+    from pipeline.usd.validate import validation_errors, validation_message  # validate imports us
+
+    errors = validation_errors(written)
+    if errors:
+        raise ValidationError(validation_message(errors), path)
+
+
+def _reload_if_open(path: Path) -> None:
+    """Reload a layer for ``path`` that this process already holds, so it is not stale."""
+    layer = Sdf.Layer.Find(str(path))
+    if layer is not None:
+        layer.Reload(force=True)
+
+
+def open_stage(path: str | os.PathLike) -> Usd.Stage:
+    """Open a USD file as a stage; raises InputError (one line, naming the file) if it cannot."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("no such USD file", path)
+    try:
+        stage = Usd.Stage.Open(str(path))
+    except Tf.ErrorException as exc:
+        raise InputError(f"cannot read USD file: {_first_error_line(exc)}", path) from exc
+    if stage is None:
+        raise InputError("cannot read USD file", path)
+    return stage
+
+
+def _first_error_line(exc: Exception) -> str:
+    """The most useful single line of a Tf.ErrorException's multi-line text."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    for line in lines:
+        if not line.startswith("Error in"):
+            return line
+    return lines[-1] if lines else type(exc).__name__
+
+
+def relative_asset_path(target: str | os.PathLike, layer_path: str | os.PathLike) -> str:
+    """Asset path for ``target`` as authored in the layer at ``layer_path``: './x.usdc' style."""
+    rel = os.path.relpath(Path(target).resolve(), Path(layer_path).resolve().parent).replace(os.sep, "/")
+    return rel if rel.startswith("../") else f"./{rel}"
+
+
+def add_sublayer(stage: Usd.Stage, sublayer_file: str | os.PathLike, layer_path: str | os.PathLike) -> str:
+    """Append ``sublayer_file`` (weakest) to the stage's root layer subLayerPaths.
+
+    The asset path is authored relative to ``layer_path``, the file the stage will be saved
+    to, so the pair can be moved together. Returns the authored asset path.
+    """
+    asset = relative_asset_path(sublayer_file, layer_path)
+    stage.GetRootLayer().subLayerPaths.append(asset)
+    return asset

@@ -1,0 +1,309 @@
+"""The scan layer: ``<project>/subjects/<id>/scan.usdc``, written by the scan stage.
+
+Contents (paths from :mod:`pipeline.usd.paths`)::
+
+    /Subject        Xform, defaultPrim; FaceStimSubjectAPI when subject metadata is given
+    /Subject/Scan   UsdGeom.Mesh (scan.faces given; triangles, subdivisionScheme none) or
+                    UsdGeom.Points (constant widths POINT_WIDTH_MM); points point3f[];
+                    primvars:displayColor color3f[] vertex (linear Rec.709);
+                    primvars:faceStim:gridIndex int2[] vertex (range images only); extent;
+                    FaceStimScanAPI + FaceStimLandmarksAPI
+
+Points are stored as float32, so a round trip is exact up to float32 rounding. The file is
+written atomically as crate and validated; the same inputs give byte-identical files.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+
+from pipeline.geometry.landmarks import LANDMARK_SOURCES
+from pipeline.geometry.mesh import UNITS_TO_MM, ScanData
+from pipeline.usd import convert, paths
+from pipeline.usd.layers import new_stage, open_stage, save_stage, set_default_prim
+from pipeline.usd.plugin import LANDMARKS_API, SCAN_API, SUBJECT_API
+
+logger = logging.getLogger(__name__)
+
+#: Display width of a point of a point-cloud scan (mm); only affects viewers.
+POINT_WIDTH_MM = 0.5
+#: Tokens allowed for faceStim:scan:declaredUnits (see schemas/schema.usda).
+DECLARED_UNITS: tuple[str, ...] = (*UNITS_TO_MM, "unknown")
+#: Tokens allowed for faceStim:subject:sex.
+SEXES: tuple[str, ...] = ("female", "male", "unknown")
+#: Subject metadata keys -> (schema attribute, Python type).
+SUBJECT_FIELDS: dict[str, tuple[str, type]] = {
+    "sex": ("faceStim:subject:sex", str),
+    "age_years": ("faceStim:subject:ageYears", float),
+    "ethnicity": ("faceStim:subject:ethnicity", str),
+    "seed": ("faceStim:subject:seed", int),
+    "generator": ("faceStim:subject:generator", str),
+}
+
+_SCAN = "faceStim:scan:"
+_LM = "faceStim:landmarks:"
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def _check_scan(scan: ScanData) -> int:
+    """Check array shapes and values of ``scan``; returns the point count."""
+    points = np.asarray(scan.points)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise ValueError(f"scan points must have shape (n, 3) with n > 0, got {points.shape}")
+    n = len(points)
+    if not np.isfinite(points).all():
+        raise ValueError(f"scan points hold {int((~np.isfinite(points)).any(axis=1).sum())} non-finite rows")
+    if np.asarray(scan.colors).shape != (n, 3):
+        raise ValueError(f"scan colors must have shape ({n}, 3), got {np.asarray(scan.colors).shape}")
+    if scan.faces is not None:
+        faces = np.asarray(scan.faces)
+        if faces.ndim != 2 or faces.shape[1] != 3:
+            raise ValueError(f"scan faces must have shape (m, 3), got {faces.shape}")
+        if faces.size and (faces.min() < 0 or faces.max() >= n):
+            raise ValueError(f"scan faces index vertices {faces.min()}..{faces.max()}, but there are {n}")
+    if scan.grid_index is not None and np.asarray(scan.grid_index).shape != (n, 2):
+        raise ValueError(f"scan grid_index must have shape ({n}, 2), got {np.asarray(scan.grid_index).shape}")
+    if scan.declared_units not in DECLARED_UNITS:
+        raise ValueError(f"declared units {scan.declared_units!r} not one of {DECLARED_UNITS}")
+    return n
+
+
+def _check_landmarks(landmarks: dict[str, np.ndarray], source: str) -> tuple[list[str], np.ndarray]:
+    """Sorted names and (k, 3) float64 positions; raises ValueError naming a bad entry."""
+    if source not in LANDMARK_SOURCES:
+        raise ValueError(f"landmark source {source!r} not one of {LANDMARK_SOURCES}")
+    names = sorted(landmarks)
+    positions = np.zeros((len(names), 3))
+    for i, name in enumerate(names):
+        value = np.asarray(landmarks[name], dtype=np.float64)
+        if value.shape != (3,) or not np.isfinite(value).all():
+            raise ValueError(f"landmark {name!r} must be 3 finite numbers, got {value!r}")
+        positions[i] = value
+    return names, positions
+
+
+def _check_subject(subject: dict) -> dict:
+    """Subject metadata with known keys and types; raises ValueError naming a bad key."""
+    unknown = sorted(set(subject) - set(SUBJECT_FIELDS))
+    if unknown:
+        raise ValueError(f"unknown subject key(s) {unknown}; known: {sorted(SUBJECT_FIELDS)}")
+    clean = {key: SUBJECT_FIELDS[key][1](value) for key, value in subject.items()}
+    if "sex" in clean and clean["sex"] not in SEXES:
+        raise ValueError(f"subject sex {clean['sex']!r} not one of {SEXES}")
+    return clean
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def _source_string(source) -> str:
+    """Absolute path of an existing source file, else the source as given ('' for none)."""
+    if source is None:
+        return ""
+    text = os.fspath(source)
+    if text in ("", "."):
+        return ""
+    path = Path(text)
+    return str(path.resolve()) if path.is_file() else text
+
+
+def _define_geometry(stage: Usd.Stage, scan: ScanData) -> UsdGeom.PointBased:
+    """Define /Subject/Scan as a Mesh (faces given) or Points, with points and extent."""
+    points = np.asarray(scan.points, dtype=np.float32)
+    lo, hi = points.min(axis=0).astype(np.float64), points.max(axis=0).astype(np.float64)
+    if scan.faces is not None:
+        geom = UsdGeom.Mesh.Define(stage, paths.SCAN)
+        faces = np.asarray(scan.faces)
+        geom.CreateFaceVertexCountsAttr(convert.int_array(np.full(len(faces), 3)))
+        geom.CreateFaceVertexIndicesAttr(convert.int_array(faces.reshape(-1)))
+        geom.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    else:
+        geom = UsdGeom.Points.Define(stage, paths.SCAN)
+        geom.CreateWidthsAttr(convert.float_array([POINT_WIDTH_MM]))
+        geom.SetWidthsInterpolation(UsdGeom.Tokens.constant)
+        lo, hi = lo - POINT_WIDTH_MM / 2, hi + POINT_WIDTH_MM / 2
+    geom.CreatePointsAttr(convert.vec3f_array(points))
+    geom.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*lo), Gf.Vec3f(*hi)]))
+    return geom
+
+
+def _author_primvars(geom: UsdGeom.PointBased, scan: ScanData) -> None:
+    """displayColor (linear RGB, vertex) and, for range images, the sensor grid index."""
+    geom.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex).Set(convert.vec3f_array(scan.colors))
+    if scan.grid_index is not None:
+        primvar = UsdGeom.PrimvarsAPI(geom).CreatePrimvar(
+            paths.GRID_INDEX_PRIMVAR, Sdf.ValueTypeNames.Int2Array, UsdGeom.Tokens.vertex)
+        primvar.Set(convert.vec2i_array(scan.grid_index))
+
+
+def _set(prim: Usd.Prim, name: str, value) -> None:
+    """Author a schema attribute (the schema definition supplies its type)."""
+    attr = prim.GetAttribute(name)
+    if not attr.Set(value):
+        raise RuntimeError(f"could not set {prim.GetPath()}.{name} to {value!r}")
+
+
+def _author_scan_api(prim: Usd.Prim, scan: ScanData, subject_id: str, source_sha256: str) -> None:
+    """Apply and fill FaceStimScanAPI."""
+    prim.ApplyAPI(SCAN_API)
+    rows, cols = scan.grid_shape if scan.grid_shape is not None else (0, 0)
+    _set(prim, _SCAN + "subjectId", subject_id)
+    _set(prim, _SCAN + "device", scan.device or "")
+    _set(prim, _SCAN + "declaredUnits", scan.declared_units)
+    _set(prim, _SCAN + "notes", Vt.StringArray([str(n) for n in scan.notes]))
+    _set(prim, _SCAN + "sourceFile", _source_string(scan.source))
+    _set(prim, _SCAN + "sourceSha256", source_sha256)
+    _set(prim, _SCAN + "hasColor", bool(scan.has_color))
+    _set(prim, _SCAN + "gridSize", Gf.Vec2i(int(rows), int(cols)))
+
+
+def _author_landmarks_api(prim: Usd.Prim, names: list[str], positions: np.ndarray, source: str) -> None:
+    """Apply and fill FaceStimLandmarksAPI (names sorted)."""
+    prim.ApplyAPI(LANDMARKS_API)
+    _set(prim, _LM + "names", convert.token_array(names))
+    _set(prim, _LM + "positions", convert.vec3f_array(positions.reshape(-1, 3)))
+    _set(prim, _LM + "source", source)
+
+
+def _author_subject_api(prim: Usd.Prim, subject: dict) -> None:
+    """Apply FaceStimSubjectAPI and author the given fields (in a fixed order)."""
+    prim.ApplyAPI(SUBJECT_API)
+    for key, (attr_name, _) in SUBJECT_FIELDS.items():
+        if key in subject:
+            _set(prim, attr_name, subject[key])
+
+
+def build_scan_stage(
+    scan: ScanData,
+    landmarks: dict[str, np.ndarray],
+    landmark_source: str,
+    subject_id: str,
+    subject: dict | None = None,
+    source_sha256: str = "",
+    path: str | os.PathLike | None = None,
+) -> Usd.Stage:
+    """The scan layer as an unsaved in-memory stage (see :func:`write_scan_layer`)."""
+    _check_scan(scan)
+    names, positions = _check_landmarks(landmarks, landmark_source)
+    subject = _check_subject(subject) if subject else None
+    stage = new_stage(path)
+    root = UsdGeom.Xform.Define(stage, paths.SUBJECT).GetPrim()
+    set_default_prim(stage, root)
+    if subject is not None:
+        _author_subject_api(root, subject)
+    geom = _define_geometry(stage, scan)
+    _author_primvars(geom, scan)
+    _author_scan_api(geom.GetPrim(), scan, subject_id, source_sha256)
+    _author_landmarks_api(geom.GetPrim(), names, positions, landmark_source)
+    return stage
+
+
+def write_scan_layer(
+    path: str | os.PathLike,
+    scan: ScanData,
+    landmarks: dict[str, np.ndarray],
+    landmark_source: str,
+    subject_id: str,
+    subject: dict | None = None,
+    source_sha256: str = "",
+) -> Path:
+    """Write and validate the scan layer; returns ``path``.
+
+    scan : ScanData; points (n, 3) float64 mm (raw units if declared_units is 'unknown'),
+        colors (n, 3) linear RGB, faces (m, 3) int or None, grid_index (n, 2) int or None
+    landmarks : {name: (3,) float64}, same frame and units as scan.points
+    landmark_source : one of pipeline.geometry.landmarks.LANDMARK_SOURCES
+    subject : optional {sex, age_years, ethnicity, seed, generator} (any subset)
+    source_sha256 : hex SHA-256 of the source file ('' when synthesised)
+
+    ``path`` should end in .usdc (crate; .usda works but is large and slow). The file is
+    validated before it is moved into place, so nothing invalid is ever left at ``path``.
+    Raises ValueError on bad inputs, ValidationError if the layer does not validate.
+    """
+    stage = build_scan_stage(scan, landmarks, landmark_source, subject_id, subject, source_sha256, path)
+    return save_stage(stage, path, validate=True)
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def _get(prim: Usd.Prim, name: str):
+    return prim.GetAttribute(name).Get()
+
+
+def _read_geometry(prim: Usd.Prim) -> tuple[np.ndarray, np.ndarray | None]:
+    """(points (n, 3) float64, faces (m, 3) int64 or None) of the scan prim."""
+    geom = UsdGeom.PointBased(prim)
+    points = convert.to_numpy(geom.GetPointsAttr().Get()).astype(np.float64)
+    if not prim.IsA(UsdGeom.Mesh):
+        return points, None
+    mesh = UsdGeom.Mesh(prim)
+    counts = convert.to_numpy(mesh.GetFaceVertexCountsAttr().Get())
+    if counts.size and not (counts == 3).all():
+        raise ValueError(f"{prim.GetPath()}: scan mesh has non-triangle faces")
+    faces = convert.to_numpy(mesh.GetFaceVertexIndicesAttr().Get()).astype(np.int64).reshape(-1, 3)
+    return points, faces
+
+
+def _read_subject(prim: Usd.Prim) -> dict | None:
+    """Authored FaceStimSubjectAPI fields as {key: value}, or None when the API is absent."""
+    if not prim.HasAPI(SUBJECT_API):
+        return None
+    out = {}
+    for key, (attr_name, kind) in SUBJECT_FIELDS.items():
+        attr = prim.GetAttribute(attr_name)
+        if attr.HasAuthoredValue():
+            out[key] = kind(attr.Get())
+    return out
+
+
+def read_scan_layer(path: str | os.PathLike) -> tuple[ScanData, dict[str, np.ndarray], str, dict]:
+    """Read a scan layer written by :func:`write_scan_layer`.
+
+    Returns (scan, landmarks {name: (3,) float64}, landmark_source, info) where info holds
+    subject_id, source_sha256, source_file (str) and subject (dict or None). Points come back
+    as float64 from float32 storage; colors (n, 3) float32; grid_index (n, 2) int32.
+    Raises InputError if the file cannot be opened, ValueError if it is not a scan layer.
+    """
+    stage = open_stage(path)
+    prim = stage.GetPrimAtPath(paths.SCAN)
+    if not prim or not prim.HasAPI(SCAN_API):
+        raise ValueError(f"{path}: no {paths.SCAN} prim with {SCAN_API}")
+    points, faces = _read_geometry(prim)
+    primvars = UsdGeom.PrimvarsAPI(prim)
+    colors = convert.to_numpy(UsdGeom.Gprim(prim).GetDisplayColorAttr().Get()).astype(np.float32)
+    grid_pv = primvars.GetPrimvar(paths.GRID_INDEX_PRIMVAR)
+    grid_index = convert.to_numpy(grid_pv.Get()).astype(np.int32) if grid_pv and grid_pv.HasValue() else None
+    rows, cols = _get(prim, _SCAN + "gridSize")
+    declared = str(_get(prim, _SCAN + "declaredUnits"))
+    source_file = str(_get(prim, _SCAN + "sourceFile"))
+    scan = ScanData(
+        points=points,
+        colors=colors,
+        has_color=bool(_get(prim, _SCAN + "hasColor")),
+        source=Path(source_file),
+        faces=faces,
+        grid_index=grid_index,
+        grid_shape=(int(rows), int(cols)) if (rows, cols) != (0, 0) else None,
+        units="unknown" if declared == "unknown" else "mm",
+        declared_units=declared,
+        device=str(_get(prim, _SCAN + "device")),
+        notes=[str(n) for n in _get(prim, _SCAN + "notes")],
+    )
+    names = [str(n) for n in _get(prim, _LM + "names")]
+    positions = convert.to_numpy(_get(prim, _LM + "positions")).astype(np.float64).reshape(-1, 3)
+    landmarks = {name: positions[i].copy() for i, name in enumerate(names)}
+    info = {
+        "subject_id": str(_get(prim, _SCAN + "subjectId")),
+        "source_sha256": str(_get(prim, _SCAN + "sourceSha256")),
+        "source_file": source_file,
+        "subject": _read_subject(stage.GetPrimAtPath(paths.SUBJECT)),
+    }
+    return scan, landmarks, str(_get(prim, _LM + "source")), info
