@@ -9,9 +9,10 @@ are left out (a structured-light scanner does not capture them).
 Landmark vertices are found once, by documented geometric rules on the neutral base mesh, and
 then fixed by vertex id, so every subject's landmark moves with its morphed geometry:
 
-* eye corners / lid points: the lid margin is the ring of body vertices lying *inside* the
-  eyeball sphere (the lids rest on the eye); outer/inner corner = extreme x of that ring,
-  upper/lower = extreme y;
+* eye corners / lid points: the lids rest on the eyeball, so their hidden inner edge lies inside
+  the eyeball sphere; the visible lid margin is the ring of skin vertices joined by an edge to
+  that inner edge and lying outside the sphere; outer/inner corner = extreme x of that ring,
+  upper/lower = extreme y near the eye's centre;
 * mouth corners: lateral extreme of the ``lips`` skin-region mask (the vermilion);
 * midline points from the visible midline profile (vertices with x = 0 hit first by a frontal
   ray): nose_tip = most anterior; subnasale = deepest point between nose tip and upper lip;
@@ -129,17 +130,34 @@ def _find_landmarks(assets: MakeHumanAssets, t: HeadTemplate) -> dict[str, int]:
     def nearest(p: np.ndarray, candidates: np.ndarray = skin_ids) -> int:
         return int(candidates[np.argmin(np.linalg.norm(V[candidates] - p, axis=1))])
 
-    # eyes: lid margin ring = skin vertices inside the left eyeball sphere, in front of its centre
+    # eyes: the lids rest on the eyeball, so their hidden inner edge lies inside the eyeball sphere;
+    # the visible lid margin is the ring of skin vertices next to that inner edge, outside the sphere
     eye = V[t.eye_vertex_mask(PART_EYE_L)]
     centre, radius = eye.mean(axis=0), np.linalg.norm(eye - eye.mean(axis=0), axis=1).mean()
-    inside = skin_ids[(np.linalg.norm(V[skin_ids] - centre, axis=1) < radius - 0.3) & (V[skin_ids, 2] > centre[2])]
-    ring = V[inside]
-    ids["eye_outer_l"] = int(inside[np.argmax(ring[:, 0])])
-    ids["eye_inner_l"] = int(inside[np.argmin(ring[:, 0])])
+    depth = np.linalg.norm(V - centre, axis=1) - radius
+    front = V[:, 2] > centre[2]
+    inner_edge = np.zeros(len(V), bool)
+    inner_edge[skin_ids[(depth[skin_ids] < 0) & front[skin_ids]]] = True
+    edges = mesh.edges_unique
+    touching = np.zeros(len(V), bool)
+    touching[edges[inner_edge[edges[:, 0]], 1]] = True
+    touching[edges[inner_edge[edges[:, 1]], 0]] = True
+    candidates = np.flatnonzero(touching & ~inner_edge & (depth >= 0) & front)
+    # the socket lining behind the eyeball touches the inner edge too: keep what the front sees
+    with_eyes = trimesh.Trimesh(V, t.faces, process=False)
+    origins = V[candidates] + [0.0, 0.0, 1000.0]
+    _, ray, loc = with_eyes.ray.intersects_id(origins, np.tile([0.0, 0.0, -1.0], (len(candidates), 1)),
+                                              multiple_hits=False, return_locations=True)
+    seen = np.zeros(len(candidates), bool)
+    seen[ray] = np.abs(loc[:, 2] - V[candidates[ray], 2]) < 2.0  # the upper lid fold overhangs ~1.3 mm
+    margin = candidates[seen]
+    ring = V[margin]
+    ids["eye_outer_l"] = int(margin[np.argmax(ring[:, 0])])
+    ids["eye_inner_l"] = int(margin[np.argmin(ring[:, 0])])
     mid_x = 0.5 * (V[ids["eye_outer_l"], 0] + V[ids["eye_inner_l"], 0])
     central = np.abs(ring[:, 0] - mid_x) < 3.0
-    ids["eye_upper_l"] = int(inside[central][np.argmax(ring[central, 1])])
-    ids["eye_lower_l"] = int(inside[central][np.argmin(ring[central, 1])])
+    ids["eye_upper_l"] = int(margin[central][np.argmax(ring[central, 1])])
+    ids["eye_lower_l"] = int(margin[central][np.argmin(ring[central, 1])])
 
     # mouth corners: lateral extreme of the lips mask, on the visible surface
     vertex_uv = np.zeros((len(V), 2))
@@ -173,7 +191,7 @@ def _find_landmarks(assets: MakeHumanAssets, t: HeadTemplate) -> dict[str, int]:
     # face contour at eye and mouth height
     for name, corner in (("contour_eye_l", "eye_outer_l"), ("contour_mouth_l", "mouth_corner_l")):
         start = V[ids[corner]]
-        xs = np.arange(start[0], start[0] + 120.0, 0.5)
+        xs = np.arange(start[0] + 5.0, start[0] + 120.0, 0.5)  # from just beside the corner crease
         pts, nz = front_hit(xs, np.full_like(xs, start[1]))
         step_back = np.concatenate([[0.0], np.diff(np.nan_to_num(pts[:, 2], nan=-1e9))]) < -20.0
         behind_face = np.nan_to_num(pts[:, 2], nan=-1e9) < start[2] - CONTOUR_MAX_DEPTH_MM

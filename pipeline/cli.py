@@ -1,0 +1,161 @@
+"""Command line: ``facestim demo | cohort | scan``. Thin: parses, calls library functions, maps
+errors to exit codes (2: bad input or data, with one line naming the file and the problem)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+from pipeline import __version__
+from pipeline.errors import FaceStimError
+
+log = logging.getLogger("facestim")
+
+DEFAULT_PROJECT = "facestim-demo"
+
+
+@contextmanager
+def progress_bar(label: str, total: int, quiet: bool):
+    """A rich progress bar on stderr; yields a callback taking the item just finished."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    console = Console(stderr=True)
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TextColumn("{task.fields[item]}"), console=console, disable=quiet, transient=False) as bar:
+        task = bar.add_task(label, total=total, item="")
+        yield lambda item: bar.update(task, advance=1, item=item)
+
+
+def _cohort_config(args):
+    from pipeline.model.cohort import CohortConfig
+
+    ethnicity = []
+    for part in args.ethnicity.split(","):
+        name, _, share = part.partition("=")
+        try:
+            ethnicity.append((name.strip(), float(share or 1.0)))
+        except ValueError:
+            raise FaceStimError(f"--ethnicity: share {share!r} of {name!r} is not a number") from None
+    low, _, high = args.age.partition("-")
+    try:
+        age = (float(low), float(high or low))
+    except ValueError:
+        raise FaceStimError(f"--age: {args.age!r} is not a range like 20-29") from None
+    return CohortConfig(groups=(("female", args.women), ("male", args.men)), ethnicity=tuple(ethnicity),
+                        age_years=age, detail_sd=args.detail_sd, seed=args.seed)
+
+
+def _finder_config(args):
+    from pipeline.geometry.rangefinder import RangeFinderConfig
+
+    return RangeFinderConfig(distance_mm=args.distance_mm, width=args.width, height=args.height,
+                             noise_mm=args.noise_mm, pose_deg=args.pose_deg, holes=args.holes)
+
+
+def cmd_cohort(args) -> int:
+    from pipeline.assets.default_cohort import write_cohort
+
+    config, finder = _cohort_config(args), _finder_config(args)
+    with progress_bar("cohort + virtual scans", config.count, args.quiet) as advance:
+        written = write_cohort(args.out, config, finder, cache=args.cache, progress=advance)
+    log.info("wrote %d virtual scans to %s", len(written), args.out)
+    return 0
+
+
+def cmd_scan(args) -> int:
+    from pipeline.io.scans_folder import find_scans
+    from pipeline.stages import scan
+
+    entries = find_scans(args.scans)
+    with progress_bar("scan", len(entries), args.quiet) as advance:
+        written = scan.run_folder(args.scans, args.project, scan.Config(units=args.units), progress=advance)
+    log.info("imported %d scans into %s", len(written), Path(args.project) / "subjects")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    project = Path(args.project)
+    args.out = project / "scans"
+    start = time.perf_counter()
+    cmd_cohort(args)
+    args.scans = args.out
+    args.units = None
+    cmd_scan(args)
+    log.info("demo finished in %.1f s: project %s", time.perf_counter() - start, project)
+    return 0
+
+
+def _add_cohort_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("cohort")
+    g.add_argument("--women", type=int, default=30, help="number of female subjects (default 30)")
+    g.add_argument("--men", type=int, default=30, help="number of male subjects (default 30)")
+    g.add_argument("--ethnicity", default="asian=1", help="ethnicity mix, e.g. asian=0.5,caucasian=0.5 "
+                   "(african, asian, caucasian; default asian=1)")
+    g.add_argument("--age", default="20-29", help="age range in years (default 20-29)")
+    g.add_argument("--detail-sd", type=float, default=0.3, help="SD of face-detail modifiers (default 0.3)")
+    g.add_argument("--seed", type=int, default=0, help="cohort seed (default 0)")
+    g.add_argument("--cache", help="folder of the cached CC0 data wheel (default $FACESTIM_CACHE or ~/.cache/facestim)")
+    f = p.add_argument_group("virtual range finder")
+    f.add_argument("--distance-mm", type=float, default=1000.0, help="sensor distance (default 1000)")
+    f.add_argument("--width", type=int, default=640, help="sensor width in pixels (default 640)")
+    f.add_argument("--height", type=int, default=480, help="sensor height in pixels (default 480)")
+    f.add_argument("--noise-mm", type=float, default=0.2, help="range noise SD (default 0.2)")
+    f.add_argument("--pose-deg", type=float, default=20.0, help="random yaw/pitch/roll limit (default 20)")
+    f.add_argument("--holes", type=int, default=0, help="random holes per scan (default 0)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="facestim", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"facestim {__version__}")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars, warnings only")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    demo = sub.add_parser("demo", help="run the pipeline on the built-in CC0 default cohort",
+                          description="Generate the default cohort (30 young Asian women, 30 men), scan "
+                                      "it with the virtual range finder and import the scans.")
+    demo.add_argument("--project", default=DEFAULT_PROJECT, help=f"project directory (default ./{DEFAULT_PROJECT})")
+    _add_cohort_options(demo)
+    demo.set_defaults(func=cmd_demo)
+
+    cohort = sub.add_parser("cohort", help="generate the default cohort as a folder of virtual scans",
+                            description="Seeded virtual subjects from MakeHuman hm08 (CC0), scanned by "
+                                        "the virtual range finder into a scans folder.")
+    cohort.add_argument("--out", required=True, help="scans folder to write")
+    _add_cohort_options(cohort)
+    cohort.set_defaults(func=cmd_cohort)
+
+    scan = sub.add_parser("scan", help="import a folder of scans into a project",
+                          description="Import each scan of a folder (PLY, OBJ + texture, XYZRGB, depth + "
+                                      "colour images with <id>.intrinsics.json), each beside a landmark "
+                                      "file of the same stem (.pp, .json, .csv), into "
+                                      "<project>/subjects/<id>/scan.usdc.")
+    scan.add_argument("scans", help="scans folder")
+    scan.add_argument("--project", required=True, help="project directory")
+    scan.add_argument("--units", choices=["mm", "cm", "dm", "m", "in"],
+                      help="units of files that do not declare them (default: unknown, resolved by normalisation)")
+    scan.set_defaults(func=cmd_scan)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO,
+                        format="facestim: %(levelname)s: %(message)s", stream=sys.stderr)
+    try:
+        return args.func(args)
+    except FaceStimError as exc:
+        print(f"facestim: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("facestim: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
