@@ -26,7 +26,10 @@ SCHEMA_DIR = Path(pipeline.schemas.__file__).resolve().parent
 SCAN_API = "FaceStimScanAPI"
 LANDMARKS_API = "FaceStimLandmarksAPI"
 SUBJECT_API = "FaceStimSubjectAPI"
-SCHEMA_IDENTIFIERS: tuple[str, ...] = (SCAN_API, LANDMARKS_API, SUBJECT_API)
+NORMALIZE_API = "FaceStimNormalizeAPI"
+RESAMPLE_API = "FaceStimResampleAPI"
+MODEL_API = "FaceStimMorphableModelAPI"
+SCHEMA_IDENTIFIERS: tuple[str, ...] = (SCAN_API, LANDMARKS_API, SUBJECT_API, NORMALIZE_API, RESAMPLE_API, MODEL_API)
 
 _lock = threading.Lock()
 _registered = False
