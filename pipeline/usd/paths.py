@@ -20,3 +20,8 @@ SCAN = SUBJECT.AppendChild("Scan")
 #: Primvar (without the ``primvars:`` prefix) holding each point's (row, col) on the sensor
 #: grid of a range-image scan: int2[], vertex interpolation.
 GRID_INDEX_PRIMVAR = "faceStim:gridIndex"
+
+#: The resampled face (resample.usdc and synthesised faces): a Mesh in the shared layout.
+FACE = SUBJECT.AppendChild("Face")
+#: Per-vertex bool primvar marking points filled by interpolation (no ray hit the scan).
+FILLED_PRIMVAR = "faceStim:filled"

@@ -172,7 +172,7 @@ def _author_landmarks_api(prim: Usd.Prim, names: list[str], positions: np.ndarra
     _set(prim, _LM + "source", source)
 
 
-def _author_subject_api(prim: Usd.Prim, subject: dict) -> None:
+def author_subject_api(prim: Usd.Prim, subject: dict) -> None:
     """Apply FaceStimSubjectAPI and author the given fields (in a fixed order)."""
     prim.ApplyAPI(SUBJECT_API)
     for key, (attr_name, _) in SUBJECT_FIELDS.items():
@@ -197,7 +197,7 @@ def build_scan_stage(
     root = UsdGeom.Xform.Define(stage, paths.SUBJECT).GetPrim()
     set_default_prim(stage, root)
     if subject is not None:
-        _author_subject_api(root, subject)
+        author_subject_api(root, subject)
     geom = _define_geometry(stage, scan)
     _author_primvars(geom, scan)
     _author_scan_api(geom.GetPrim(), scan, subject_id, source_sha256)
@@ -252,7 +252,7 @@ def _read_geometry(prim: Usd.Prim) -> tuple[np.ndarray, np.ndarray | None]:
     return points, faces
 
 
-def _read_subject(prim: Usd.Prim) -> dict | None:
+def read_subject_api(prim: Usd.Prim) -> dict | None:
     """Authored FaceStimSubjectAPI fields as {key: value}, or None when the API is absent."""
     if not prim.HasAPI(SUBJECT_API):
         return None
@@ -304,6 +304,6 @@ def read_scan_layer(path: str | os.PathLike) -> tuple[ScanData, dict[str, np.nda
         "subject_id": str(_get(prim, _SCAN + "subjectId")),
         "source_sha256": str(_get(prim, _SCAN + "sourceSha256")),
         "source_file": source_file,
-        "subject": _read_subject(stage.GetPrimAtPath(paths.SUBJECT)),
+        "subject": read_subject_api(stage.GetPrimAtPath(paths.SUBJECT)),
     }
     return scan, landmarks, str(_get(prim, _LM + "source")), info

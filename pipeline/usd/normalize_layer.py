@@ -1,0 +1,67 @@
+"""normalize.usda: a small override layer that sublayers scan.usdc and carries the normalising
+similarity transform as ``xformOp:transform`` on /Subject, plus its parameters in
+FaceStimNormalizeAPI (non-destructive: the scan's points stay as imported)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from pxr import Gf, Sdf, UsdGeom, Vt
+
+from pipeline.geometry.mesh import ScanData
+from pipeline.geometry.normalize import REFERENCE_POINTS, Normalization
+from pipeline.usd import paths
+from pipeline.usd.layers import add_sublayer, new_stage, open_stage, save_stage, set_default_prim
+from pipeline.usd.plugin import NORMALIZE_API
+from pipeline.usd.scan_layer import read_scan_layer
+
+_NS = "faceStim:normalize:"
+
+
+def usd_matrix(normalization: Normalization) -> Gf.Matrix4d:
+    """USD's row-vector form (p' = p M) of the column-vector matrix."""
+    return Gf.Matrix4d(*normalization.matrix.T.ravel().tolist())
+
+
+def write_normalize_layer(path: str | os.PathLike, scan_layer: str | os.PathLike,
+                          normalization: Normalization) -> Path:
+    """Author ``path`` (normalize.usda) over ``scan_layer``; validated and saved atomically."""
+    path = Path(path)
+    stage = new_stage(path)
+    add_sublayer(stage, scan_layer, path)
+    subject = stage.OverridePrim(paths.SUBJECT)
+    set_default_prim(stage, subject)
+    xform = UsdGeom.Xformable(subject)
+    matrix = usd_matrix(normalization)
+    xform.AddTransformOp().Set(matrix)
+    subject.AddAppliedSchema(NORMALIZE_API)
+    values = {
+        "method": (Sdf.ValueTypeNames.Token, normalization.method),
+        "scale": (Sdf.ValueTypeNames.Double, float(normalization.scale)),
+        "referenceMouthWidth": (Sdf.ValueTypeNames.Double, float(normalization.reference_mouth_width)),
+        "mouthWidthBefore": (Sdf.ValueTypeNames.Double, float(normalization.mouth_width_before)),
+        "transform": (Sdf.ValueTypeNames.Matrix4d, matrix),
+        "referencePoints": (Sdf.ValueTypeNames.TokenArray, Vt.TokenArray(list(REFERENCE_POINTS))),
+    }
+    for name, (kind, value) in values.items():
+        subject.CreateAttribute(_NS + name, kind, variability=Sdf.VariabilityUniform).Set(value)
+    return save_stage(stage, path, validate=True)
+
+
+def read_normalized_scan(path: str | os.PathLike) -> tuple[ScanData, dict[str, np.ndarray], dict]:
+    """The scan of a composed normalize.usda in the normalised frame (mm): points and landmarks
+    transformed by the scan prim's local-to-world matrix. info adds ``normalize`` parameters."""
+    scan, landmarks, source, info = read_scan_layer(path)
+    stage = open_stage(path)
+    prim = stage.GetPrimAtPath(paths.SCAN)
+    world = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(0.0), dtype=np.float64)
+    apply = lambda p: np.asarray(p, np.float64) @ world[:3, :3] + world[3, :3]  # noqa: E731
+    scan.points = apply(scan.points)
+    scan.units = "mm"
+    landmarks = {n: apply(p) for n, p in landmarks.items()}
+    subject = stage.GetPrimAtPath(paths.SUBJECT)
+    info = {**info, "landmark_source": source,
+            "normalize": {n: subject.GetAttribute(_NS + n).Get() for n in ("method", "scale", "mouthWidthBefore")}}
+    return scan, landmarks, info
