@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+import pipeline.usd  # noqa: F401  registers the schema plugin before any test touches pxr.Usd
+
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 

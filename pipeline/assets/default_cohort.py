@@ -29,7 +29,8 @@ import numpy as np
 from pipeline import __version__
 from pipeline.assets.anny import ANNY_VERSION, default_data
 from pipeline.assets.makehuman import MakeHumanAssets
-from pipeline.geometry.rangefinder import RangeFinderConfig, save_truth, scan_mesh
+from pipeline.geometry.mesh import TexturedMesh
+from pipeline.geometry.rangefinder import RangeFinderConfig, RangeScan, save_truth, scan_mesh
 from pipeline.io._common import atomic_write_bytes
 from pipeline.io.landmark_files import write_landmarks_json
 from pipeline.io.ply import write_ply
@@ -52,6 +53,20 @@ def scan_seed(cohort_seed: int, index: int) -> int:
     return int(np.random.SeedSequence((cohort_seed, index, 1)).generate_state(1)[0])
 
 
+def write_virtual_scan(out: Path, subject_id: str, scan: RangeScan, template: TexturedMesh | None = None,
+                       comments: tuple[str, ...] = ()) -> Path:
+    """Write one range-finder scan as ``<id>.ply`` + ``<id>.json`` (landmarks, source "virtual")
+    + ``<id>.truth.npz`` into the scans folder ``out``; returns the PLY path."""
+    Path(out).mkdir(parents=True, exist_ok=True)
+    stem = Path(out) / subject_id
+    comments = (f"device {scan.device}", f"subject {subject_id}", f"scan_seed {scan.seed}", *comments)
+    ply = write_ply(stem.with_suffix(".ply"), scan.points, scan.colors, grid_index=scan.grid_index,
+                    grid_shape=scan.grid_shape, comments=comments)
+    write_landmarks_json(stem.with_suffix(".json"), scan.landmarks, "virtual", units="mm")
+    save_truth(Path(out) / f"{subject_id}.truth.npz", scan, template=template)
+    return ply
+
+
 def write_cohort(out: str | os.PathLike, config: CohortConfig = CohortConfig(),
                  finder: RangeFinderConfig = RangeFinderConfig(), cache: str | os.PathLike | None = None,
                  progress: Callable[[str], None] | None = None) -> list[Path]:
@@ -64,13 +79,8 @@ def write_cohort(out: str | os.PathLike, config: CohortConfig = CohortConfig(),
         subject = generate_subject(assets, config, index)
         seed = scan_seed(config.seed, index)
         scan = scan_mesh(subject.mesh, subject.landmarks, finder, seed)
-        stem = out / subject.subject_id
-        comments = [f"device {scan.device}", f"generator {GENERATOR}", f"subject {subject.subject_id}",
-                    f"scan_seed {seed}"]
-        written.append(write_ply(stem.with_suffix(".ply"), scan.points, scan.colors,
-                                 grid_index=scan.grid_index, grid_shape=scan.grid_shape, comments=comments))
-        write_landmarks_json(stem.with_suffix(".json"), scan.landmarks, "virtual", units="mm")
-        save_truth(out / f"{subject.subject_id}.truth.npz", scan, template=subject.mesh)
+        written.append(write_virtual_scan(out, subject.subject_id, scan, subject.mesh,
+                                          comments=(f"generator {GENERATOR}",)))
         details[subject.subject_id] = {"modifiers": subject.modifiers, "skin": subject.skin, "scan_seed": seed}
         rows.append({"subject_id": subject.subject_id, "sex": subject.sex,
                      "age_years": f"{subject.age_years:.2f}", "ethnicity": ethnicity_label(subject.ethnicity),

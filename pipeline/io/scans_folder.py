@@ -50,6 +50,10 @@ def classify(path: Path) -> tuple[str, str] | None:
     return None
 
 
+#: Folder-level files that are neither scans nor landmarks (subject metadata, cohort settings).
+SIDECAR_FILES = frozenset({"subjects.csv", "cohort.json"})
+
+
 def find_scans(folder: str | os.PathLike) -> list[ScanEntry]:
     """List the scans of a folder, sorted by subject id (plain string order).
 
@@ -82,5 +86,6 @@ def find_scans(folder: str | os.PathLike) -> list[ScanEntry]:
             raise LandmarkError(f"scan has no landmark file (expected one of {expected})", scans[stem])
         entries.append(ScanEntry(stem, scans[stem], marks[stem]))
     for stem in sorted(set(marks) - set(scans)):
-        log.info("%s: no scan of the same stem; ignored", marks[stem])
+        if marks[stem].name not in SIDECAR_FILES:
+            log.info("%s: no scan of the same stem; ignored", marks[stem])
     return entries

@@ -1,0 +1,187 @@
+"""The scan stage and the CLI end to end: imports, validation, determinism, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.geometry.rangefinder import RangeFinderConfig, scan_mesh
+from pipeline.geometry.surface import distance_to_surface, triangulate_grid
+from pipeline.io.ply import write_ply
+from pipeline.usd.scan_layer import read_scan_layer
+from pipeline.usd.validate import validation_errors
+
+LANDMARKS = {"eye_outer_r": [-45.0, 30.0, 0.0], "eye_outer_l": [45.0, 30.0, 0.0],
+             "mouth_corner_r": [-25.0, -40.0, 0.0], "mouth_corner_l": [25.0, -40.0, 0.0],
+             "nose_tip": [0.0, 0.0, 0.0]}
+
+
+def plane_scan(folder, stem="s01", landmarks=LANDMARKS, colours=True, units="mm"):
+    """A 1 mm range grid on the plane z = 0 (rows top to bottom), with a landmark file."""
+    folder.mkdir(parents=True, exist_ok=True)
+    r, c = np.mgrid[0:121, 0:121]
+    points = np.stack([c.ravel() - 60.0, 60.0 - r.ravel(), np.zeros(r.size)], 1)
+    rgb = np.tile([0.5, 0.3, 0.2], (len(points), 1)) if colours else None
+    write_ply(folder / f"{stem}.ply", points, rgb, grid_index=np.stack([r.ravel(), c.ravel()], 1),
+              grid_shape=(121, 121), units=units)
+    (folder / f"{stem}.json").write_text(json.dumps({"landmarks": landmarks, "units": "mm"}))
+    return folder / f"{stem}.ply"
+
+
+def run_cli(*args) -> int:
+    return main(["-q", *map(str, args)])
+
+
+def nothing_written(project) -> bool:
+    subjects = project / "subjects"
+    return not subjects.exists() or not any(subjects.rglob("*.usd*"))
+
+
+def test_range_grid_imports_and_validates(tmp_path):
+    plane_scan(tmp_path / "scans")
+    assert run_cli("scan", tmp_path / "scans", "--project", tmp_path / "p") == 0
+    layer = tmp_path / "p/subjects/s01/scan.usdc"
+    assert validation_errors(layer) == []
+    scan, landmarks, source, info = read_scan_layer(layer)
+    assert scan.points.shape == (121 * 121, 3) and scan.grid_shape == (121, 121)
+    assert scan.has_color and scan.declared_units == "mm" and source == "manual"
+    assert np.allclose(landmarks["nose_tip"], 0) and info["subject_id"] == "s01"
+    assert len(info["source_sha256"]) == 64
+    assert not list((tmp_path / "p").glob(".scan-staging-*"))
+
+
+def test_scan_without_colour_is_accepted_with_grey(tmp_path, caplog):
+    plane_scan(tmp_path / "scans", colours=False)
+    assert run_cli("scan", tmp_path / "scans", "--project", tmp_path / "p") == 0
+    scan, *_ = read_scan_layer(tmp_path / "p/subjects/s01/scan.usdc")
+    assert not scan.has_color and np.allclose(scan.colors, 0.5)
+    assert any("colour" in r.getMessage() for r in caplog.records)
+
+
+def _corrupt(kind, folder):
+    ply = plane_scan(folder)
+    if kind == "empty":
+        ply.write_bytes(b"")
+    elif kind == "truncated":
+        ply.write_bytes(ply.read_bytes()[:-1000])
+    elif kind == "nan":
+        r, c = np.mgrid[0:4, 0:4]
+        points = np.stack([c.ravel() * 1.0, -r.ravel() * 1.0, np.zeros(16)], 1)
+        points[5, 2] = np.nan
+        text = "ply\nformat ascii 1.0\nelement vertex 16\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+        ply.write_text(text + "\n".join(" ".join(f"{v}" for v in p) for p in points) + "\n")
+    elif kind == "missing":
+        lm = {k: v for k, v in LANDMARKS.items() if k != "mouth_corner_l"}
+        (folder / "s01.json").write_text(json.dumps({"landmarks": lm}))
+    elif kind == "unknown":
+        (folder / "s01.json").write_text(json.dumps({"landmarks": {**LANDMARKS, "nose_top": [0, 0, 0]}}))
+    elif kind == "off":
+        (folder / "s01.json").write_text(json.dumps({"landmarks": {**LANDMARKS, "nose_tip": [0.0, 0.0, 12.0]}}))
+
+
+@pytest.mark.parametrize("kind, message", [
+    ("empty", r"s01\.ply: .*empty"),
+    ("truncated", r"s01\.ply: .*(truncated|ends|short)"),
+    ("nan", r"s01\.ply: 1 points? ha(s|ve) non-finite coordinates"),
+    ("missing", r"s01\.json: missing landmark 'mouth_corner_l'"),
+    ("unknown", r"s01\.json: unknown landmark 'nose_top'"),
+    ("off", r"s01\.json: landmark 'nose_tip' is 12\.0 mm from the scan surface \(limit 5 mm\)"),
+])
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, kind, message):
+    scans = tmp_path / "scans"
+    plane_scan(scans, stem="s00")  # a good scan beside the bad one: it must not land either
+    _corrupt(kind, scans)
+    assert run_cli("scan", scans, "--project", tmp_path / "p") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("facestim: error: ")
+    import re
+    assert re.search(message, err[0]), err[0]
+    assert nothing_written(tmp_path / "p")
+    assert not list((tmp_path / "p").glob(".scan-staging-*"))
+
+
+def test_unknown_units_limit_is_five_percent_of_face_width(tmp_path, capsys):
+    scans = tmp_path / "scans"
+    # a plane in unknown units (0.01 units per mm): face width 1.5 x 0.9 = 1.35 units, limit 0.0675
+    lm = {k: [v * 0.01 for v in p] for k, p in LANDMARKS.items()}
+    lm["nose_tip"] = [0.0, 0.0, 0.08]
+    folder = scans
+    folder.mkdir(parents=True)
+    r, c = np.mgrid[0:121, 0:121]
+    pts = np.stack([(c.ravel() - 60.0) * 0.01, (60.0 - r.ravel()) * 0.01, np.zeros(r.size)], 1)
+    write_ply(folder / "s01.ply", pts, None, grid_index=np.stack([r.ravel(), c.ravel()], 1),
+              grid_shape=(121, 121), units="unknown")
+    (folder / "s01.json").write_text(json.dumps({"landmarks": lm}))
+    assert run_cli("scan", scans, "--project", tmp_path / "p") == 2
+    err = capsys.readouterr().err
+    assert "landmark 'nose_tip' is 0.1 scan units from the scan surface (limit 5% of the face width)" in err
+    lm["nose_tip"] = [0.0, 0.0, 0.05]
+    (folder / "s01.json").write_text(json.dumps({"landmarks": lm}))
+    assert run_cli("scan", scans, "--project", tmp_path / "p") == 0
+    scan, *_ = read_scan_layer(tmp_path / "p/subjects/s01/scan.usdc")
+    assert scan.declared_units == "unknown"
+
+
+def test_same_seed_gives_byte_identical_scan_layers(tmp_path):
+    """Regenerating the cohort from the same seed into the same folder and importing it again
+    gives the same bytes (the layer records the scan's absolute path, so the folder is kept)."""
+    scans = tmp_path / "scans"
+    layers, plys = {}, {}
+    for run in ("a", "b"):
+        shutil.rmtree(scans, ignore_errors=True)
+        assert run_cli("cohort", "--out", scans, "--women", 1, "--men", 1, "--seed", 3) == 0
+        assert run_cli("scan", scans, "--project", tmp_path / run) == 0
+        plys[run] = (scans / "s001.ply").read_bytes()
+        layers[run] = [(tmp_path / run / "subjects" / sid / "scan.usdc").read_bytes() for sid in ("s001", "s002")]
+    assert layers["a"] == layers["b"] and plys["a"] == plys["b"]
+    assert run_cli("cohort", "--out", tmp_path / "c", "--women", 1, "--men", 0, "--seed", 4) == 0
+    assert (tmp_path / "c/s001.ply").read_bytes() != plys["a"]
+
+
+def test_cohort_scan_landmarks_lie_on_the_surface(tmp_path):
+    assert run_cli("demo", "--project", tmp_path / "p", "--women", 2, "--men", 1) == 0
+    for layer in sorted((tmp_path / "p/subjects").glob("*/scan.usdc")):
+        assert validation_errors(layer) == []
+        scan, landmarks, source, info = read_scan_layer(layer)
+        assert source == "virtual" and info["subject"]["sex"] in ("female", "male")
+        assert 20 <= info["subject"]["age_years"] <= 29
+        tris = triangulate_grid(scan.grid_index, scan.grid_shape, scan.points)
+        names = sorted(landmarks)
+        d = distance_to_surface(np.array([landmarks[n] for n in names]), scan.points, tris)
+        assert d.max() <= 1.0, names[int(np.argmax(d))]
+        assert len(names) >= 25
+
+
+def test_real_head_scan_imports_flagged_unknown_units(tmp_path, shared_data):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    source = shared_data / "lee-perry-smith"
+    for name in ("LeePerrySmith.mtl", "Map-COL.jpg", "Infinite-Level_02_Tangent_SmoothUV.jpg"):
+        os.symlink(source / name, scans / name)
+    os.symlink(source / "LeePerrySmith.obj", scans / "lps.obj")
+    shutil.copy(os.path.join(os.path.dirname(__file__), "data", "lee_perry_smith.pp"), scans / "lps.pp")
+    assert run_cli("scan", scans, "--project", tmp_path / "p") == 0
+    layer = tmp_path / "p/subjects/lps/scan.usdc"
+    assert validation_errors(layer) == []
+    scan, landmarks, source, info = read_scan_layer(layer)
+    assert scan.declared_units == "unknown" and scan.faces is not None and scan.has_color
+    assert source == "manual" and len(landmarks) == 12
+
+
+def test_ict_identity_scans_and_imports(tmp_path, shared_data):
+    from pipeline.assets.default_cohort import write_virtual_scan
+    from pipeline.assets.ict import identity, load_face_kit
+
+    mesh, landmarks, _ = identity(load_face_kit(shared_data / "ict-facekit-light"), seed=5)
+    scan = scan_mesh(mesh, landmarks, RangeFinderConfig(), seed=5)
+    write_virtual_scan(tmp_path / "scans", "ict05", scan, template=mesh)
+    assert run_cli("scan", tmp_path / "scans", "--project", tmp_path / "p") == 0
+    layer = tmp_path / "p/subjects/ict05/scan.usdc"
+    assert validation_errors(layer) == []
+    _, stored, _, _ = read_scan_layer(layer)
+    assert {"eye_outer_r", "mouth_corner_l", "ibug:0", "ibug:62"} <= set(stored)
