@@ -78,6 +78,33 @@ def cmd_scan(args) -> int:
     return 0
 
 
+def _subject_dirs(project: Path, subjects: str | None, layer: str) -> list[Path]:
+    """The project's subject folders holding ``layer`` (all, or the comma-separated ids given)."""
+    root = project / "subjects"
+    if subjects:
+        dirs = [root / s.strip() for s in subjects.split(",") if s.strip()]
+        for d in dirs:
+            if not (d / layer).is_file():
+                raise FaceStimError(f"no {layer} (run the previous stage first)", d / layer)
+        return dirs
+    dirs = sorted(d for d in root.glob("*") if (d / layer).is_file()) if root.is_dir() else []
+    if not dirs:
+        raise FaceStimError(f"no subjects with {layer}", root)
+    return dirs
+
+
+def cmd_normalize(args) -> int:
+    from pipeline.stages import normalize
+
+    config = normalize.Config(method=args.method)
+    dirs = _subject_dirs(Path(args.project), args.subjects, normalize.SCAN_LAYER)
+    with progress_bar("normalize", len(dirs), args.quiet) as advance:
+        for d in dirs:
+            normalize.run(d, config)
+            advance(d.name)
+    return 0
+
+
 def cmd_demo(args) -> int:
     project = Path(args.project)
     args.out = project / "scans"
@@ -140,6 +167,14 @@ def build_parser() -> argparse.ArgumentParser:
     scan.add_argument("--units", choices=["mm", "cm", "dm", "m", "in"],
                       help="units of files that do not declare them (default: unknown, resolved by normalisation)")
     scan.set_defaults(func=cmd_scan)
+    norm = sub.add_parser("normalize", help="normalise pose and scale of imported scans (paper 4.2)",
+                          description="Write subjects/<id>/normalize.usda: scan.usdc plus the similarity "
+                                      "transform that puts the face in the normalised frame.")
+    norm.add_argument("--project", required=True, help="project directory")
+    norm.add_argument("--subjects", help="comma-separated subject ids (default: all)")
+    norm.add_argument("--method", choices=["paper", "rigid"], default="paper",
+                      help="paper: scale the mouth width to the generic model's; rigid: keep metric size")
+    norm.set_defaults(func=cmd_normalize)
     return parser
 
 
