@@ -49,6 +49,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from pipeline.errors import InputError, LandmarkError
 from pipeline.geometry.mesh import ScanData, TexturedMesh, luminance
@@ -72,6 +73,9 @@ __all__ = [
 
 DEVICE_NAME = "facestim virtual range finder (NEC Danae-R-like structured light)"
 TRUTH_FORMAT_VERSION = 1
+
+#: Extra radius around a landmark's nearest scan point within which its click is searched (mm).
+_SNAP_MARGIN_MM = 3.0
 
 #: Subject vertices must lie at least this far in front of the sensor (mm).
 _NEAR_MM = 1.0
@@ -463,10 +467,16 @@ def scan_mesh(
     # 6. the annotator clicks on the scan (as MeshLab picking does): move each jittered landmark
     #    to the closest point of the triangulated range image
     if landmarks_out and config.landmarks_on_scan:
-        surface = triangulate_grid(grid_index, (config.height, config.width), points)
+        wanted = np.stack([landmarks_out[n] for n in names])
+        tree = cKDTree(points)
+        # only the surface near the landmarks is needed: the nearest scan point's distance plus a
+        # margin bounds where the closest surface point can be
+        nearest, _ = tree.query(wanted)
+        near = np.unique(np.concatenate(
+            [np.asarray(i, np.int64) for i in tree.query_ball_point(wanted, nearest + _SNAP_MARGIN_MM)]))
+        surface = triangulate_grid(grid_index[near], (config.height, config.width), points[near])
         if len(surface):
-            clicked, _, _ = RayCaster(points, surface).closest_points(
-                np.stack([landmarks_out[n] for n in names]))
+            clicked, _, _ = RayCaster(points[near], surface).closest_points(wanted)
             landmarks_out = {n: clicked[i].copy() for i, n in enumerate(names)}
 
     return RangeScan(
