@@ -175,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     norm.add_argument("--method", choices=["paper", "rigid"], default="paper",
                       help="paper: scale the mouth width to the generic model's; rigid: keep metric size")
     norm.set_defaults(func=cmd_normalize)
+    _add_model_commands(sub)  # pca, face, figures: the block at the end of this file
     return parser
 
 
@@ -190,6 +191,114 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("facestim: interrupted", file=sys.stderr)
         return 130
+
+
+# ============================================================================ model commands
+# facestim pca | face | figures (morphable model, synthesised faces, figures). Thin: parse, call
+# pipeline.stages.pca / face / figures, report.
+
+
+def cmd_pca(args) -> int:
+    from pipeline.stages import pca
+
+    config = pca.Config(variance=args.variance, components=args.components,
+                        texture_variance=args.texture_variance, texture_components=args.texture_components)
+    model = pca.build_model(args.project, config)
+    path = pca.write_model_layer(Path(args.project) / pca.LAYER_NAME, model)
+    log.info("wrote %s: %d faces, %d shape / %d texture components (%.1f%% / %.1f%% of the variance)", path,
+             model.n_subjects, model.shape.n_components, model.texture.n_components,
+             100 * model.shape.explained_variance_ratio.sum(), 100 * model.texture.explained_variance_ratio.sum())
+    return 0
+
+
+#: The option of each `facestim face` mode and the extra options it accepts.
+_FACE_MODES = {"average": ("sex", "subjects"), "caricature": ("of", "relative_to"), "random": ("radius", "seed"),
+               "coefficients": (), "attribute": ("source",), "project_scan": ()}
+_FACE_EXTRAS = {"sex": "--sex", "subjects": "--subjects", "of": "--of", "relative_to": "--relative-to",
+                "radius": "--radius", "seed": "--seed", "source": "--from"}
+
+
+def cmd_face(args) -> int:
+    from pipeline.stages import face
+
+    mode = next(m for m in _FACE_MODES if getattr(args, m) not in (None, False))
+    for extra, flag in _FACE_EXTRAS.items():
+        if getattr(args, extra) is not None and extra not in _FACE_MODES[mode]:
+            raise FaceStimError(f"{flag} does not apply to --{mode.replace('_', '-')}")
+    if mode == "average":
+        subjects = [s.strip() for s in args.subjects.split(",") if s.strip()] if args.subjects else None
+        result = face.average(args.project, args.name, sex=args.sex, subjects=subjects)
+    elif mode == "caricature":
+        result = face.caricature(args.project, args.name, args.caricature, args.of, args.relative_to or "all")
+    elif mode == "random":
+        if args.radius is None:
+            raise FaceStimError("--random needs --radius R (Mahalanobis distance in SD units)")
+        result = face.random_face(args.project, args.name, args.radius, 0 if args.seed is None else args.seed)
+    elif mode == "coefficients":
+        result = face.from_coefficients(args.project, args.name, **face.parse_coefficients(args.coefficients))
+    elif mode == "attribute":
+        result = face.attribute(args.project, args.name, *face.parse_attribute(args.attribute), args.source)
+    else:
+        result = face.project_scan(args.project, args.name, args.project_scan)
+        print(f"{args.project_scan}: reconstruction error {result.shape_rms_mm:.4f} mm RMS (shape), "
+              f"{result.texture_rms:.5f} RMS linear RGB (texture)")
+    log.info("wrote %s: %s", result.path, result.description)
+    return 0
+
+
+def cmd_figures(args) -> int:
+    from pipeline.stages.figures import write_figures
+
+    written = write_figures(args.project, args.out, size=args.size)
+    log.info("wrote %d figures to %s: %s", len(written), args.out, ", ".join(p.name for p in written))
+    return 0
+
+
+def _add_model_commands(sub) -> None:
+    p = sub.add_parser("pca", help="build the morphable model (shape and texture PCA, paper 4.4)",
+                       description="Read every subjects/<id>/resample.usdc and write model.usdc: the mean face, "
+                                   "shape components as UsdSkel blend shapes (weights in SD units) and texture "
+                                   "components as primvars.")
+    p.add_argument("--project", required=True, help="project directory")
+    keep = p.add_mutually_exclusive_group()
+    keep.add_argument("--variance", type=float, default=0.98, help="share of variance to keep (default 0.98)")
+    keep.add_argument("--components", type=int, help="keep this many components instead")
+    tex = p.add_mutually_exclusive_group()
+    tex.add_argument("--texture-variance", type=float, help="texture share, when it should differ from shape's")
+    tex.add_argument("--texture-components", type=int, help="texture component count, when it should differ")
+    p.set_defaults(func=cmd_pca)
+
+    f = sub.add_parser("face", help="synthesise a face from the model (average, caricature, random, ...)",
+                       description="Write faces/<NAME>/face.usdc, a face in the resampled layout made from "
+                                   "model.usdc. Coefficients, radii and factors are in SD units.")
+    f.add_argument("--project", required=True, help="project directory")
+    f.add_argument("--name", required=True, help="name of the face (folder under faces/)")
+    mode = f.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--average", action="store_true", help="average of the training subjects (--sex, --subjects)")
+    mode.add_argument("--caricature", type=float, metavar="FACTOR",
+                      help="scale a face's deviation from a mean (1.5 caricature, 0.5 anti-caricature; --of)")
+    mode.add_argument("--random", action="store_true", help="random face at --radius R from --seed S")
+    mode.add_argument("--coefficients", metavar="SPEC", help='"shape=0.5,-1.2;texture=0.3" (SD units)')
+    mode.add_argument("--attribute", metavar="A=V", help="move a face (--from) along a regression direction: "
+                                                         "age=+10 (change), age=35 or sex=1 / sex=male (target)")
+    mode.add_argument("--project-scan", metavar="LAYER", help="project a resample.usdc into the model and write "
+                                                              "its reconstruction; prints the error")
+    f.add_argument("--sex", choices=["female", "male"], help="--average: only this sex")
+    f.add_argument("--subjects", help="--average: comma-separated subject ids")
+    f.add_argument("--of", help="--caricature: subject id or face layer path")
+    f.add_argument("--relative-to", choices=["all", "female", "male"], help="--caricature: reference mean "
+                                                                             "(default all)")
+    f.add_argument("--radius", type=float, help="--random: Mahalanobis radius (typical faces: about sqrt(k))")
+    f.add_argument("--seed", type=int, help="--random: seed (default 0)")
+    f.add_argument("--from", dest="source", help="--attribute: subject id or face layer path")
+    f.set_defaults(func=cmd_face)
+
+    g = sub.add_parser("figures", help="write PNG figures of the model (scree plot, components, averages)",
+                       description="Render the model's figures with the built-in software rasteriser.")
+    g.add_argument("--project", required=True, help="project directory")
+    g.add_argument("--out", required=True, help="folder for the PNG files")
+    g.add_argument("--size", type=int, default=256, help="face panel size in pixels (default 256)")
+    g.set_defaults(func=cmd_figures)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,159 @@
+"""model.usdc: round trip, validation, and the UsdSkel blend-shape setup (pipeline.usd.model_layer)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import pipeline.usd  # noqa: F401  (registers the schema plugin first)
+from pipeline.errors import InputError
+from pipeline.geometry.layout import GridLayout
+from pipeline.model.pca import fit_morphable_model
+from pipeline.model.synthesis import synthetic_training_faces
+from pipeline.usd import model_layer
+from pipeline.usd.model_layer import read_model_layer, write_model_layer
+from pipeline.usd.plugin import MODEL_API, RESAMPLE_API
+from pipeline.usd.validate import validation_errors
+from pxr import Usd, UsdGeom, UsdSkel, Vt
+
+SMALL = GridLayout(2, 3, 6, 5)
+
+
+@pytest.fixture(scope="module")
+def model():
+    points, colors, subjects, sex, age = synthetic_training_faces(SMALL, 4, 4, seed=1)
+    return fit_morphable_model(points, colors, SMALL, subjects, sex, age, variance=0.98,
+                               lattice_names=("a",), lattice_points=[[1.0, 2.0, 3.0]])
+
+
+@pytest.fixture(scope="module")
+def written(model, tmp_path_factory):
+    return write_model_layer(tmp_path_factory.mktemp("model") / "model.usdc", model)
+
+
+def test_layer_validates_with_zero_errors(written):
+    assert validation_errors(written) == []
+
+
+def test_round_trip(model, written):
+    back = read_model_layer(written)
+    assert back.layout == model.layout
+    assert back.subjects == model.subjects and back.sex == model.sex
+    np.testing.assert_allclose(back.age_years, model.age_years)
+    assert back.variance_kept == pytest.approx(0.98)
+    assert back.lattice_names == ("a",)
+    np.testing.assert_allclose(back.lattice_points, [[1, 2, 3]])
+    for a, b in ((back.shape, model.shape), (back.texture, model.texture)):
+        assert a.n_components == b.n_components
+        np.testing.assert_allclose(a.mean, b.mean, atol=1e-4)
+        np.testing.assert_allclose(a.eigenvalues, b.eigenvalues, rtol=1e-6)
+        np.testing.assert_allclose(a.total_variance, b.total_variance, rtol=1e-5)
+        np.testing.assert_allclose(a.scaled_components, b.scaled_components, atol=1e-5)
+        np.testing.assert_allclose(a.coefficients, b.coefficients, atol=1e-5)
+        np.testing.assert_allclose(a.components @ a.components.T, np.eye(a.n_components), atol=1e-5)
+
+
+def test_prims_schemas_and_metadata(model, written):
+    stage = Usd.Stage.Open(str(written))
+    assert stage.GetDefaultPrim().GetPath() == model_layer.MODEL
+    assert stage.GetDefaultPrim().IsA(UsdSkel.Root)
+    assert UsdGeom.GetStageMetersPerUnit(stage) == 0.001 and UsdGeom.GetStageUpAxis(stage) == "Y"
+    face = stage.GetPrimAtPath(model_layer.FACE)
+    assert face.IsA(UsdGeom.Mesh) and face.HasAPI(MODEL_API) and face.HasAPI(RESAMPLE_API)
+    assert face.GetAttribute("faceStim:model:sampleCount").Get() == 8
+    assert list(face.GetAttribute("faceStim:model:subjectSex").Get()) == list(model.sex)
+    np.testing.assert_allclose(face.GetAttribute("faceStim:model:shapeExplainedVariance").Get(),
+                               model.shape.explained_variance_ratio, rtol=1e-6)
+    k = model.texture.n_components
+    primvars = UsdGeom.PrimvarsAPI(face)
+    for j in range(k):
+        pv = primvars.GetPrimvar(f"faceStim:texturePC{j + 1:03d}")
+        assert pv.GetInterpolation() == UsdGeom.Tokens.vertex
+        assert pv.GetTypeName() == "color3f[]"
+        np.testing.assert_allclose(np.asarray(pv.Get()).reshape(-1), model.texture.scaled_components[j], atol=1e-6)
+    assert not primvars.GetPrimvar(f"faceStim:texturePC{k + 1:03d}")
+    np.testing.assert_allclose(np.asarray(UsdGeom.Mesh(face).GetDisplayColorAttr().Get()).reshape(-1),
+                               model.texture.mean, atol=1e-6)
+
+
+def test_blend_shapes_are_sigma_times_components_and_bound(model, written):
+    stage = Usd.Stage.Open(str(written))
+    face = stage.GetPrimAtPath(model_layer.FACE)
+    binding = UsdSkel.BindingAPI(face)
+    k = model.shape.n_components
+    tokens = [f"shapePC{j + 1:03d}" for j in range(k)]
+    assert list(binding.GetBlendShapesAttr().Get()) == tokens
+    targets = binding.GetBlendShapeTargetsRel().GetTargets()
+    assert [t.name for t in targets] == [f"ShapePC{j + 1:03d}" for j in range(k)]
+    for j, target in enumerate(targets):
+        offsets = np.asarray(UsdSkel.BlendShape(stage.GetPrimAtPath(target)).GetOffsetsAttr().Get())
+        np.testing.assert_allclose(offsets.reshape(-1), model.shape.sigmas[j] * model.shape.components[j], atol=1e-5)
+    assert binding.GetSkeletonRel().GetTargets() == [model_layer.SKELETON]
+    anim = UsdSkel.Animation(stage.GetPrimAtPath(model_layer.ANIMATION))
+    assert list(anim.GetBlendShapesAttr().Get()) == tokens
+    assert list(anim.GetBlendShapeWeightsAttr().Get()) == [0.0] * k
+
+    # UsdSkel's own resolution: the binding has one skinning target with blend shapes
+    root = UsdSkel.Root(stage.GetDefaultPrim())
+    cache = UsdSkel.Cache()
+    cache.Populate(root, Usd.PrimDefaultPredicate)
+    (skel_binding,) = cache.ComputeSkelBindings(root, Usd.PrimDefaultPredicate)
+    assert skel_binding.GetSkeleton().GetPath() == model_layer.SKELETON
+    (query,) = skel_binding.GetSkinningTargets()
+    assert query.GetPrim().GetPath() == model_layer.FACE and query.HasBlendShapes()
+    skel_query = cache.GetSkelQuery(skel_binding.GetSkeleton())
+    assert list(skel_query.GetAnimQuery().GetBlendShapeOrder()) == tokens
+
+    # weight 1 on PC1 deforms the mean into mean + sigma_1 U_1 (UsdSkel's blend-shape maths)
+    shapes = UsdSkel.BlendShapeQuery(binding)
+    weights = Vt.FloatArray([1.0] + [0.0] * (k - 1))
+    sub_weights, shape_ids, sub_ids = shapes.ComputeSubShapeWeights(weights)
+    points = UsdGeom.Mesh(face).GetPointsAttr().Get()
+    assert shapes.ComputeDeformedPoints(sub_weights, shape_ids, sub_ids, shapes.ComputeBlendShapePointIndices(),
+                                        shapes.ComputeSubShapePointOffsets(), points)
+    expected = model.shape.mean + model.shape.sigmas[0] * model.shape.components[0]
+    np.testing.assert_allclose(np.asarray(points).reshape(-1), expected, atol=1e-4)
+
+
+def test_a_composed_weight_override_poses_the_face(model, written, tmp_path):
+    """A stronger layer overriding blendShapeWeights is the USD way to pose the model (SD units)."""
+    stage = Usd.Stage.CreateInMemory()
+    stage.GetRootLayer().subLayerPaths.append(str(written))
+    k = model.shape.n_components
+    weights = [0.0] * k
+    weights[1] = -2.0
+    UsdSkel.Animation(stage.GetPrimAtPath(model_layer.ANIMATION)).GetBlendShapeWeightsAttr().Set(Vt.FloatArray(weights))
+    root = UsdSkel.Root(stage.GetPrimAtPath(model_layer.MODEL))
+    cache = UsdSkel.Cache()
+    cache.Populate(root, Usd.PrimDefaultPredicate)
+    (skel_binding,) = cache.ComputeSkelBindings(root, Usd.PrimDefaultPredicate)
+    anim_weights = cache.GetSkelQuery(skel_binding.GetSkeleton()).GetAnimQuery().ComputeBlendShapeWeights()
+    (query,) = skel_binding.GetSkinningTargets()
+    mapped = query.GetBlendShapeMapper().Remap(anim_weights)
+    shapes = UsdSkel.BlendShapeQuery(UsdSkel.BindingAPI(query.GetPrim()))
+    sub_weights, shape_ids, sub_ids = shapes.ComputeSubShapeWeights(mapped)
+    points = UsdGeom.Mesh(query.GetPrim()).GetPointsAttr().Get()
+    shapes.ComputeDeformedPoints(sub_weights, shape_ids, sub_ids, shapes.ComputeBlendShapePointIndices(),
+                                 shapes.ComputeSubShapePointOffsets(), points)
+    np.testing.assert_allclose(np.asarray(points).reshape(-1), model.shape.component_face(1, -2.0), atol=1e-4)
+
+
+def test_rejects_a_layer_that_is_not_a_model(tmp_path):
+    from pipeline.usd.layers import new_stage, save_stage, set_default_prim
+
+    path = tmp_path / "other.usda"
+    stage = new_stage(path)
+    set_default_prim(stage, UsdGeom.Xform.Define(stage, "/Model").GetPrim())
+    save_stage(stage, path)
+    with pytest.raises(InputError, match=r"other.usda: no /Model/Face mesh with FaceStimMorphableModelAPI "
+                                         r"\(not a morphable model layer\)"):
+        read_model_layer(path)
+    with pytest.raises(InputError, match="missing.usdc: no such USD file"):
+        read_model_layer(tmp_path / "missing.usdc")
+
+
+def test_write_is_atomic_and_deterministic(model, tmp_path):
+    a = write_model_layer(tmp_path / "a" / "model.usdc", model)
+    b = write_model_layer(tmp_path / "b" / "model.usdc", model)
+    assert a.read_bytes() == b.read_bytes()
+    assert sorted(p.name for p in a.parent.iterdir()) == ["model.usdc"]
