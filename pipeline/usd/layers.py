@@ -157,5 +157,9 @@ def add_sublayer(stage: Usd.Stage, sublayer_file: str | os.PathLike, layer_path:
     to, so the pair can be moved together. Returns the authored asset path.
     """
     asset = relative_asset_path(sublayer_file, layer_path)
+    if stage.GetRootLayer().anonymous:
+        # an unsaved layer cannot resolve a relative path yet: mute it on this stage so USD does
+        # not warn "Could not load sublayer" (muting is stage state; the saved layer is unaffected)
+        stage.MuteLayer(asset)
     stage.GetRootLayer().subLayerPaths.append(asset)
     return asset
