@@ -16,6 +16,10 @@ from pipeline.errors import FaceStimError
 log = logging.getLogger("facestim")
 
 DEFAULT_PROJECT = "facestim-demo"
+#: Head-pose limit for the cohort's virtual scans. The range finder's own default is +-20 deg;
+#: at 20 deg of yaw a frontal scanner loses enough of the far cheek that 2 of the 60 default
+#: subjects exceed the resample stage's 5 % fill limit, so the cohort is scanned within +-15 deg.
+COHORT_POSE_DEG = 15.0
 
 
 @contextmanager
@@ -105,14 +109,72 @@ def cmd_normalize(args) -> int:
     return 0
 
 
+def cmd_resample(args) -> int:
+    from dataclasses import replace
+
+    from pipeline.stages import resample
+
+    project = Path(args.project)
+    # the group reference comes from every normalised subject, so a subset resamples consistently
+    everyone = _subject_dirs(project, None, "normalize.usda")
+    dirs = _subject_dirs(project, args.subjects, "normalize.usda")
+    config = replace(resample.Config(max_filled_fraction=args.max_filled / 100.0),
+                     reference=resample.group_reference(everyone))
+    with progress_bar("resample", len(dirs), args.quiet) as advance:
+        resample.run_group(dirs, config, progress=advance)
+    return 0
+
+
+def print_build_summary(report, quiet: bool) -> None:
+    """The summary table at the end of a build (stdout)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    if quiet:
+        return
+    table = Table(title=f"facestim build: {report.project}")
+    table.add_column("stage")
+    table.add_column("seconds", justify="right")
+    table.add_column("per subject", justify="right")
+    n = max(len(report.subjects), 1)
+    for stage, seconds in report.seconds.items():
+        table.add_row(stage, f"{seconds:.2f}", "" if stage == "pca" else f"{seconds / n:.3f}")
+    table.add_row("total", f"{sum(report.seconds.values()):.2f}", "")
+    Console().print(table)
+    filled = [v["filled_percent"] for v in report.subjects.values()]
+    sexes = [v["sex"] for v in report.subjects.values()]
+    m = report.model
+    Console().print(f"{len(filled)} subjects ({sexes.count('female')} female, {sexes.count('male')} male); "
+                    f"filled points {min(filled):.2f}-{max(filled):.2f} % (mean {sum(filled) / len(filled):.2f} %); "
+                    f"model: {m['shape_components']} shape components ({100 * m['shape_variance']:.1f} % of the "
+                    f"variance), {m['texture_components']} texture components ({100 * m['texture_variance']:.1f} %)")
+
+
+def cmd_build(args) -> int:
+    from pipeline.build import build_project
+    from pipeline.io.scans_folder import find_scans
+    from pipeline.stages import pca, resample, scan
+
+    n = len(find_scans(args.scans))
+    with progress_bar("build", 3 * n + 1, args.quiet) as advance:
+        report = build_project(args.scans, args.project, scan.Config(units=getattr(args, "units", None)),
+                               resample_config=resample.Config(), pca_config=pca.Config(variance=args.variance),
+                               progress=lambda stage, item: advance(f"{stage} {item}"))
+    print_build_summary(report, args.quiet)
+    return 0
+
+
 def cmd_demo(args) -> int:
     project = Path(args.project)
     args.out = project / "scans"
     start = time.perf_counter()
     cmd_cohort(args)
-    args.scans = args.out
-    args.units = None
-    cmd_scan(args)
+    args.scans, args.units, args.variance = args.out, None, 0.98
+    cmd_build(args)
+    from pipeline.stages.figures import write_figures
+
+    written = write_figures(project, project / "figures")
+    log.info("wrote %d figures to %s", len(written), project / "figures")
     log.info("demo finished in %.1f s: project %s", time.perf_counter() - start, project)
     return 0
 
@@ -132,7 +194,8 @@ def _add_cohort_options(p: argparse.ArgumentParser) -> None:
     f.add_argument("--width", type=int, default=640, help="sensor width in pixels (default 640)")
     f.add_argument("--height", type=int, default=480, help="sensor height in pixels (default 480)")
     f.add_argument("--noise-mm", type=float, default=0.2, help="range noise SD (default 0.2)")
-    f.add_argument("--pose-deg", type=float, default=20.0, help="random yaw/pitch/roll limit (default 20)")
+    f.add_argument("--pose-deg", type=float, default=COHORT_POSE_DEG,
+                   help=f"random yaw/pitch/roll limit (default {COHORT_POSE_DEG:g}; see README)")
     f.add_argument("--holes", type=int, default=0, help="random holes per scan (default 0)")
 
 
@@ -145,7 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="run the pipeline on the built-in CC0 default cohort",
                           description="Generate the default cohort (30 young Asian women, 30 men), scan "
-                                      "it with the virtual range finder and import the scans.")
+                                      "it with the virtual range finder, build the morphable model "
+                                      "(scan -> normalize -> resample -> pca) and write its figures.")
     demo.add_argument("--project", default=DEFAULT_PROJECT, help=f"project directory (default ./{DEFAULT_PROJECT})")
     _add_cohort_options(demo)
     demo.set_defaults(func=cmd_demo)
@@ -175,6 +239,22 @@ def build_parser() -> argparse.ArgumentParser:
     norm.add_argument("--method", choices=["paper", "rigid"], default="paper",
                       help="paper: scale the mouth width to the generic model's; rigid: keep metric size")
     norm.set_defaults(func=cmd_normalize)
+    res = sub.add_parser("resample", help="resample normalised scans into the shared 30-patch layout (paper 4.3)",
+                         description="Write subjects/<id>/resample.usdc: 5 x 6 patches x 60 x 50 = 90,000 points "
+                                     "in the same order for every face.")
+    res.add_argument("--project", required=True, help="project directory")
+    res.add_argument("--subjects", help="comma-separated subject ids (default: all)")
+    res.add_argument("--max-filled", type=float, default=5.0,
+                     help="fail when more than this percentage of points must be filled (default 5)")
+    res.set_defaults(func=cmd_resample)
+    build = sub.add_parser("build", help="scan -> normalize -> resample -> pca over a folder of scans",
+                           description="Build the morphable model of a folder of scans into a project.")
+    build.add_argument("scans", help="scans folder")
+    build.add_argument("--project", required=True, help="project directory")
+    build.add_argument("--units", choices=["mm", "cm", "dm", "m", "in"],
+                       help="units of scan files that do not declare them")
+    build.add_argument("--variance", type=float, default=0.98, help="share of variance the model keeps (0.98)")
+    build.set_defaults(func=cmd_build)
     _add_model_commands(sub)  # pca, face, figures: the block at the end of this file
     return parser
 

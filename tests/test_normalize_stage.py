@@ -18,7 +18,9 @@ from tests.test_scan_stage import LANDMARKS, plane_scan
 @pytest.fixture(scope="module")
 def cohort_project(tmp_path_factory):
     project = tmp_path_factory.mktemp("norm") / "p"
-    assert main(["-q", "demo", "--project", str(project), "--women", "1", "--men", "1"]) == 0
+    scans = project.parent / "scans"
+    assert main(["-q", "cohort", "--out", str(scans), "--women", "1", "--men", "1"]) == 0
+    assert main(["-q", "scan", str(scans), "--project", str(project)]) == 0
     return project
 
 

@@ -143,8 +143,16 @@ def test_same_seed_gives_byte_identical_scan_layers(tmp_path):
     assert (tmp_path / "c/s001.ply").read_bytes() != plys["a"]
 
 
-def test_cohort_scan_landmarks_lie_on_the_surface(tmp_path):
+def test_demo_builds_a_model_and_its_scan_landmarks_lie_on_the_surface(tmp_path):
+    """The README's main command, on a 3-subject cohort: every stage's layer validates."""
     assert run_cli("demo", "--project", tmp_path / "p", "--women", 2, "--men", 1) == 0
+    project = tmp_path / "p"
+    for name in ("normalize.usda", "resample.usdc"):
+        layers = sorted(project.glob(f"subjects/*/{name}"))
+        assert len(layers) == 3 and all(validation_errors(p) == [] for p in layers)
+    assert validation_errors(project / "model.usdc") == []
+    assert {"scree.png", "components_shape.png", "components_texture.png"} <= {
+        p.name for p in (project / "figures").glob("*.png")}
     for layer in sorted((tmp_path / "p/subjects").glob("*/scan.usdc")):
         assert validation_errors(layer) == []
         scan, landmarks, source, info = read_scan_layer(layer)

@@ -1,0 +1,115 @@
+"""Resampling: time per scan and correspondence validity; prints a table (not a test).
+
+    python benchmarks/bench_resample.py [--n 20] [--figure docs/lattice.png]
+
+Subjects: the first ``n`` of a default-cohort configuration (half women, half men, cohort seed 0,
+each at its cohort scan seed) and ``n`` ICT-FaceKit identities (weights ~ N(0, 1), seeded; where
+../shared/data is present), scanned by the default virtual range finder (+-20 deg pose, 0.2 mm
+noise, 0.5 mm annotation jitter) and normalised as the stages do. Correspondence (see
+tests/validation_helpers.py): per resampled index, each subject's distance on the common reference
+head from the index's mean anatomical place, over the face outside the eye openings and filled
+points; mean and 95th percentile over indices x subjects. Two sampling methods: each face on its
+own lattice (the paper's) and the group warp (the stage's ``run_group``). Seconds: the pure
+resampling of a normalised scan (triangulation, ray casting, hole filling), mean over the scans;
+and the stage's ``run`` per subject on files (reading normalize.usda, writing resample.usdc).
+
+``--figure PATH`` writes the lattice figure of the first cohort subject (group warp).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+import pipeline.usd  # noqa: E402,F401  (registers the schema plugin)
+from pipeline.geometry.layout import ResampledFace  # noqa: E402
+from pipeline.geometry.resample import mean_reference, resample_scan  # noqa: E402
+from tests import validation_helpers as vh  # noqa: E402
+
+
+def measure(faces, ref_v, ref_f, eye, max_filled):
+    out = {}
+    for method, reference in (("own lattice", None), ("group warp", mean_reference([f.landmarks for f in faces]))):
+        seconds = []
+        for f in faces:
+            start = time.perf_counter()
+            f.resampling = resample_scan(f.scan, f.landmarks, max_filled_fraction=max_filled,
+                                         subject_id=f.subject_id, reference=reference)
+            seconds.append(time.perf_counter() - start)
+        summary, _ = vh.correspondence(faces, ref_v, ref_f, eye)
+        filled = [100 * f.resampling.filled_fraction for f in faces]
+        out[method] = {**summary, "seconds": statistics.mean(seconds[1:] or seconds),
+                       "filled_mean": statistics.mean(filled), "filled_max": max(filled)}
+    return out
+
+
+def stage_seconds(count: int = 3) -> float:
+    from pipeline.assets.default_cohort import write_cohort
+    from pipeline.model.cohort import CohortConfig
+    from pipeline.stages import normalize, resample, scan
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        write_cohort(root / "scans", CohortConfig(groups=(("female", count),), texture_size=256))
+        dirs = [layer.parent for layer in scan.run_folder(root / "scans", root / "p")]
+        for d in dirs:
+            normalize.run(d)
+        resample.run(dirs[0])  # warm-up
+        start = time.perf_counter()
+        for d in dirs:
+            resample.run(d)
+        return (time.perf_counter() - start) / len(dirs)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=20, help="subjects per data set (default 20)")
+    parser.add_argument("--figure", type=Path, help="write the lattice figure of the first cohort subject here")
+    args = parser.parse_args()
+
+    from pipeline.assets.anny import default_data
+    from pipeline.assets.makehuman import MakeHumanAssets
+
+    results = {}
+    cohort = vh.cohort_subjects(MakeHumanAssets(default_data()), args.n, seed=0)
+    results["cohort"] = measure(*cohort, max_filled=1.0)
+    if args.figure:
+        from pipeline.stages.resample import lattice_figure
+
+        face = cohort[0][0]
+        reference = mean_reference([f.landmarks for f in cohort[0]])
+        res = resample_scan(face.scan, face.landmarks, subject_id=face.subject_id, reference=reference)
+        lattice_figure(ResampledFace(res.points, res.colors, res.filled, res.layout, face.subject_id,
+                                     list(res.lattice.names), res.lattice_points), args.figure)
+    if vh.ICT_PATH.exists():
+        results["ICT"] = measure(*vh.ict_subjects(args.n, seed=0), max_filled=1.0)
+
+    sets = list(results)
+    rows = [("resample s / scan (pure)", "seconds", "{:.3f}"),
+            ("correspondence mean (mm)", "mean", "{:.2f}"),
+            ("correspondence p95 (mm)", "p95", "{:.2f}"),
+            ("filled % (mean / max)", None, None),
+            ("indices x subjects used", "pairs", "{:,}")]
+    print(f"\nresampling, {args.n} subjects per data set (targets: mean <= 1.5 mm, p95 <= 3 mm)\n")
+    header = f"{'':28s}" + "".join(f"{s + ' / ' + m:>26s}" for s in sets for m in results[s])
+    print(header)
+    for label, key, fmt in rows:
+        cells = []
+        for s in sets:
+            for m, r in results[s].items():
+                cells.append(f"{r['filled_mean']:.2f} / {r['filled_max']:.2f}" if key is None else fmt.format(r[key]))
+        print(f"{label:28s}" + "".join(f"{c:>26s}" for c in cells))
+    print(f"\nstage run() per subject on files (read normalize.usda, resample, write resample.usdc): "
+          f"{stage_seconds():.3f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,454 @@
+"""Resampling a normalised scan into the fixed 90,000-point layout (paper section 4.3), pure numpy.
+
+1. Sample positions in the normalised x-y plane, in one of two ways:
+
+   * **own lattice** (the paper's method; the default without a reference): the patch lattice of
+     the subject's landmarks (:mod:`pipeline.geometry.lattice`) bounds 5 x 6 patches; inside each
+     patch the samples are the bilinear interpolation of its four corners at the layout's
+     cell-centred ``patch_uv`` (patch edges are straight lines between lattice points, so
+     neighbouring patches share them and the samples form one regular, fold-free grid);
+   * **reference warp** (better correspondence, for a group of faces): the samples of a
+     *reference* face -- the bilinear patches of the lattice of the group's mean landmark
+     configuration (:func:`mean_reference`) -- carried onto the subject by a smooth warp fitted
+     to the landmarks both share (:class:`LandmarkWarp`: least-squares affine plus Gaussian
+     radial basis functions of width ``sigma_mm``). A landmark then pulls the samples within a
+     few centimetres of it, not a whole patch row, so features that vary independently (a
+     longer nose, a lower mouth) no longer shift the cheeks beside them. The subject's lattice
+     is the warped reference lattice.
+
+2. Each sample's surface point is where a ray from z = (scan's max z + 10 mm) along -Z first hits
+   the scan surface: mesh scans as they are, range images triangulated on their sensor grid
+   (:func:`pipeline.geometry.surface.triangulate_grid`), unstructured clouds by a 2.5D Delaunay
+   triangulation in x-y of their front-most points (:func:`cloud_surface`). x and y of a sample
+   are exactly its position; z comes from the hit. Hits cut off from the main face surface by a
+   depth step of more than ``STEP_MM`` between neighbouring samples (a ray passing the unseen
+   side of the jaw and hitting the neck) count as holes.
+3. Colour: the barycentric interpolation of the hit triangle's per-point linear colours.
+4. Holes (no hit): z and colour are filled by harmonic interpolation on the global grid (Laplace's
+   equation with the hit samples as boundary values, natural boundary at the grid border); x and
+   y stay the sample position; the filled points are marked. More than ``max_filled_fraction``
+   filled is an error naming the subject and the patches concerned.
+
+A lattice point with no surface under it sits in a hole and is filled like any sample when scan
+points lie within ``OFF_SCAN_DISTANCE_MM`` of it in x-y; farther, the lattice is off the scan,
+an error naming the point.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import Delaunay, cKDTree
+
+from pipeline.errors import InputError
+from pipeline.geometry.lattice import LATTICE_NAMES, Lattice, LatticeRules, check_order, patch_lattice
+from pipeline.geometry.layout import DEFAULT_LAYOUT, GridLayout
+from pipeline.geometry.mesh import ScanData
+from pipeline.geometry.raycast import RayCaster
+from pipeline.geometry.surface import triangulate_grid
+
+__all__ = ["ResampleError", "Resampling", "ReferenceFace", "WarpRules", "LandmarkWarp", "mean_reference",
+           "is_warp_control", "sample_positions", "scan_triangles", "cloud_surface", "fill_harmonic",
+           "patch_label", "resample_scan", "DEFAULT_MAX_FILLED_FRACTION", "STEP_MM", "OFF_SCAN_DISTANCE_MM"]
+
+#: Above this fraction of filled (no-hit) samples a resampling fails.
+DEFAULT_MAX_FILLED_FRACTION = 0.05
+#: A lattice point over a hole is off the scan when no scan point lies within this distance (mm,
+#: in x-y) or OFF_SCAN_SPACINGS x the scan's point spacing, whichever is larger.
+OFF_SCAN_DISTANCE_MM = 10.0
+OFF_SCAN_SPACINGS = 4.0
+#: Neighbouring samples whose depths differ by more than this (mm) lie on different surfaces.
+STEP_MM = 10.0
+#: The scan surface is built only over the samples' x-y bounding box grown by this (mm).
+CROP_MARGIN_MM = 15.0
+#: Rays start this far (mm) above the highest scan point.
+RAY_START_MARGIN_MM = 10.0
+
+_PATCH_ROWS = ("forehead", "brows to eyes", "eyes to nose base", "nose base to mouth", "mouth to chin")
+_PATCH_COLS = ("right side", "right eye", "right centre", "left centre", "left eye", "left side")
+
+
+class ResampleError(InputError):
+    """A scan cannot be resampled (lattice off the scan, too many holes, no surface)."""
+
+
+def patch_label(patch: int, layout: GridLayout = DEFAULT_LAYOUT) -> str:
+    """Where patch number ``patch`` lies, e.g. ``"0 (forehead, right side)"``."""
+    r, c = divmod(int(patch), layout.patch_cols)
+    if (layout.patch_rows, layout.patch_cols) == (len(_PATCH_ROWS), len(_PATCH_COLS)):
+        return f"{patch} ({_PATCH_ROWS[r]}, {_PATCH_COLS[c]})"
+    return f"{patch} (row {r}, column {c})"
+
+
+# ----------------------------------------------------------------------------- reference warp
+
+
+@dataclass(frozen=True, eq=False)
+class ReferenceFace:
+    """A reference landmark configuration (normally a group's mean), normalised frame.
+
+    names : (k,) landmark names; xy : (k, 2) float64, mm; count : faces averaged into it
+    """
+
+    names: tuple[str, ...]
+    xy: np.ndarray
+    count: int = 1
+
+    def __post_init__(self):
+        xy = np.asarray(self.xy, np.float64).reshape(-1, 2)
+        if len(xy) != len(self.names) or not np.all(np.isfinite(xy)):
+            raise ValueError("ReferenceFace needs one finite (x, y) per name")
+        object.__setattr__(self, "xy", xy)
+        object.__setattr__(self, "names", tuple(self.names))
+
+    def landmarks(self) -> dict[str, np.ndarray]:
+        return {n: self.xy[i].copy() for i, n in enumerate(self.names)}
+
+
+def mean_reference(landmark_sets: Iterable[dict[str, np.ndarray]]) -> ReferenceFace:
+    """The mean x-y of the landmarks every set has. Sets : name -> (3,) or (2,) mm, normalised."""
+    sets = [dict(s) for s in landmark_sets]
+    if not sets:
+        raise ValueError("mean_reference needs at least one landmark set")
+    names = sorted(set.intersection(*(set(s) for s in sets)))
+    xy = np.array([[np.asarray(s[n], np.float64)[:2] for n in names] for s in sets]).mean(axis=0)
+    return ReferenceFace(tuple(names), xy.reshape(-1, 2), len(sets))
+
+
+def is_warp_control(name: str) -> bool:
+    """Landmarks that steer the reference warp: all but the face contour (``contour_*``) and the
+    iBUG jaw line (``ibug:0`` - ``ibug:16``; its chin point is stored as ``chin``), which lie on the
+    silhouette, where scans and annotations are least reliable."""
+    if name.startswith("contour_"):
+        return False
+    if name.startswith("ibug:"):
+        return int(name[5:]) > 16
+    return True
+
+
+@dataclass(frozen=True)
+class WarpRules:
+    """sigma_mm : width of the Gaussian radial basis functions (mm, normalised frame; about half
+    the normalised mouth width); smoothing : ridge added to the unit-diagonal kernel matrix (the
+    warp then follows the landmarks closely but not exactly, which keeps it smooth where
+    landmarks crowd)."""
+
+    sigma_mm: float = 25.0
+    smoothing: float = 0.1
+
+    def __post_init__(self):
+        if not self.sigma_mm > 0 or not self.smoothing >= 0:
+            raise ValueError(f"WarpRules needs sigma_mm > 0 and smoothing >= 0, got {self}")
+
+
+class LandmarkWarp:
+    """A smooth map of the plane with f(src_k) ~= dst_k: least-squares affine plus Gaussian RBFs.
+
+    src, dst : (k, 2) float64, mm, k >= 3 points not all collinear.
+    """
+
+    def __init__(self, src: np.ndarray, dst: np.ndarray, rules: WarpRules = WarpRules()):
+        self.src = np.asarray(src, np.float64).reshape(-1, 2)
+        dst = np.asarray(dst, np.float64).reshape(-1, 2)
+        if len(self.src) < 3 or len(dst) != len(self.src):
+            raise ValueError("LandmarkWarp needs k >= 3 matching point pairs")
+        self.sigma = float(rules.sigma_mm)
+        p = np.column_stack([np.ones(len(self.src)), self.src])
+        self.affine, *_ = np.linalg.lstsq(p, dst, rcond=None)
+        kernel = self._kernel(self.src) + rules.smoothing * np.eye(len(self.src))
+        self.weights = np.linalg.solve(kernel, dst - p @ self.affine)
+
+    def _kernel(self, q: np.ndarray) -> np.ndarray:
+        d2 = (q**2).sum(axis=1)[:, None] + (self.src**2).sum(axis=1)[None, :] - 2.0 * q @ self.src.T
+        return np.exp(-np.maximum(d2, 0.0) / self.sigma**2)
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """points : (n, 2) -> (n, 2) float64."""
+        q = np.asarray(points, np.float64).reshape(-1, 2)
+        out = self.affine[0] + q @ self.affine[1:]
+        for s in range(0, len(q), 8192):  # bounds the (chunk, k) kernel matrix
+            out[s:s + 8192] += self._kernel(q[s:s + 8192]) @ self.weights
+        return out
+
+
+# ----------------------------------------------------------------------------- sampling
+
+
+def sample_positions(lattice_xy: np.ndarray, layout: GridLayout = DEFAULT_LAYOUT) -> np.ndarray:
+    """Bilinear sample positions of every layout point inside its patch.
+
+    lattice_xy : (patch_rows + 1, patch_cols + 1, 2) float64, mm. Returns (n_points, 2) float64, mm.
+    """
+    lat = np.asarray(lattice_xy, np.float64)
+    if lat.shape != (layout.patch_rows + 1, layout.patch_cols + 1, 2):
+        raise ValueError(f"a lattice of shape {lat.shape} does not bound the layout's "
+                         f"{layout.patch_rows} x {layout.patch_cols} patches")
+    pr, pc = np.divmod(layout.patch_of, layout.patch_cols)
+    u, v = layout.patch_uv[:, :1], layout.patch_uv[:, 1:]
+    return ((1 - u) * (1 - v) * lat[pr, pc] + u * (1 - v) * lat[pr, pc + 1]
+            + (1 - u) * v * lat[pr + 1, pc] + u * v * lat[pr + 1, pc + 1])
+
+
+def _warped(landmarks: dict[str, np.ndarray], reference: ReferenceFace, layout: GridLayout,
+            rules: LatticeRules, warp: WarpRules) -> tuple[np.ndarray, Lattice]:
+    ref = reference.landmarks()
+    controls = [n for n in reference.names if n in landmarks and is_warp_control(n)]
+    if len(controls) < 3:
+        raise ResampleError(f"the face shares only {len(controls)} landmarks with the reference "
+                            f"({', '.join(controls) or 'none'}); the warp needs 3")
+    try:
+        ref_lattice = patch_lattice(ref, rules)
+    except InputError as exc:
+        raise ResampleError(f"the reference face gives no lattice: {exc.problem}") from None
+    f = LandmarkWarp(np.array([ref[n] for n in controls]),
+                     np.array([np.asarray(landmarks[n], np.float64)[:2] for n in controls]), warp)
+    lat_xy = f(ref_lattice.flat_xy).reshape(ref_lattice.xy.shape)
+    check_order(lat_xy)
+    notes = tuple(tuple(f"the reference's {d}, warped" for d in row) for row in ref_lattice.derivation)
+    return f(sample_positions(ref_lattice.xy, layout)), Lattice(lat_xy, notes)
+
+
+# ----------------------------------------------------------------------------- surfaces
+
+
+def cloud_surface(points: np.ndarray, max_edge_factor: float = 4.0) -> np.ndarray:
+    """Triangles over an unstructured point cloud seen from +Z (normalised frame).
+
+    Points hidden behind others (more than 3 median spacings behind the front-most point of their
+    neighbourhood, a 3 x 3 block of x-y cells 2 spacings wide) are dropped, the rest triangulated by Delaunay in x-y, and triangles with
+    a 3D edge longer than ``max_edge_factor`` x the median edge removed.
+    points : (n, 3) float64, mm. Returns (m, 3) int64 indices into ``points``.
+    """
+    p = np.asarray(points, np.float64)
+    if len(p) < 3:
+        return np.zeros((0, 3), np.int64)
+    spacing = float(np.median(cKDTree(p[:, :2]).query(p[:, :2], k=2)[0][:, 1])) or 1.0
+    # a coarse z-buffer: the front-most z per cell of 2 spacings, then over each 3 x 3 block
+    cell = np.floor((p[:, :2] - p[:, :2].min(axis=0)) / (2.0 * spacing)).astype(np.int64) + 1
+    front = np.full(tuple(cell.max(axis=0) + 2), -np.inf)
+    np.maximum.at(front, (cell[:, 0], cell[:, 1]), p[:, 2])
+    block = front.copy()
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            block[1:-1, 1:-1] = np.maximum(block[1:-1, 1:-1], front[1 + di:front.shape[0] - 1 + di,
+                                                                     1 + dj:front.shape[1] - 1 + dj])
+    keep = np.flatnonzero(p[:, 2] >= block[cell[:, 0], cell[:, 1]] - 3.0 * spacing)
+    if len(keep) < 3:
+        return np.zeros((0, 3), np.int64)
+    try:
+        tri = keep[Delaunay(p[keep, :2]).simplices]
+    except Exception as exc:  # qhull: degenerate (collinear) input
+        raise ResampleError(f"cannot triangulate the point cloud: {str(exc).splitlines()[0]}") from None
+    q = p[tri]
+    edges = np.linalg.norm(q - np.roll(q, 1, axis=1), axis=2)
+    return tri[(edges < max_edge_factor * np.median(edges)).all(axis=1)].astype(np.int64)
+
+
+def scan_triangles(scan: ScanData, points: np.ndarray | None = None,
+                   region: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """The scan surface as (m, 3) int64 triangles into its points: the mesh, the triangulated
+    range grid, or (unstructured clouds) :func:`cloud_surface` of ``points`` (normalised frame).
+
+    region : optional (low (2,), high (2,)) x-y box, mm: only the surface over it is built (mesh
+    triangles overlapping it; grid and cloud points inside it), which saves time on big scans.
+    """
+    pts = scan.points if points is None else points
+    if scan.faces is not None and len(scan.faces):
+        faces = np.asarray(scan.faces, np.int64)
+        if region is None:
+            return faces
+        corner = pts[faces, :2]
+        return faces[np.all(corner.min(axis=1) <= region[1], axis=1) & np.all(corner.max(axis=1) >= region[0], axis=1)]
+    keep = np.arange(len(pts)) if region is None else \
+        np.flatnonzero(np.all((pts[:, :2] >= region[0]) & (pts[:, :2] <= region[1]), axis=1))
+    if scan.grid_index is not None and scan.grid_shape is not None:
+        return keep[triangulate_grid(scan.grid_index[keep], scan.grid_shape, pts[keep])]
+    return keep[cloud_surface(pts[keep])]
+
+
+# ----------------------------------------------------------------------------- holes
+
+
+def _grid_edges(layout: GridLayout) -> tuple[np.ndarray, np.ndarray]:
+    g = layout.global_to_index
+    return (np.concatenate([g[:, :-1].ravel(), g[:-1, :].ravel()]),
+            np.concatenate([g[:, 1:].ravel(), g[1:, :].ravel()]))
+
+
+def fill_harmonic(layout: GridLayout, values: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Harmonic interpolation on the global grid: unknown entries solve Laplace's equation (the
+    4-neighbour graph Laplacian) with the known ones as boundary values.
+
+    values : (n_points, k) float64 (unknown rows ignored); known : (n_points,) bool.
+    Returns (n_points, k) float64. Raises ResampleError when nothing is known.
+    """
+    values = np.asarray(values, np.float64)
+    known = np.asarray(known, bool)
+    out = values.copy()
+    unknown = np.flatnonzero(~known)
+    if len(unknown) == 0:
+        return out
+    if not known.any():
+        raise ResampleError("no sample found the scan surface")
+    a, b = _grid_edges(layout)
+    n = layout.n_points
+    w = sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
+    w = (w + w.T).tocsr()
+    lap = (sp.diags(np.asarray(w.sum(axis=1)).ravel()) - w).tocsr()
+    rows = lap[unknown]
+    rhs = -(rows[:, np.flatnonzero(known)] @ values[known])
+    # every unknown connects to a known sample through the (connected) grid: non-singular
+    out[unknown] = spla.splu(rows[:, unknown].tocsc()).solve(np.ascontiguousarray(rhs))
+    return out
+
+
+def _main_surface(layout: GridLayout, hit: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """(n,) bool: the hits on the largest piece of surface that neighbouring samples reach
+    without a depth step of more than STEP_MM."""
+    if not hit.any():
+        return hit
+    a, b = _grid_edges(layout)
+    ok = hit[a] & hit[b] & (np.abs(z[a] - z[b]) <= STEP_MM)
+    n = layout.n_points
+    graph = sp.coo_matrix((np.ones(int(ok.sum())), (a[ok], b[ok])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    return hit & (label == np.argmax(np.bincount(label[hit])))
+
+
+def _describe_patches(filled: np.ndarray, layout: GridLayout) -> str:
+    counts = np.bincount(layout.patch_of[filled], minlength=layout.n_patches)
+    total, picked, running = counts.sum(), [], 0
+    for p in np.argsort(-counts, kind="stable"):
+        if counts[p] == 0 or len(picked) == 4:
+            break
+        picked.append(int(p))
+        running += counts[p]
+        if running >= 0.75 * total:
+            break
+    return ", ".join(patch_label(p, layout) for p in picked) + f" ({100 * running / max(total, 1):.0f} % of them)"
+
+
+# ----------------------------------------------------------------------------- resampling
+
+
+@dataclass
+class Resampling:
+    """The result of :func:`resample_scan` (normalised frame, layout order).
+
+    points : (n, 3) float64, mm; colors : (n, 3) float32 linear RGB
+    filled : (n,) bool, True where no ray found the scan surface (z and colour interpolated)
+    lattice : the :class:`~pipeline.geometry.lattice.Lattice` bounding the patches
+    lattice_points : (42, 3) float64, mm: lattice x-y with z from the scan surface
+    hit_triangle : (n,) int64 index into ``triangles`` of the triangle each sample hit, -1 if filled
+    hit_bary : (n, 3) float64 barycentric coordinates of the hit in that triangle (NaN if filled)
+    triangles : (m, 3) int64 the scan surface used, indices into the scan's points
+    """
+
+    points: np.ndarray
+    colors: np.ndarray
+    filled: np.ndarray
+    lattice: Lattice
+    lattice_points: np.ndarray
+    hit_triangle: np.ndarray
+    hit_bary: np.ndarray
+    triangles: np.ndarray
+    layout: GridLayout = field(default=DEFAULT_LAYOUT)
+
+    @property
+    def filled_fraction(self) -> float:
+        return float(self.filled.mean())
+
+
+def resample_scan(scan: ScanData, landmarks: dict[str, np.ndarray], layout: GridLayout = DEFAULT_LAYOUT,
+                  max_filled_fraction: float = DEFAULT_MAX_FILLED_FRACTION, subject_id: str = "",
+                  rules: LatticeRules = LatticeRules(), reference: ReferenceFace | None = None,
+                  warp: WarpRules = WarpRules()) -> Resampling:
+    """Resample a scan that is already in the normalised frame.
+
+    scan : ScanData in the normalised frame (points (n, 3) mm, colors (n, 3) linear RGB)
+    landmarks : name -> (3,) float64, mm, normalised frame
+    layout : the shared sample layout; max_filled_fraction : in [0, 1]
+    subject_id : named in error messages; rules : the lattice rules
+    reference : None for the subject's own lattice (bilinear patches), or the reference face to
+        warp from (see the module docstring); warp : the warp's constants
+    Returns a :class:`Resampling`. Raises ResampleError (an InputError) for a lattice point off
+    the scan, too many holes or no surface; LatticeError for landmarks that give no valid lattice.
+    """
+    who = f"{subject_id}: " if subject_id else ""
+    if not 0.0 <= max_filled_fraction <= 1.0:
+        raise ValueError(f"max_filled_fraction is {max_filled_fraction}; it must be in [0, 1]")
+    points = np.asarray(scan.points, np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) < 3:
+        raise ResampleError(f"{who}the scan has {len(points)} points; it needs at least 3")
+    if not np.all(np.isfinite(points)):
+        raise ResampleError(f"{who}the scan has {int((~np.isfinite(points)).any(axis=1).sum())} non-finite points")
+    colors = np.asarray(scan.colors, np.float64)
+    try:
+        if reference is None:
+            lattice = patch_lattice(landmarks, rules)
+            xy = sample_positions(lattice.xy, layout)
+        else:
+            xy, lattice = _warped(landmarks, reference, layout, rules, warp)
+    except InputError as exc:
+        raise type(exc)(who + exc.problem) from None
+    # only the surface over the samples matters to vertical rays (and to the off-scan check)
+    inner = np.concatenate([xy, lattice.flat_xy])
+    region = (inner.min(axis=0) - CROP_MARGIN_MM, inner.max(axis=0) + CROP_MARGIN_MM)
+    triangles = scan_triangles(scan, points, region)
+    if len(triangles) == 0:
+        raise ResampleError(f"{who}the scan has no surface to resample (no triangles)")
+    caster = RayCaster(points, triangles)
+    z0 = float(points[:, 2].max()) + RAY_START_MARGIN_MM
+
+    def cast(q: np.ndarray):
+        origins = np.column_stack([q, np.full(len(q), z0)])
+        return caster.first_hits(origins, np.tile([0.0, 0.0, -1.0], (len(q), 1)))
+
+    # the lattice must lie over the scan (a lattice point in a small hole is filled like a sample)
+    lat_xy = lattice.flat_xy
+    lf, ld, _ = cast(lat_xy)
+    lattice_z = z0 - ld
+    if (lf < 0).any():
+        near = points[np.unique(triangles)]
+        tree = cKDTree(near[:, :2])
+        step = max(1, len(near) // 4000)
+        spacing = float(np.median(tree.query(near[::step, :2], k=2)[0][:, 1]))
+        reach = max(OFF_SCAN_DISTANCE_MM, OFF_SCAN_SPACINGS * spacing)
+        if reach >= CROP_MARGIN_MM:  # a very coarse scan: search all its points
+            near = points
+            tree = cKDTree(near[:, :2])
+        for k in np.flatnonzero(lf < 0):
+            d, j = tree.query(lat_xy[k])
+            if d > reach:
+                lo, hi = points[:, :2].min(axis=0), points[:, :2].max(axis=0)
+                where = ("outside the scan's x-y extent" if np.any(lat_xy[k] < lo) or np.any(lat_xy[k] > hi)
+                         else f"no scan point within {reach:.1f} mm" if d >= CROP_MARGIN_MM
+                         else f"the nearest scan point is {d:.1f} mm away, limit {reach:.1f} mm")
+                raise ResampleError(f"{who}lattice point {LATTICE_NAMES[k]!r} at x={lat_xy[k, 0]:.1f}, "
+                                    f"y={lat_xy[k, 1]:.1f} mm has no scan surface under it ({where}); "
+                                    f"it is {lattice.describe(k)}")
+            lattice_z[k] = near[j, 2]
+    lattice_points = np.column_stack([lat_xy, lattice_z])
+
+    face, dist, bary = cast(xy)
+    hit = face >= 0
+    z = np.where(hit, z0 - dist, 0.0)
+    hit &= _main_surface(layout, hit, z)
+    filled = ~hit
+    fraction = float(filled.mean())
+    if fraction > max_filled_fraction:
+        raise ResampleError(
+            f"{who}{100 * fraction:.1f} % of points found no scan surface (limit {100 * max_filled_fraction:g} %), "
+            f"mostly in patches {_describe_patches(filled, layout)}")
+    col = np.zeros((layout.n_points, 3))
+    col[hit] = np.einsum("pk,pkc->pc", bary[hit], colors[triangles[face[hit]]])
+    values = fill_harmonic(layout, np.column_stack([z, col]), hit)
+    face = np.where(hit, face, -1)
+    bary[~hit] = np.nan
+    return Resampling(np.column_stack([xy, values[:, 0]]), np.clip(values[:, 1:], 0.0, 1.0).astype(np.float32),
+                      filled, lattice, lattice_points, face, bary, triangles, layout)

@@ -1,0 +1,217 @@
+"""Shared helpers for validation tests and benchmarks: ICT-FaceKit identities as textured meshes,
+virtual scans through the pure pipeline (scan -> normalise -> resample), and the correspondence
+measure of resampled faces against the range finder's ground truth.
+
+Correspondence measure. Every scan point carries its truth: the template triangle and
+barycentrics it was sampled from. A resampled point hits a scan triangle whose three corners each
+have a truth location; evaluating those on a *common reference geometry* (the cohort's mean head,
+all subjects sharing the hm08 template topology; ICT's neutral head, all identities sharing ICT's
+topology) and interpolating with the hit's barycentrics gives the resampled point's anatomical
+place on the reference. Per resampled index, each subject's error is the distance (mm, on the
+reference) from its place to the mean place over the subjects. Filled points and points whose
+scan triangle touches an eyeball triangle (the eye openings) are excluded; an index is dropped
+entirely when any subject sees an eyeball there, so the lid margins do not count either.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.geometry.landmarks import canonical_name
+from pipeline.geometry.lattice import LatticeRules
+from pipeline.geometry.layout import DEFAULT_LAYOUT, GridLayout
+from pipeline.geometry.mesh import ScanData, TexturedMesh, triangulate_polygons
+from pipeline.geometry.normalize import normalization
+from pipeline.geometry.rangefinder import RangeFinderConfig, RangeScan, scan_mesh
+from pipeline.geometry.resample import ReferenceFace, Resampling, mean_reference, resample_scan
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+ICT_PATH = SHARED_DATA / "ict-facekit-light" / "ict_facekit_light.npz"
+
+#: ICT parts kept for scanning: the skin (face, head and neck) and the eyeballs (sclera, iris),
+#: so the scanner sees an eye through the lid opening; sockets, mouth interior, teeth, lashes
+#: and the lacrimal / occlusion shells are dropped.
+ICT_SKIN_PARTS = ("face", "head_and_neck")
+ICT_EYE_PARTS = ("sclera_left", "iris_left", "sclera_right", "iris_right")
+ICT_ALBEDO = {"skin": 0.6, "sclera": 0.7, "iris": 0.15}
+
+
+@dataclass(frozen=True)
+class IctModel:
+    """ICT-FaceKit Light restricted to the kept parts (mm).
+
+    neutral : (v, 3) float64 mm; deltas : (100, v, 3) float32 mm per unit weight
+    faces : (m, 3) int64 kept triangles; eye_face : (m,) bool eyeball triangles
+    colors : (v, 3) float32 per-vertex albedo; landmark_ids : (68,) iBUG order vertex ids
+    """
+
+    neutral: np.ndarray
+    deltas: np.ndarray
+    faces: np.ndarray
+    eye_face: np.ndarray
+    colors: np.ndarray
+    landmark_ids: np.ndarray
+
+    def identity(self, weights: np.ndarray, name: str = "ict") -> tuple[TexturedMesh, dict[str, np.ndarray]]:
+        """The identity ``neutral + weights @ deltas`` as a TexturedMesh (mm) and its 68 iBUG
+        landmarks under the stored names (``canonical_name('ibug:N')``)."""
+        w = np.asarray(weights, np.float64)
+        v = self.neutral + np.tensordot(w, self.deltas[: len(w)].astype(np.float64), axes=1)
+        mesh = TexturedMesh(v, self.faces, self.colors, name=name)
+        lm = {canonical_name(f"ibug:{i}"): v[j].copy() for i, j in enumerate(self.landmark_ids)}
+        return mesh, lm
+
+
+@lru_cache(maxsize=1)
+def load_ict(path: str | Path = ICT_PATH) -> IctModel:
+    d = np.load(path)
+    names = [str(n) for n in d["part_names"]]
+    ranges = d["part_vertex_ranges"]
+    part_of = np.full(len(d["neutral"]), "", dtype=object)
+    for n, (lo, hi) in zip(names, ranges):
+        if n != "narrow_face":
+            part_of[lo:hi + 1] = n
+    tri, _ = triangulate_polygons(d["face_vertex_counts"], d["face_vertex_indices"])
+    tri_part = part_of[tri]
+    same = (tri_part[:, 0] == tri_part[:, 1]) & (tri_part[:, 1] == tri_part[:, 2])
+    skin = np.isin(tri_part, ICT_SKIN_PARTS).all(axis=1)
+    eye = same & np.isin(tri_part[:, 0], ICT_EYE_PARTS)
+    keep = skin | eye
+    colors = np.full((len(part_of), 3), ICT_ALBEDO["skin"], np.float32)
+    colors[np.isin(part_of, ("sclera_left", "sclera_right"))] = ICT_ALBEDO["sclera"]
+    colors[np.isin(part_of, ("iris_left", "iris_right"))] = ICT_ALBEDO["iris"]
+    return IctModel(neutral=d["neutral"].astype(np.float64) * 10.0, deltas=d["identity_deltas"] * 10.0,
+                    faces=tri[keep].astype(np.int64), eye_face=eye[keep], colors=colors,
+                    landmark_ids=d["landmarks_multipie68"].astype(np.int64))
+
+
+def ict_weights(seed: int, n_modes: int = 100) -> np.ndarray:
+    """Identity weights ~ N(0, 1) (the model's SD units), seeded."""
+    return np.random.default_rng(seed).standard_normal(n_modes)
+
+
+def normalised_scan(scan: RangeScan) -> tuple[ScanData, dict[str, np.ndarray]]:
+    """A range-finder scan in the normalised frame (paper method) with its annotated landmarks,
+    as the scan and normalize stages would produce it."""
+    n = normalization(scan.landmarks)
+    data = scan.to_scan_data()
+    data.points = n.apply(scan.points)
+    return data, {k: n.apply(v) for k, v in scan.landmarks.items()}
+
+
+@dataclass
+class ScannedFace:
+    """One subject through scan -> normalise (-> resample), with what validation needs."""
+
+    subject_id: str
+    scan: ScanData                 # normalised frame
+    landmarks: dict[str, np.ndarray]  # annotated, normalised frame
+    truth_face: np.ndarray         # (points,) template triangle of each scan point
+    truth_bary: np.ndarray         # (points, 3)
+    resampling: Resampling | None = None
+
+
+def scan_subject(mesh: TexturedMesh, landmarks: dict[str, np.ndarray], seed: int, subject_id: str,
+                 finder: RangeFinderConfig = RangeFinderConfig()) -> ScannedFace:
+    """Scan a head with the virtual range finder and normalise it (pure path)."""
+    scan = scan_mesh(mesh, landmarks, finder, seed)
+    data, lm = normalised_scan(scan)
+    return ScannedFace(subject_id, data, lm, scan.truth_face, scan.truth_bary)
+
+
+def resample_all(faces: list[ScannedFace], group_reference: bool = True, layout: GridLayout = DEFAULT_LAYOUT,
+                 rules: LatticeRules = LatticeRules(), max_filled_fraction: float = 0.05, **kw) -> ReferenceFace | None:
+    """Resample every face in place, warping from the group's mean landmarks (the stage's
+    ``run_group``) or, with ``group_reference=False``, each on its own lattice. Returns the reference."""
+    reference = mean_reference([f.landmarks for f in faces]) if group_reference else None
+    for f in faces:
+        f.resampling = resample_scan(f.scan, f.landmarks, layout, max_filled_fraction, f.subject_id, rules,
+                                     reference, **kw)
+    return reference
+
+
+def reference_locations(face: ScannedFace, ref_vertices: np.ndarray, ref_faces: np.ndarray,
+                        eye_face: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Anatomical place of every resampled point on the reference geometry.
+
+    Returns (locations (n, 3) mm, NaN where filled; valid (n,) bool: hit and clear of the eyes;
+    in_eye (n,) bool: the hit scan triangle touches an eyeball triangle).
+    """
+    res = face.resampling
+    n = res.layout.n_points
+    loc = np.full((n, 3), np.nan)
+    hit = res.hit_triangle >= 0
+    corners = res.triangles[res.hit_triangle[hit]]            # (h, 3) scan point ids
+    tf = face.truth_face[corners]                              # (h, 3) template triangles
+    tb = face.truth_bary[corners]                              # (h, 3, 3)
+    corner_pos = np.einsum("hck,hckd->hcd", tb, ref_vertices[ref_faces[tf]])
+    loc[hit] = np.einsum("hc,hcd->hd", res.hit_bary[hit], corner_pos)
+    in_eye = np.zeros(n, bool)
+    in_eye[hit] = eye_face[tf].any(axis=1)
+    return loc, hit & ~in_eye, in_eye
+
+
+def correspondence_errors(locations: np.ndarray, valid: np.ndarray, in_eye: np.ndarray,
+                          min_subjects: int = 2) -> np.ndarray:
+    """Per (subject, index) distance (mm) to the index's mean place, over usable pairs.
+
+    locations : (s, n, 3); valid, in_eye : (s, n) bool. Indices where any subject is in an eye
+    opening, or with fewer than ``min_subjects`` valid subjects, are dropped.
+    Returns (s, n) float64 with NaN for excluded pairs.
+    """
+    use = valid & ~in_eye.any(axis=0)[None, :]
+    count = use.sum(axis=0)
+    use &= (count >= min_subjects)[None, :]
+    loc = np.where(use[..., None], locations, 0.0)
+    mean = loc.sum(axis=0) / np.maximum(count, 1)[:, None]
+    err = np.linalg.norm(locations - mean[None], axis=2)
+    return np.where(use, err, np.nan)
+
+
+def summarize(errors: np.ndarray) -> dict[str, float]:
+    e = errors[np.isfinite(errors)]
+    return {"mean": float(e.mean()), "p95": float(np.percentile(e, 95)), "pairs": int(e.size),
+            "indices": int(np.isfinite(errors).any(axis=0).sum())}
+
+
+def cohort_subjects(makehuman, count: int = 20, seed: int = 0, texture_size: int = 256,
+                    finder: RangeFinderConfig = RangeFinderConfig()):
+    """(scanned faces, reference vertices, reference faces, eye_face) for ``count`` default-cohort
+    subjects (half women, half men), each scanned at its cohort scan seed. The reference geometry
+    is the subjects' mean head (they share the hm08 template topology)."""
+    from pipeline.assets.default_cohort import scan_seed
+    from pipeline.model.cohort import CohortConfig, generate_subject
+    from pipeline.model.hm08_head import PART_SKIN, head_template
+
+    config = CohortConfig(groups=(("female", count - count // 2), ("male", count // 2)),
+                          texture_size=texture_size, seed=seed)
+    faces, verts = [], []
+    for i in range(count):
+        s = generate_subject(makehuman, config, i)
+        faces.append(scan_subject(s.mesh, s.landmarks, scan_seed(seed, i), s.subject_id, finder))
+        verts.append(s.mesh.vertices)
+    template = head_template(makehuman)
+    return faces, np.mean(verts, axis=0), template.faces, template.part != PART_SKIN
+
+
+def ict_subjects(count: int = 20, seed: int = 0, finder: RangeFinderConfig = RangeFinderConfig()):
+    """(scanned faces, reference vertices (the neutral head), reference faces, eye_face) for
+    ``count`` ICT identities with weights ~ N(0, 1) seeded by seed * 1000 + k, scanned with seed
+    7000 + seed * 1000 + k; landmarks are the 68 iBUG points only."""
+    model = load_ict()
+    faces = []
+    for k in range(count):
+        mesh, lm = model.identity(ict_weights(seed * 1000 + k), name=f"ict{k:03d}")
+        faces.append(scan_subject(mesh, lm, 7000 + seed * 1000 + k, f"ict{k:03d}", finder))
+    return faces, model.neutral, model.faces, model.eye_face
+
+
+def correspondence(faces, ref_vertices, ref_faces, eye_face) -> tuple[dict[str, float], np.ndarray]:
+    """Summary (mean, p95 mm, pairs, indices) and the (s, n) error array of a set of faces."""
+    locs, valid, eyes = zip(*(reference_locations(f, ref_vertices, ref_faces, eye_face) for f in faces))
+    errors = correspondence_errors(np.stack(locs), np.stack(valid), np.stack(eyes))
+    return summarize(errors), errors
