@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-import trimesh
 from scipy.spatial import cKDTree
+
+from pipeline.geometry.raycast import RayCaster
 
 
 def triangulate_grid(grid_index: np.ndarray, grid_shape: tuple[int, int], points: np.ndarray,
@@ -44,29 +45,12 @@ def triangulate_grid(grid_index: np.ndarray, grid_shape: tuple[int, int], points
     return tris[(edges < limit).all(axis=1)].astype(np.int64)
 
 
-def distance_to_surface(queries: np.ndarray, vertices: np.ndarray, faces: np.ndarray | None,
-                        k: int = 12) -> np.ndarray:
-    """Distance from each query point to a triangle mesh (or, without faces, to the nearest point).
+def distance_to_surface(queries: np.ndarray, vertices: np.ndarray, faces: np.ndarray | None) -> np.ndarray:
+    """Exact distance from each query point to a triangle mesh (without faces: to the nearest point).
 
-    Exact for the triangles incident to the ``k`` nearest vertices of each query, which is the
-    true distance for any query closer to the surface than the local vertex spacing.
     queries : (q, 3); vertices : (n, 3); faces : (m, 3) or None -> (q,) same units.
     """
     queries = np.asarray(queries, np.float64).reshape(-1, 3)
-    tree = cKDTree(vertices)
-    dist, near = tree.query(queries, k=min(k, len(vertices)))
-    dist = np.atleast_2d(dist.T).T if dist.ndim == 1 else dist
-    near = near.reshape(len(queries), -1)
     if faces is None or len(faces) == 0:
-        return dist.reshape(len(queries), -1)[:, 0]
-    vertex_faces = trimesh.Trimesh(vertices, faces, process=False).vertex_faces
-    out = np.empty(len(queries))
-    for i, q in enumerate(queries):
-        cand = np.unique(vertex_faces[near[i]])
-        cand = cand[cand >= 0]
-        if len(cand) == 0:
-            out[i] = dist.reshape(len(queries), -1)[i, 0]
-            continue
-        closest = trimesh.triangles.closest_point(vertices[faces[cand]], np.repeat(q[None], len(cand), 0))
-        out[i] = np.linalg.norm(closest - q, axis=1).min()
-    return out
+        return cKDTree(vertices).query(queries)[0]
+    return RayCaster(vertices, faces).closest_points(queries)[2]
