@@ -13,6 +13,10 @@ own lattice (the paper's) and the group warp (the stage's ``run_group``). Second
 resampling of a normalised scan (triangulation, ray casting, hole filling), mean over the scans;
 and the stage's ``run`` per subject on files (reading normalize.usda, writing resample.usdc).
 
+Below the table, where the group warp's errors remain: per patch (5 rows x 6 columns as laid out
+on the face, the subject's right on the left) the 95th percentile (mm) and the share (%) of all
+pairs above 3 mm that lies in the patch.
+
 ``--figure PATH`` writes the lattice figure of the first cohort subject (group warp).
 """
 
@@ -27,6 +31,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
 
 
 import pipeline.usd  # noqa: E402,F401  (registers the schema plugin)
@@ -44,11 +50,42 @@ def measure(faces, ref_v, ref_f, eye, max_filled):
             f.resampling = resample_scan(f.scan, f.landmarks, max_filled_fraction=max_filled,
                                          subject_id=f.subject_id, reference=reference)
             seconds.append(time.perf_counter() - start)
-        summary, _ = vh.correspondence(faces, ref_v, ref_f, eye)
+        summary, errors = vh.correspondence(faces, ref_v, ref_f, eye)
         filled = [100 * f.resampling.filled_fraction for f in faces]
         out[method] = {**summary, "seconds": statistics.mean(seconds[1:] or seconds),
-                       "filled_mean": statistics.mean(filled), "filled_max": max(filled)}
+                       "filled_mean": statistics.mean(filled), "filled_max": max(filled),
+                       "errors": errors, "layout": faces[0].resampling.layout}
     return out
+
+
+def patch_breakdown(errors: np.ndarray, layout, above_mm: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Per patch: (95th percentile mm, % of all pairs above ``above_mm`` lying in it), each
+    (patch_rows, patch_cols); errors : (subjects, n) with NaN for excluded pairs."""
+    usable = np.isfinite(errors)
+    total = max(int((errors[usable] > above_mm).sum()), 1)
+    p95 = np.full(layout.n_patches, np.nan)
+    share = np.zeros(layout.n_patches)
+    for p in range(layout.n_patches):
+        e = errors[:, layout.patch_of == p]
+        e = e[np.isfinite(e)]
+        if e.size:
+            p95[p] = np.percentile(e, 95)
+            share[p] = 100.0 * (e > above_mm).sum() / total
+    shape = (layout.patch_rows, layout.patch_cols)
+    return p95.reshape(shape), share.reshape(shape)
+
+
+def print_breakdown(name: str, result: dict) -> None:
+    from pipeline.geometry.resample import _PATCH_COLS, _PATCH_ROWS
+
+    layout = result["layout"]
+    p95, share = patch_breakdown(result["errors"], layout)
+    rows = _PATCH_ROWS if layout.patch_rows == len(_PATCH_ROWS) else [f"row {r}" for r in range(layout.patch_rows)]
+    cols = _PATCH_COLS if layout.patch_cols == len(_PATCH_COLS) else [f"col {c}" for c in range(layout.patch_cols)]
+    print(f"\n{name}, group warp, per patch: p95 mm / % of the pairs above 3 mm")
+    print(f"{'':20s}" + "".join(f"{c:>14s}" for c in cols))
+    for r, label in enumerate(rows):
+        print(f"{label:20s}" + "".join(f"{p95[r, c]:8.2f} /{share[r, c]:4.0f}" for c in range(len(cols))))
 
 
 def stage_seconds(count: int = 3) -> float:
@@ -107,6 +144,8 @@ def main() -> None:
             for m, r in results[s].items():
                 cells.append(f"{r['filled_mean']:.2f} / {r['filled_max']:.2f}" if key is None else fmt.format(r[key]))
         print(f"{label:28s}" + "".join(f"{c:>26s}" for c in cells))
+    for s in sets:
+        print_breakdown(s, results[s]["group warp"])
     print(f"\nstage run() per subject on files (read normalize.usda, resample, write resample.usdc): "
           f"{stage_seconds():.3f} s")
 

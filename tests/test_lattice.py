@@ -51,11 +51,14 @@ def test_from_canonical_cohort_landmarks(makehuman):
 
 
 def test_from_ibug_68_only(shared_data):
-    from tests.validation_helpers import ict_weights, load_ict
+    from pipeline.assets.ict import identity, identity_weights, load_face_kit
 
-    model = load_ict()
+    kit = load_face_kit(shared_data / "ict-facekit-light")
+    assert kit.eye_face.shape == (len(kit.faces),) and 0 < kit.eye_face.sum() < len(kit.faces)
     for seed in range(3):
-        _, lm = model.identity(ict_weights(seed))
+        _, lm, w = identity(kit, seed)
+        _, same, _ = identity(kit, weights=identity_weights(seed))  # explicit weights, same face
+        assert np.array_equal(w, identity_weights(seed)) and all(np.array_equal(lm[n], same[n]) for n in lm)
         assert not any(n.startswith(("contour_", "forehead_top", "eye_upper")) for n in lm)
         assert sum(n.startswith("ibug:") for n in lm) == 48 and len(lm) == 68
         lattice = patch_lattice(normalised(lm))

@@ -15,8 +15,8 @@ from pipeline.errors import InputError
 from pipeline.geometry.lattice import LATTICE_NAMES, patch_lattice
 from pipeline.geometry.layout import DEFAULT_LAYOUT, GridLayout
 from pipeline.geometry.mesh import ScanData
-from pipeline.geometry.resample import (ReferenceFace, ResampleError, cloud_surface, fill_harmonic, mean_reference,
-                                        resample_scan, sample_positions)
+from pipeline.geometry.resample import (ReferenceFace, ResampleError, cloud_surface, fill_harmonic, is_warp_control,
+                                        mean_reference, resample_scan, sample_positions)
 from pipeline.geometry.surface import distance_to_surface, triangulate_grid
 
 # A face-like set of canonical landmarks in the normalised frame (x, y in mm; z from the surface)
@@ -130,6 +130,13 @@ def test_reference_warp_from_the_face_itself_is_its_own_lattice():
     assert np.allclose(res.lattice.xy, own.lattice.xy, atol=1e-6)  # a pure shift is undone exactly
     with pytest.raises(ResampleError, match="shares only 2 landmarks with the reference"):
         resample_scan(scan, lm, reference=ReferenceFace(("nose_tip", "chin"), np.zeros((2, 2))))
+
+
+def test_warp_controls_leave_out_the_silhouette():
+    assert is_warp_control("eye_outer_r") and is_warp_control("chin") and is_warp_control("ibug:62")
+    assert not is_warp_control("contour_mouth_l") and not is_warp_control("contour_eye_r")
+    # the iBUG jaw line: only its part round the chin (ibug:8 itself is stored as "chin")
+    assert [k for k in range(17) if is_warp_control(f"ibug:{k}")] == [6, 7, 8, 9, 10]
 
 
 def test_harmonic_fill_reproduces_harmonic_functions():
@@ -302,9 +309,10 @@ def test_lee_perry_smith_through_scan_normalize_resample(shared_data, tmp_path):
 # ------------------------------------------------------------------------- correspondence
 
 #: Targets (the issue): mean <= 1.5 mm, 95th percentile <= 3 mm over the face outside the eye
-#: openings. ICT's p95 target is not met; the bound asserted is the achieved 3.40 mm + margin.
+#: openings, for both sets (achieved: cohort 1.14 / 2.84 mm, ICT 1.14 / 2.78 mm; the warp's
+#: constants were tuned on other ICT identities, seed 1, where they give 1.25 / 3.21 mm).
 COHORT_MEAN_MM, COHORT_P95_MM = 1.5, 3.0
-ICT_MEAN_MM, ICT_P95_MM = 1.5, 3.6
+ICT_MEAN_MM, ICT_P95_MM = 1.5, 3.0
 
 
 def _check(summary, mean, p95, min_indices):
@@ -326,7 +334,7 @@ def test_correspondence_across_20_ict_identities(shared_data):
 
     faces, ref_v, ref_f, eye = ict_subjects(20, seed=0)
     # ICT's prominent noses shadow more of the face under the scanner's +-20 deg poses (up to
-    # 8 % of points in these 20 scans): a looser hole limit than the stage's default
+    # 7 % of points in these 20 scans): a looser hole limit than the stage's default
     resample_all(faces, max_filled_fraction=0.1)
     summary, _ = correspondence(faces, ref_v, ref_f, eye)
     _check(summary, ICT_MEAN_MM, ICT_P95_MM, 85_000)

@@ -1,6 +1,7 @@
-"""Shared helpers for validation tests and benchmarks: ICT-FaceKit identities as textured meshes,
-virtual scans through the pure pipeline (scan -> normalise -> resample), and the correspondence
-measure of resampled faces against the range finder's ground truth.
+"""Shared helpers for validation tests and benchmarks: virtual scans through the pure pipeline
+(scan -> normalise -> resample), the correspondence measure of resampled faces against the range
+finder's ground truth, and the two validation sets (default-cohort subjects; ICT-FaceKit
+identities from :mod:`pipeline.assets.ict`, the kit in ``../shared/data/ict-facekit-light``).
 
 Correspondence measure. Every scan point carries its truth: the template triangle and
 barycentrics it was sampled from. A resampled point hits a scan triangle whose three corners each
@@ -16,82 +17,21 @@ entirely when any subject sees an eyeball there, so the lid margins do not count
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.geometry.landmarks import canonical_name
+from pipeline.assets.ict import KIT_FILE, identity, load_face_kit
 from pipeline.geometry.lattice import LatticeRules
 from pipeline.geometry.layout import DEFAULT_LAYOUT, GridLayout
-from pipeline.geometry.mesh import ScanData, TexturedMesh, triangulate_polygons
+from pipeline.geometry.mesh import ScanData, TexturedMesh
 from pipeline.geometry.normalize import normalization
 from pipeline.geometry.rangefinder import RangeFinderConfig, RangeScan, scan_mesh
 from pipeline.geometry.resample import ReferenceFace, Resampling, mean_reference, resample_scan
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-ICT_PATH = SHARED_DATA / "ict-facekit-light" / "ict_facekit_light.npz"
-
-#: ICT parts kept for scanning: the skin (face, head and neck) and the eyeballs (sclera, iris),
-#: so the scanner sees an eye through the lid opening; sockets, mouth interior, teeth, lashes
-#: and the lacrimal / occlusion shells are dropped.
-ICT_SKIN_PARTS = ("face", "head_and_neck")
-ICT_EYE_PARTS = ("sclera_left", "iris_left", "sclera_right", "iris_right")
-ICT_ALBEDO = {"skin": 0.6, "sclera": 0.7, "iris": 0.15}
-
-
-@dataclass(frozen=True)
-class IctModel:
-    """ICT-FaceKit Light restricted to the kept parts (mm).
-
-    neutral : (v, 3) float64 mm; deltas : (100, v, 3) float32 mm per unit weight
-    faces : (m, 3) int64 kept triangles; eye_face : (m,) bool eyeball triangles
-    colors : (v, 3) float32 per-vertex albedo; landmark_ids : (68,) iBUG order vertex ids
-    """
-
-    neutral: np.ndarray
-    deltas: np.ndarray
-    faces: np.ndarray
-    eye_face: np.ndarray
-    colors: np.ndarray
-    landmark_ids: np.ndarray
-
-    def identity(self, weights: np.ndarray, name: str = "ict") -> tuple[TexturedMesh, dict[str, np.ndarray]]:
-        """The identity ``neutral + weights @ deltas`` as a TexturedMesh (mm) and its 68 iBUG
-        landmarks under the stored names (``canonical_name('ibug:N')``)."""
-        w = np.asarray(weights, np.float64)
-        v = self.neutral + np.tensordot(w, self.deltas[: len(w)].astype(np.float64), axes=1)
-        mesh = TexturedMesh(v, self.faces, self.colors, name=name)
-        lm = {canonical_name(f"ibug:{i}"): v[j].copy() for i, j in enumerate(self.landmark_ids)}
-        return mesh, lm
-
-
-@lru_cache(maxsize=1)
-def load_ict(path: str | Path = ICT_PATH) -> IctModel:
-    d = np.load(path)
-    names = [str(n) for n in d["part_names"]]
-    ranges = d["part_vertex_ranges"]
-    part_of = np.full(len(d["neutral"]), "", dtype=object)
-    for n, (lo, hi) in zip(names, ranges):
-        if n != "narrow_face":
-            part_of[lo:hi + 1] = n
-    tri, _ = triangulate_polygons(d["face_vertex_counts"], d["face_vertex_indices"])
-    tri_part = part_of[tri]
-    same = (tri_part[:, 0] == tri_part[:, 1]) & (tri_part[:, 1] == tri_part[:, 2])
-    skin = np.isin(tri_part, ICT_SKIN_PARTS).all(axis=1)
-    eye = same & np.isin(tri_part[:, 0], ICT_EYE_PARTS)
-    keep = skin | eye
-    colors = np.full((len(part_of), 3), ICT_ALBEDO["skin"], np.float32)
-    colors[np.isin(part_of, ("sclera_left", "sclera_right"))] = ICT_ALBEDO["sclera"]
-    colors[np.isin(part_of, ("iris_left", "iris_right"))] = ICT_ALBEDO["iris"]
-    return IctModel(neutral=d["neutral"].astype(np.float64) * 10.0, deltas=d["identity_deltas"] * 10.0,
-                    faces=tri[keep].astype(np.int64), eye_face=eye[keep], colors=colors,
-                    landmark_ids=d["landmarks_multipie68"].astype(np.int64))
-
-
-def ict_weights(seed: int, n_modes: int = 100) -> np.ndarray:
-    """Identity weights ~ N(0, 1) (the model's SD units), seeded."""
-    return np.random.default_rng(seed).standard_normal(n_modes)
+ICT_DIR = SHARED_DATA / "ict-facekit-light"
+ICT_PATH = ICT_DIR / KIT_FILE
 
 
 def normalised_scan(scan: RangeScan) -> tuple[ScanData, dict[str, np.ndarray]]:
@@ -202,12 +142,12 @@ def ict_subjects(count: int = 20, seed: int = 0, finder: RangeFinderConfig = Ran
     """(scanned faces, reference vertices (the neutral head), reference faces, eye_face) for
     ``count`` ICT identities with weights ~ N(0, 1) seeded by seed * 1000 + k, scanned with seed
     7000 + seed * 1000 + k; landmarks are the 68 iBUG points only."""
-    model = load_ict()
+    kit = load_face_kit(ICT_DIR)
     faces = []
     for k in range(count):
-        mesh, lm = model.identity(ict_weights(seed * 1000 + k), name=f"ict{k:03d}")
+        mesh, lm, _ = identity(kit, seed * 1000 + k, name=f"ict{k:03d}")
         faces.append(scan_subject(mesh, lm, 7000 + seed * 1000 + k, f"ict{k:03d}", finder))
-    return faces, model.neutral, model.faces, model.eye_face
+    return faces, kit.neutral, kit.faces, kit.eye_face
 
 
 def correspondence(faces, ref_vertices, ref_faces, eye_face) -> tuple[dict[str, float], np.ndarray]:

@@ -10,7 +10,8 @@
    * **reference warp** (better correspondence, for a group of faces): the samples of a
      *reference* face -- the bilinear patches of the lattice of the group's mean landmark
      configuration (:func:`mean_reference`) -- carried onto the subject by a smooth warp fitted
-     to the landmarks both share (:class:`LandmarkWarp`: least-squares affine plus Gaussian
+     to the landmarks both share, less those on the silhouette (:func:`is_warp_control`;
+     :class:`LandmarkWarp`: least-squares affine plus Gaussian
      radial basis functions of width ``sigma_mm``). A landmark then pulls the samples within a
      few centimetres of it, not a whole patch row, so features that vary independently (a
      longer nose, a lower mouth) no longer shift the cheeks beside them. The subject's lattice
@@ -53,7 +54,7 @@ from pipeline.geometry.raycast import RayCaster
 from pipeline.geometry.surface import triangulate_grid
 
 __all__ = ["ResampleError", "Resampling", "ReferenceFace", "WarpRules", "LandmarkWarp", "mean_reference",
-           "is_warp_control", "sample_positions", "scan_triangles", "cloud_surface", "fill_harmonic",
+           "is_warp_control", "CHIN_JAW_POINTS", "sample_positions", "scan_triangles", "cloud_surface", "fill_harmonic",
            "patch_label", "resample_scan", "DEFAULT_MAX_FILLED_FRACTION", "STEP_MM", "OFF_SCAN_DISTANCE_MM"]
 
 #: Above this fraction of filled (no-hit) samples a resampling fails.
@@ -120,26 +121,42 @@ def mean_reference(landmark_sets: Iterable[dict[str, np.ndarray]]) -> ReferenceF
     return ReferenceFace(tuple(names), xy.reshape(-1, 2), len(sets))
 
 
+#: The iBUG jaw points that steer the warp: the chin's part of the jaw line (ibug:8 is stored as
+#: ``chin``), which faces the scanner, unlike the rest of the jaw line.
+CHIN_JAW_POINTS = range(6, 11)
+
+
 def is_warp_control(name: str) -> bool:
     """Landmarks that steer the reference warp: all but the face contour (``contour_*``) and the
-    iBUG jaw line (``ibug:0`` - ``ibug:16``; its chin point is stored as ``chin``), which lie on the
-    silhouette, where scans and annotations are least reliable."""
+    iBUG jaw line from the ears to the chin (``ibug:0`` - ``ibug:5``, ``ibug:11`` - ``ibug:16``),
+    which lies on the silhouette, where scans and annotations are least reliable. The jaw points
+    round the chin (``ibug:6`` - ``ibug:10``, :data:`CHIN_JAW_POINTS`; ibug:8 is ``chin``) face a
+    frontal scanner and are kept: with only the chin point, the chin patches of iBUG-annotated
+    faces followed the lower lip and the chin point alone (ICT-FaceKit p95 there 3.4-4.3 mm,
+    2.0-2.6 mm with them). Using the whole jaw line is worse (the silhouette points)."""
     if name.startswith("contour_"):
         return False
     if name.startswith("ibug:"):
-        return int(name[5:]) > 16
+        k = int(name[5:])
+        return k > 16 or k in CHIN_JAW_POINTS
     return True
 
 
 @dataclass(frozen=True)
 class WarpRules:
-    """sigma_mm : width of the Gaussian radial basis functions (mm, normalised frame; about half
+    """sigma_mm : width of the Gaussian radial basis functions (mm, normalised frame; about 0.6 x
     the normalised mouth width); smoothing : ridge added to the unit-diagonal kernel matrix (the
     warp then follows the landmarks closely but not exactly, which keeps it smooth where
-    landmarks crowd)."""
+    landmarks crowd and averages out annotation jitter).
 
-    sigma_mm: float = 25.0
-    smoothing: float = 0.1
+    Defaults chosen on the default cohort and a *tuning* set of ICT-FaceKit identities (seed 1,
+    not the seed-0 identities the tests measure): (25 mm, 0.1) gave cohort 1.15 / 2.87 mm and
+    tuning ICT 1.43 / 3.62 mm (mean / p95); (30 mm, 0.5) gives 1.14 / 2.84 and, with the chin
+    jaw points (:func:`is_warp_control`), 1.25 / 3.21. Wider (35 mm) helps ICT a little more but
+    makes the cohort worse; much less smoothing (0.01) overfits the jitter on both."""
+
+    sigma_mm: float = 30.0
+    smoothing: float = 0.5
 
     def __post_init__(self):
         if not self.sigma_mm > 0 or not self.smoothing >= 0:
