@@ -48,9 +48,19 @@ def triangulate_grid(grid_index: np.ndarray, grid_shape: tuple[int, int], points
 def distance_to_surface(queries: np.ndarray, vertices: np.ndarray, faces: np.ndarray | None) -> np.ndarray:
     """Exact distance from each query point to a triangle mesh (without faces: to the nearest point).
 
+    Only triangles that can hold the closest point are tested: the nearest vertex bounds the
+    distance by d, so the closest point's triangle has a vertex within d + (longest edge).
     queries : (q, 3); vertices : (n, 3); faces : (m, 3) or None -> (q,) same units.
     """
     queries = np.asarray(queries, np.float64).reshape(-1, 3)
+    tree = cKDTree(vertices)
+    nearest, _ = tree.query(queries)
     if faces is None or len(faces) == 0:
-        return cKDTree(vertices).query(queries)[0]
-    return RayCaster(vertices, faces).closest_points(queries)[2]
+        return nearest
+    tri = vertices[faces]
+    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max()
+    near = np.zeros(len(vertices), bool)
+    for hits in tree.query_ball_point(queries, nearest + longest):
+        near[hits] = True
+    candidates = faces[near[faces].any(axis=1)]
+    return RayCaster(vertices, candidates).closest_points(queries)[2]
