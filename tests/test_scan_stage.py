@@ -193,3 +193,19 @@ def test_ict_identity_scans_and_imports(tmp_path, shared_data):
     assert validation_errors(layer) == []
     _, stored, _, _ = read_scan_layer(layer)
     assert {"eye_outer_r", "mouth_corner_l", "ibug:0", "ibug:62"} <= set(stored)
+
+
+def test_clicks_lie_on_the_surface_the_scan_stage_checks(makehuman):
+    """Regression: default cohort subject s026 at the range finder's default +-20 deg pose has its
+    mouth contour in a grazing dropout; its click must land on the full-grid triangulation
+    (a triangulation of only the points near the landmark once kept a bridging triangle 44 mm
+    off the surface)."""
+    from pipeline.assets.default_cohort import scan_seed
+    from pipeline.model.cohort import CohortConfig, generate_subject
+
+    subject = generate_subject(makehuman, CohortConfig(), 25)
+    scan = scan_mesh(subject.mesh, subject.landmarks, RangeFinderConfig(), scan_seed(0, 25))
+    tris = triangulate_grid(scan.grid_index, scan.grid_shape, scan.points)
+    names = sorted(scan.landmarks)
+    d = distance_to_surface(np.array([scan.landmarks[n] for n in names]), scan.points, tris)
+    assert d.max() < 1e-6, names[int(np.argmax(d))]

@@ -468,15 +468,18 @@ def scan_mesh(
     #    to the closest point of the triangulated range image
     if landmarks_out and config.landmarks_on_scan:
         wanted = np.stack([landmarks_out[n] for n in names])
+        # the same triangulation the scan stage checks landmarks against, restricted to the
+        # triangles near the landmarks: the nearest scan point's distance plus a margin bounds
+        # where the closest surface point can be
+        surface = triangulate_grid(grid_index, (config.height, config.width), points)
         tree = cKDTree(points)
-        # only the surface near the landmarks is needed: the nearest scan point's distance plus a
-        # margin bounds where the closest surface point can be
         nearest, _ = tree.query(wanted)
-        near = np.unique(np.concatenate(
-            [np.asarray(i, np.int64) for i in tree.query_ball_point(wanted, nearest + _SNAP_MARGIN_MM)]))
-        surface = triangulate_grid(grid_index[near], (config.height, config.width), points[near])
+        near = np.zeros(len(points), bool)
+        for hits in tree.query_ball_point(wanted, nearest + _SNAP_MARGIN_MM):
+            near[hits] = True
+        surface = surface[near[surface].any(axis=1)]
         if len(surface):
-            clicked, _, _ = RayCaster(points[near], surface).closest_points(wanted)
+            clicked, _, _ = RayCaster(points, surface).closest_points(wanted)
             landmarks_out = {n: clicked[i].copy() for i, n in enumerate(names)}
 
     return RangeScan(
