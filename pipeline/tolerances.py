@@ -3,7 +3,8 @@
 #: A landmark farther than this from the scan surface is rejected (mm, metric scans).
 LANDMARK_SURFACE_LIMIT_MM = 5.0
 #: The same limit for scans of unknown units, as a fraction of the face width
-#: (distance between the outer eye corners x 2, see pipeline.geometry.landmarks.face_width).
+#: (contour to contour at eye height, else 1.5 x the outer-canthal distance;
+#: see pipeline.stages.scan.face_width).
 LANDMARK_SURFACE_LIMIT_FACE_FRACTION = 0.05
 #: Range finder: surface points seen at more than this angle between ray and normal drop out (deg).
 GRAZING_DROPOUT_DEG = 75.0

@@ -34,12 +34,12 @@ from pipeline.geometry.rangefinder import RangeFinderConfig, RangeScan, save_tru
 from pipeline.io._common import atomic_write_bytes
 from pipeline.io.landmark_files import write_landmarks_json
 from pipeline.io.ply import write_ply
+from pipeline.io.scans_folder import COHORT_JSON, SUBJECTS_CSV
 from pipeline.model.cohort import CohortConfig, generate_subject
 
 log = logging.getLogger(__name__)
 
 GENERATOR = f"facestim {__version__} cohort / MakeHuman hm08 (anny {ANNY_VERSION}, CC0)"
-SUBJECTS_CSV = "subjects.csv"
 SUBJECT_COLUMNS = ("subject_id", "sex", "age_years", "ethnicity", "seed", "generator")
 
 
@@ -95,5 +95,5 @@ def write_cohort(out: str | os.PathLike, config: CohortConfig = CohortConfig(),
     atomic_write_bytes(out / SUBJECTS_CSV, text.getvalue().encode())
     settings = {"cohort": asdict(config), "range_finder": json.loads(finder.to_json()), "generator": GENERATOR,
                 "subjects": details}
-    atomic_write_bytes(out / "cohort.json", (json.dumps(settings, indent=2, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(out / COHORT_JSON, (json.dumps(settings, indent=2, sort_keys=True) + "\n").encode())
     return written

@@ -51,7 +51,9 @@ def classify(path: Path) -> tuple[str, str] | None:
 
 
 #: Folder-level files that are neither scans nor landmarks (subject metadata, cohort settings).
-SIDECAR_FILES = frozenset({"subjects.csv", "cohort.json"})
+SUBJECTS_CSV = "subjects.csv"
+COHORT_JSON = "cohort.json"
+SIDECAR_FILES = frozenset({SUBJECTS_CSV, COHORT_JSON})
 
 
 def find_scans(folder: str | os.PathLike) -> list[ScanEntry]:

@@ -10,7 +10,6 @@ Scans with unknown units are accepted and flagged (``declaredUnits = unknown``).
 from __future__ import annotations
 
 import csv
-import logging
 import os
 import shutil
 import tempfile
@@ -27,15 +26,11 @@ from pipeline.geometry.mesh import ScanData
 from pipeline.geometry.surface import distance_to_surface, triangulate_grid
 from pipeline.io import read_scan
 from pipeline.io.landmark_files import read_landmarks
-from pipeline.io.scans_folder import ScanEntry, find_scans
+from pipeline.io.scans_folder import SUBJECTS_CSV, ScanEntry, find_scans
 from pipeline.tolerances import LANDMARK_SURFACE_LIMIT_FACE_FRACTION, LANDMARK_SURFACE_LIMIT_MM
 from pipeline.usd.scan_layer import write_scan_layer
-from pipeline.usd.validate import assert_valid
-
-log = logging.getLogger(__name__)
 
 LAYER_NAME = "scan.usdc"
-SUBJECTS_CSV = "subjects.csv"
 
 
 @dataclass(frozen=True)
@@ -113,27 +108,16 @@ def run(entry: ScanEntry, project: str | os.PathLike, config: Config = Config(),
     landmark_units = config.units or (None if scan.declared_units == "unknown" else scan.declared_units)
     landmarks, source = read_landmarks(entry.landmark_path, units=landmark_units)
     check_landmarks(landmarks, scan, entry.landmark_path)
-    for note in scan.notes:
-        log.warning("%s: %s", entry.scan_path, note)
     out = Path(project) / "subjects" / entry.subject_id / LAYER_NAME
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
-        write_scan_layer(out, scan, landmarks, source, entry.subject_id, subject=subject,
-                         source_sha256=sha256_of(entry.scan_path))
-        assert_valid(out)
+        # validated before it is moved into place: nothing invalid ever appears at ``out``
+        return write_scan_layer(out, scan, landmarks, source, entry.subject_id, subject=subject,
+                                source_sha256=sha256_of(entry.scan_path))
     except BaseException:
-        if out.exists():
-            out.unlink()
-        _remove_empty(out.parent)
+        if not any(out.parent.iterdir()):
+            out.parent.rmdir()
         raise
-    return out
-
-
-def _remove_empty(folder: Path) -> None:
-    try:
-        folder.rmdir()
-    except OSError:
-        pass
 
 
 def run_folder(scans: str | os.PathLike, project: str | os.PathLike, config: Config = Config(),
