@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from pipeline.cohort.hm08_head import head_template
+from pipeline.cohort.subjects import CohortConfig, age_weights, generate_subject
 from pipeline.errors import InputError
-from pipeline.model.cohort import CohortConfig, age_weights, generate_subject
-from pipeline.model.hm08_head import head_template
 
 SMALL = CohortConfig(groups=(("female", 2), ("male", 2)), texture_size=256)
 

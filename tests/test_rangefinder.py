@@ -8,10 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.errors import InputError, LandmarkError
-from pipeline.geometry.mesh import TexturedMesh, luminance
-from pipeline.geometry.raycast import RayCaster, first_hits
-from pipeline.geometry.rangefinder import (
+from pipeline.cohort.rangefinder import (
     RangeFinderConfig,
     load_truth,
     pixel_directions,
@@ -19,6 +16,9 @@ from pipeline.geometry.rangefinder import (
     save_truth,
     scan_mesh,
 )
+from pipeline.errors import InputError, LandmarkError
+from pipeline.geometry.mesh import TexturedMesh, luminance
+from pipeline.geometry.raycast import RayCaster, first_hits
 
 D = 1000.0
 

@@ -33,12 +33,14 @@ from scipy.interpolate import griddata
 from scipy.ndimage import gaussian_filter, zoom
 
 from pipeline.assets.makehuman import MakeHumanAssets
+from pipeline.cohort.hm08_head import PART_EYE_L, PART_EYE_R, PART_SKIN, HeadTemplate, head_template
 from pipeline.errors import InputError
 from pipeline.geometry.mesh import TexturedMesh
-from pipeline.model.hm08_head import PART_EYE_L, PART_EYE_R, PART_SKIN, HeadTemplate, head_template
+from pipeline.records import SEXES
 
 ETHNICITIES = ("african", "asian", "caucasian")
-SEXES = ("female", "male")
+#: The sexes a generated subject can have (every sex of pipeline.records.SEXES but "unknown").
+GENERATED_SEXES = tuple(s for s in SEXES if s != "unknown")
 DETAIL_FOLDERS = ("nose", "mouth", "eyes", "chin", "cheek", "forehead", "eyebrows", "head", "ears")
 #: head targets that are not face-shape detail (age, fat, placement) and are left alone
 _SKIPPED_HEAD = ("head/head-age", "head/head-fat", "head/head-trans", "head/head-angle")
@@ -70,8 +72,8 @@ class CohortConfig:
 
     def __post_init__(self):
         for sex, count in self.groups:
-            if sex not in SEXES:
-                raise InputError(f"unknown sex {sex!r} in cohort groups (use one of {', '.join(SEXES)})")
+            if sex not in GENERATED_SEXES:
+                raise InputError(f"unknown sex {sex!r} in cohort groups (use one of {', '.join(GENERATED_SEXES)})")
             if count < 0:
                 raise InputError(f"negative subject count {count} for {sex}")
         if sum(c for _, c in self.groups) == 0:
