@@ -1,4 +1,5 @@
-"""The software rasteriser (pipeline.render.raster) and the model figures (pipeline.stages.figures)."""
+"""The software rasteriser (pipeline.render.raster), the model figures (pipeline.render.figures) and the
+lattice figure (pipeline.render.lattice)."""
 
 from __future__ import annotations
 
@@ -8,10 +9,13 @@ from PIL import Image
 
 import pipeline.usd  # noqa: F401  (registers the schema plugin first)
 from pipeline.errors import InputError
-from pipeline.geometry.layout import GridLayout
+from pipeline.geometry.layout import GridLayout, ResampledFace
+from pipeline.render import figures
+from pipeline.render.lattice import PAD, TITLE, lattice_figure
 from pipeline.render.raster import View, fit_view, linear_to_srgb, rasterize, shade, vertex_normals
-from pipeline.stages import figures
+from pipeline.project import Project
 from pipeline.stages import pca as pca_stage
+from tests.synthetic_faces import write_synthetic_subjects
 
 # a 16 x 16 image of 1 mm pixels centred on the origin: pixel (i, j) centre at x = i - 7.5, y = 7.5 - j
 VIEW = View((0.0, 0.0), 1.0, 16, 16)
@@ -91,8 +95,8 @@ def test_realistic_face_mesh_renders_quickly():
 
 def test_write_figures(tmp_path):
     layout = GridLayout(5, 6, 8, 6)
-    pca_stage.write_synthetic_subjects(tmp_path, layout, 4, 4, seed=3)
-    pca_stage.run(tmp_path)
+    write_synthetic_subjects(tmp_path, layout, 4, 4, seed=3)
+    pca_stage.run(Project(tmp_path))
     written = figures.write_figures(tmp_path, tmp_path / "figures", size=64)
     names = [p.name for p in written]
     assert names == ["scree.png", "components_shape.png", "components_texture.png", "averages.png",
@@ -109,3 +113,40 @@ def test_write_figures(tmp_path):
 def test_write_figures_needs_a_model(tmp_path):
     with pytest.raises(InputError, match=r"model.usdc: no morphable model \(run `facestim pca` first\)"):
         figures.write_figures(tmp_path, tmp_path / "figures")
+
+
+def test_lattice_figure_of_a_tiny_face(tmp_path):
+    layout = GridLayout(patch_rows=2, patch_cols=2, grid_rows=6, grid_cols=5)
+    rows, cols = layout.global_shape                                   # 12 x 10
+    r, c = np.mgrid[0:rows, 0:cols].astype(float)
+    x, y = (c - (cols - 1) / 2) * 4.0, ((rows - 1) / 2 - r) * 4.0
+    grid = np.stack([x, y, np.sqrt(60.0**2 - x**2 - y**2)], -1)      # a dome facing the viewer
+    points = np.empty((layout.n_points, 3))
+    points[layout.global_to_index] = grid
+    filled_cells = np.zeros((rows, cols), bool)
+    filled_cells[0:3, 7:10] = True                                     # the top right corner of the grid
+    filled = np.zeros(layout.n_points, bool)
+    filled[layout.global_to_index] = filled_cells
+    lattice = grid[::6, ::5].reshape(-1, 3)
+    face = ResampledFace(points=points, colors=np.full((layout.n_points, 3), 0.5, np.float32), filled=filled,
+                         layout=layout, subject_id="tiny", lattice_names=[f"L{i}" for i in range(len(lattice))],
+                         lattice_points=lattice)
+    size = 120
+    path = lattice_figure(face, tmp_path / "sub" / "lattice.png", size=size)
+    assert path == tmp_path / "sub" / "lattice.png" and path.is_file()
+    with Image.open(path) as image:
+        assert image.size == (2 * size + 3 * PAD, size + TITLE + 2 * PAD)
+        pixels = np.asarray(image.convert("RGB")).astype(int)
+    magenta = (pixels[..., 0] > 200) & (pixels[..., 1] < 60) & (pixels[..., 2] > 200)
+    # right panel: 10 px per grid cell (12 x 10 cells in 120 x 100 px); the centre of each cell
+    x0, y0 = 2 * PAD + size, TITLE + PAD
+    centres = magenta[y0 + 5:y0 + 120:10, x0 + 5:x0 + 100:10]
+    np.testing.assert_array_equal(centres, filled_cells)
+    # left panel: the shaded dome (grey, brighter towards the upper-left light), patch borders, lattice points
+    front = pixels[y0:y0 + size, PAD:PAD + size]
+    assert not magenta[y0:y0 + size, PAD:PAD + size].any()
+    grey = (np.ptp(front, axis=-1) < 3) & (front.mean(-1) > 60) & (front.mean(-1) < 250)
+    assert grey.mean() > 0.5
+    assert ((front[..., 0] > 200) & (front[..., 1] < 80) & (front[..., 2] < 80)).any()       # lattice points
+    assert ((front[..., 0] < 60) & (front[..., 2] > 150)).any()                             # patch borders
+    assert grey[30, 30] and grey[90, 90] and front[30, 30, 0] > front[90, 90, 0]

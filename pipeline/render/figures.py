@@ -13,8 +13,8 @@
   training subject relative to the overall mean.
 
 Faces are drawn by the software rasteriser (:mod:`pipeline.render.raster`: orthographic front
-view, linear colours encoded to sRGB), all panels of a figure with one framing; labels are drawn
-with Pillow's built-in font.
+view, Lambert shading with its light and ambient constants, linear colours encoded to sRGB), all
+panels of a figure with one framing; labels are drawn with Pillow's built-in font.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from PIL import Image, ImageDraw, ImageFont
 from pipeline.errors import InputError
 from pipeline.model import synthesis
 from pipeline.model.pca import MorphableModel
-from pipeline.render.raster import fit_view, linear_to_srgb, shade
+from pipeline.render.raster import DEFAULT_AMBIENT, TEXTURE_AMBIENT, fit_view, render_srgb
 from pipeline.stages.face import load_model
 
 #: Neutral linear albedo for shape renders.
@@ -51,8 +51,9 @@ def _text(draw: ImageDraw.ImageDraw, xy, text: str, size: int = 14, anchor: str 
     draw.text(xy, text, font=_font(size), fill=fill, anchor=anchor)
 
 
-def _render(model: MorphableModel, points: np.ndarray, colors: np.ndarray, view, ambient: float = 0.3) -> np.ndarray:
-    return linear_to_srgb(shade(points, model.layout.faces, colors, view, ambient=ambient, background=BACKGROUND))
+def _render(model: MorphableModel, points: np.ndarray, colors: np.ndarray, view,
+            ambient: float = DEFAULT_AMBIENT) -> np.ndarray:
+    return render_srgb(points, model.layout.faces, colors, view, ambient, BACKGROUND)
 
 
 def _view(model: MorphableModel, size: int, extra=()):
@@ -96,7 +97,8 @@ def component_figure(model: MorphableModel, kind: str, count: int = 3, size: int
             row.append((points, colors))
         faces.append(row)
     view = _view(model, size, [p for row in faces for p, _ in row])
-    panels = [[_render(model, p, c, view, 0.3 if kind == "shape" else 0.45) for p, c in row] for row in faces]
+    ambient = DEFAULT_AMBIENT if kind == "shape" else TEXTURE_AMBIENT
+    panels = [[_render(model, p, c, view, ambient) for p, c in row] for row in faces]
     share = pca.explained_variance_ratio
     labels = [f"PC{k + 1}\n{100 * share[k]:.1f}%" for k in range(count)]
     title = f"{kind.capitalize()} components (eq. 3: mean + c sigma_k U_k), {model.n_subjects} faces"

@@ -16,6 +16,10 @@ import numpy as np
 
 #: Default light direction (towards the light): from the viewer's upper left, in front.
 DEFAULT_LIGHT = (-0.35, 0.45, 1.0)
+#: Default ambient share of the shading (the rest is Lambert from the light): every figure's.
+DEFAULT_AMBIENT = 0.3
+#: Ambient share for renders whose subject is the texture (flatter shading, the colours read better).
+TEXTURE_AMBIENT = 0.45
 #: Candidate pixel-triangle pairs evaluated at once (bounds memory to ~0.5 GB peak).
 _CHUNK = 2_000_000
 
@@ -139,7 +143,8 @@ def _fragments(tris, s, x0, y0, x1, y1, tri_xy, area, z, faces, w, depth, triang
 
 
 def shade(points: np.ndarray, faces: np.ndarray, colors: np.ndarray, view: View, light=DEFAULT_LIGHT,
-          ambient: float = 0.25, background=(1.0, 1.0, 1.0), normals: np.ndarray | None = None) -> np.ndarray:
+          ambient: float = DEFAULT_AMBIENT, background=(1.0, 1.0, 1.0),
+          normals: np.ndarray | None = None) -> np.ndarray:
     """Render a mesh with per-vertex linear colours (n, 3); returns (H, W, 3) float64 linear RGB."""
     faces = np.asarray(faces, np.int64)
     colors = np.asarray(colors, np.float64)
@@ -169,3 +174,9 @@ def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
     x = np.clip(np.asarray(linear, np.float64), 0.0, 1.0)
     encoded = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
     return np.round(encoded * 255).astype(np.uint8)
+
+
+def render_srgb(points: np.ndarray, faces: np.ndarray, colors: np.ndarray, view: View,
+                ambient: float = DEFAULT_AMBIENT, background=(1.0, 1.0, 1.0)) -> np.ndarray:
+    """:func:`shade` with the default light, encoded by :func:`linear_to_srgb`: (H, W, 3) uint8."""
+    return linear_to_srgb(shade(points, faces, colors, view, ambient=ambient, background=background))
