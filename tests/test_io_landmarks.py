@@ -120,16 +120,60 @@ def test_unknown_landmark_name_mentions_vocabulary(tmp_path):
         read_landmarks(path)
 
 
-def test_duplicate_after_mapping_names_both_spellings(tmp_path):
-    path = tmp_path / "s01.json"
-    path.write_text(json.dumps([{"name": "eye_outer_r", "x": 0, "y": 0, "z": 0},
-                                {"name": "ibug:36", "x": 1, "y": 0, "z": 0}]))
-    with pytest.raises(LandmarkError, match="landmarks 'eye_outer_r' and 'ibug:36' both name 'eye_outer_r'"):
+def _pp(points):
+    return "<PickedPoints>" + "".join(f'<point x="{x}" y="{y}" z="{z}" name="{n}"/>' for n, (x, y, z) in points) \
+        + "</PickedPoints>"
+
+
+def _json(points):
+    return json.dumps([{"name": n, "x": x, "y": y, "z": z} for n, (x, y, z) in points])
+
+
+def _csv(points):
+    return "name,x,y,z\n" + "".join(f"{n},{x},{y},{z}\n" for n, (x, y, z) in points)
+
+
+@pytest.mark.parametrize("suffix, write", [(".pp", _pp), (".json", _json), (".csv", _csv)])
+def test_same_point_named_twice_with_identical_positions_is_kept_once(tmp_path, suffix, write):
+    path = tmp_path / f"s001{suffix}"
+    # ibug:36 is eye_outer_r; the second copy differs by less than LANDMARK_DUPLICATE_TOLERANCE (1e-6)
+    path.write_text(write([("ibug:36", (1, 2, 3)), ("eye_outer_r", (1, 2, 3.0000005)), ("chin", (0, -5, 1)),
+                           ("chin", (0, -5, 1))]))
+    result = read_landmark_file(path, units="cm")
+    assert sorted(result.landmarks) == ["chin", "eye_outer_r"]
+    np.testing.assert_array_equal(result.landmarks["eye_outer_r"], [10.0, 20.0, 30.0])  # first kept, cm -> mm
+
+
+def test_duplicate_tolerance_compares_raw_file_numbers(tmp_path):
+    # 1e-6 of the file's unit (here m), not of mm: 4e-7 m apart is the same point although it is 4e-4 mm
+    path = tmp_path / "s001.csv"
+    path.write_text("# units m\n" + _csv([("ibug:36", (1, 2, 3)), ("eye_outer_r", (1, 2, 3.0000004))]))
+    assert read_landmark_file(path).landmarks["eye_outer_r"].tolist() == [1000.0, 2000.0, 3000.0]
+    path.write_text("# units m\n" + _csv([("ibug:36", (1, 2, 3)), ("eye_outer_r", (1, 2, 3.000002))]))
+    with pytest.raises(LandmarkError, match=r"ibug:36 \(1, 2, 3\) and eye_outer_r \(1, 2, 3\.000002\)"):
+        read_landmark_file(path)
+
+
+@pytest.mark.parametrize("suffix, write", [(".pp", _pp), (".json", _json), (".csv", _csv)])
+def test_same_point_named_twice_with_different_positions_names_both(tmp_path, suffix, write):
+    path = tmp_path / f"s001{suffix}"
+    path.write_text(write([("ibug:36", (1, 2, 3)), ("eye_outer_r", (1, 2, 3.5))]))
+    with pytest.raises(LandmarkError, match=rf"s001\{suffix}: landmark 'eye_outer_r' given twice with different "
+                                            r"positions: ibug:36 \(1, 2, 3\) and eye_outer_r \(1, 2, 3\.5\)$"):
         read_landmarks(path)
-    path = tmp_path / "s01.csv"
-    path.write_text("name,x,y,z\nchin,0,0,0\nchin,1,1,1\n")
-    with pytest.raises(LandmarkError, match="landmark 'chin' appears twice"):
+    path.write_text(write([("chin", (0, 0, 0)), ("chin", (1, 1, 1))]))
+    with pytest.raises(LandmarkError, match=r"landmark 'chin' given twice with different positions: "
+                                            r"chin \(0, 0, 0\) and chin \(1, 1, 1\)$"):
         read_landmarks(path)
+
+
+def test_write_landmarks_json_same_point_twice(tmp_path):
+    path = tmp_path / "x.json"
+    write_landmarks_json(path, {**FOUR, "ibug:36": FOUR["eye_outer_r"]}, "manual")
+    assert sorted(json.loads(path.read_text())["landmarks"]) == sorted(FOUR)
+    with pytest.raises(LandmarkError, match=r"landmark 'eye_outer_r' given twice with different positions: "
+                                            r"eye_outer_r \(-45, 30, 10\) and ibug:36 \(-45, 30, 11\)"):
+        write_landmarks_json(path, {**FOUR, "ibug:36": [-45, 30, 11]}, "manual")
 
 
 def test_malformed_files(tmp_path):

@@ -70,20 +70,21 @@ def canonical_name(name: str) -> str:
     Canonical names pass through; ``ibug:N`` becomes the canonical equivalent where one exists,
     else stays ``ibug:N``. Raises ``KeyError`` with the offending name for anything else.
     """
+    if not is_known(name):
+        raise KeyError(name)
     name = name.strip()
     if name in CANONICAL_LANDMARKS:
         return name
-    match = _IBUG.match(name.lower())
-    if match and 0 <= int(match.group(1)) <= 67:
-        index = int(match.group(1))
-        return IBUG_TO_CANONICAL.get(index, f"ibug:{index}")
-    raise KeyError(name)
+    index = _ibug_index(name)
+    return IBUG_TO_CANONICAL.get(index, f"ibug:{index}")
+
+
+def _ibug_index(name: str) -> int | None:
+    """N of a valid ``ibug:N`` (0-67), else None."""
+    match = _IBUG.match(name.strip().lower())
+    return int(match.group(1)) if match and int(match.group(1)) <= 67 else None
 
 
 def is_known(name: str) -> bool:
     """True when ``name`` is a canonical name or a valid ``ibug:N`` point."""
-    try:
-        canonical_name(name)
-    except KeyError:
-        return False
-    return True
+    return name.strip() in CANONICAL_LANDMARKS or _ibug_index(name) is not None

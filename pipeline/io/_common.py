@@ -1,4 +1,4 @@
-"""Helpers shared by the scan and landmark readers: units, finiteness checks, colour, atomic writes.
+"""Helpers shared by the scan and landmark readers: units, finiteness checks, colour.
 
 Private to ``pipeline.io``; the readers' public functions are in the format modules.
 """
@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import logging
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from pipeline.atomic import atomic_write_bytes  # noqa: F401  (re-exported for the writers of pipeline.io)
 from pipeline.errors import InputError, ScanError
 from pipeline.geometry.mesh import UNITS_TO_MM, ScanData, srgb_to_linear
 from pipeline.tolerances import DEFAULT_GREY_ALBEDO
@@ -28,16 +28,6 @@ UNIT_ALIASES = {
     "meter": "m", "meters": "m", "metre": "m", "metres": "m",
     "inch": "in", "inches": "in",
 }
-
-
-def _file_mode() -> int:
-    """Permission bits an ordinary new file gets under the current umask (mkstemp would give 0600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-_FILE_MODE = _file_mode()
 
 
 def check_units(
@@ -114,6 +104,15 @@ def check_nonempty_file(path: str | os.PathLike, error: type[InputError] = ScanE
     return p
 
 
+def is_number(word: str) -> bool:
+    """True when ``float(word)`` accepts the text (so 'nan', 'inf' and '1e3' count as numbers)."""
+    try:
+        float(word)
+    except ValueError:
+        return False
+    return True
+
+
 def colors_from_encoded(values: np.ndarray, path: str | os.PathLike, scale: float | None = None) -> np.ndarray:
     """Decode sRGB-encoded colour to linear float32.
 
@@ -187,23 +186,3 @@ def make_scan(
         device=device,
         notes=notes,
     )
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (temporary file in the same folder, then os.replace)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, _FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path

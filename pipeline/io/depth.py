@@ -170,5 +170,7 @@ def read_depth_pair(path: str | os.PathLike, units: str | None = None) -> ScanDa
     if spec["color"] is not None:
         image = read_color_image(spec["color"], depth.shape, spec["depth"], path)
         colors = image[grid_index[:, 0], grid_index[:, 1]]
-    return make_scan(path, points, colors, "mm", notes, grid_index=grid_index,
+    scan = make_scan(path, points, colors, "mm", notes, grid_index=grid_index,
                      grid_shape=depth.shape, device=str(spec.get("device", "")))
+    scan.source_files = [spec["depth"]] + ([spec["color"]] if spec["color"] is not None else [])
+    return scan

@@ -12,6 +12,10 @@ Formats read (names may be canonical, ``ibug:N``, or a mix; see pipeline.geometr
 Positions are converted to mm when the units are known: the file's declaration (JSON ``units``,
 CSV ``# units``) wins; the ``units`` argument applies to files that declare none (a warning when
 the two differ); unknown units keep the raw numbers. ``source`` is one of LANDMARK_SOURCES; files that do not say are 'manual'.
+
+A file may name one point twice (tools export both ``ibug:36`` and ``eye_outer_r``): identical
+positions (within LANDMARK_DUPLICATE_TOLERANCE, in the file's units) are kept once; different
+positions are an error naming both entries.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import numpy as np
 from pipeline.errors import LandmarkError
 from pipeline.geometry.landmarks import CANONICAL_LANDMARKS, LANDMARK_SOURCES, REQUIRED_LANDMARKS, canonical_name
 from pipeline.io._common import atomic_write_bytes, check_nonempty_file, check_units, resolve_units, to_mm
+from pipeline.tolerances import LANDMARK_DUPLICATE_TOLERANCE
 
 log = logging.getLogger(__name__)
 
@@ -178,20 +183,31 @@ def _canonical(name: str, path: Path) -> str:
 
 
 def map_names(entries, path: Path) -> dict[str, np.ndarray]:
-    """[(name as written, position, where)] -> {canonical name: (3,) float64}. A name that maps to
-    the same canonical name as an earlier one is an error naming both spellings."""
+    """[(name as written, position, where)] -> {canonical name: (3,) float64, the file's units}.
+
+    Two entries that map to the same canonical name (``ibug:36`` and ``eye_outer_r``, or one name
+    written twice) are one landmark when their positions agree within LANDMARK_DUPLICATE_TOLERANCE
+    per coordinate (raw numbers, before unit conversion); the first is kept. Otherwise a
+    LandmarkError names both entries and both positions.
+    """
     out: dict[str, np.ndarray] = {}
     spelled: dict[str, str] = {}
     for name, value, where in entries:
-        key = _canonical(str(name), path)
-        if key in out:
-            first = spelled[key]
-            if first == name.strip():
-                raise LandmarkError(f"landmark {first!r} appears twice", path)
-            raise LandmarkError(f"landmarks {first!r} and {name.strip()!r} both name {key!r}", path)
-        spelled[key] = name.strip()
-        out[key] = _position(value, name.strip(), where, path)
+        name = str(name).strip()
+        key = _canonical(name, path)
+        xyz = _position(value, name, where, path)
+        if key not in out:
+            spelled[key] = name
+            out[key] = xyz
+        elif not np.all(np.abs(xyz - out[key]) <= LANDMARK_DUPLICATE_TOLERANCE):
+            raise LandmarkError(f"landmark {key!r} given twice with different positions: "
+                                f"{spelled[key]} {_coords(out[key])} and {name} {_coords(xyz)}", path)
     return out
+
+
+def _coords(xyz: np.ndarray) -> str:
+    """'(1, 2, 3.5)': each coordinate as its shortest round-trip decimal, whole numbers without '.0'."""
+    return f"({', '.join(_num(v).removesuffix('.0') for v in xyz)})"
 
 
 def _check_source(source, path: Path) -> str:
@@ -209,8 +225,9 @@ def _check_source(source, path: Path) -> str:
 def read_landmark_file(path: str | os.PathLike, units: str | None = None) -> LandmarkSet:
     """Read a ``.pp``, ``.json`` or ``.csv`` landmark file (see the module doc) with its units.
 
-    Raises LandmarkError for empty, malformed files, unknown or duplicate names, non-finite
-    coordinates. Does not check that required landmarks are present (see ``check_required``).
+    Raises LandmarkError for empty, malformed files, unknown names, a landmark given twice with
+    different positions (see ``map_names``), non-finite coordinates. Does not check that required
+    landmarks are present (see ``check_required``).
     """
     path = check_nonempty_file(path, error=LandmarkError)
     parser = _PARSERS.get(path.suffix.lower())
@@ -260,7 +277,8 @@ def write_landmarks_json(
     """Write landmarks as the project's JSON atomically; sorted names, the same input gives the same bytes.
 
     landmarks : name (canonical or ibug:N) -> (3,) float, in ``units`` ('mm', other known units, or
-    'unknown'). Raises LandmarkError for unknown names, duplicates or non-finite coordinates.
+    'unknown'). Raises LandmarkError for unknown names, a landmark given twice (``ibug:N`` and its
+    canonical name) with different positions, or non-finite coordinates.
     """
     path = Path(path)
     source = _check_source(source, path)

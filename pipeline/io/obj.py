@@ -32,6 +32,7 @@ from pipeline.io._common import (
     check_nonempty_file,
     colors_from_encoded,
     grey_colors,
+    is_number,
     make_scan,
     resolve_units,
 )
@@ -275,18 +276,10 @@ def _map_file_name(args: list[str]) -> str | None:
     while i < len(args) and args[i] in _MAP_OPTIONS:
         i += 1
         for _ in range(_MAP_OPTIONS[args[i - 1]]):
-            if i < len(args) and (_is_number(args[i]) or args[i] in ("on", "off")):
+            if i < len(args) and (is_number(args[i]) or args[i] in ("on", "off")):
                 i += 1
     rest = " ".join(args[i:]).strip()
     return rest or None
-
-
-def _is_number(s: str) -> bool:
-    try:
-        float(s)
-    except ValueError:
-        return False
-    return True
 
 
 # ---------------------------------------------------------------------------------------- textures
@@ -416,6 +409,8 @@ def read_obj_scan_and_mesh(path: str | os.PathLike, units: str | None = None) ->
         uv_triangles[:] = -1
     scan = make_scan(path, data.vertices, colors, units_used, notes,
                      faces=triangles if len(triangles) else None)
+    libraries = [mtl for entry in data.mtllibs for mtl in _resolve_mtllib(entry, path)]
+    scan.source_files = list(dict.fromkeys(libraries + ([chosen[0]] if chosen is not None else [])))
     mesh = TexturedMesh(
         vertices=scan.points,
         faces=triangles.reshape(-1, 3),

@@ -33,6 +33,7 @@ from pipeline.io._common import (
     check_nonempty_file,
     check_units,
     colors_from_encoded,
+    is_number,
     make_scan,
     resolve_units,
 )
@@ -284,7 +285,7 @@ def _read_ascii(data: bytes, header: PlyHeader, path) -> dict[str, ElementData]:
     try:
         tokens = np.array(words, dtype=np.float64)
     except ValueError:
-        bad = next(w for w in words if not _is_number(w))
+        bad = next(w for w in words if not is_number(w))
         raise ScanError(f"non-numeric value {bad[:20]!r} in ASCII PLY data", path) from None
     pos = 0
     out: dict[str, ElementData] = {}
@@ -293,14 +294,6 @@ def _read_ascii(data: bytes, header: PlyHeader, path) -> dict[str, ElementData]:
     if pos < len(tokens):
         log.warning("%s: %d values after the last PLY element ignored", os.fspath(path), len(tokens) - pos)
     return out
-
-
-def _is_number(word: str) -> bool:
-    try:
-        float(word)
-    except ValueError:
-        return False
-    return True
 
 
 def _ascii_element(tokens: np.ndarray, pos: int, element: PlyElement, path) -> tuple[ElementData, int]:
