@@ -1,68 +1,35 @@
-"""``facestim build``: scan -> normalize -> resample -> pca over a folder of scans, timed per stage.
+"""``facestim build``: the stages of :data:`pipeline.stages.STAGES` in order over a project.
 
-Library entry point for the CLI's build and demo commands; returns a report the CLI prints as a
-summary table. Stages run in order over all subjects; a bad scan stops the build with the stage's
-one-line error (layers already written by earlier stages stay valid).
+The one orchestration loop (the CLI's build and demo commands call it). Each stage skips the
+layers whose inputs and config are unchanged, so a second build over the same scans writes
+nothing; ``force`` rebuilds everything. A stage that fails stops the build with its one-line
+error; layers written by earlier stages stay valid, and the failing stage changed nothing.
 """
 
 from __future__ import annotations
 
-import os
-import time
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Callable
 
-from pipeline.stages import normalize, pca, resample, scan
+from pipeline.project import Project
+from pipeline.stages import STAGES, StageReport
 
 
-@dataclass
-class BuildReport:
-    """seconds : stage -> wall seconds; subjects : id -> {points, filled_percent}; model summary."""
+def build(project: Project, configs: dict | None = None, force: bool = False,
+          progress: Callable[[str, str], None] | None = None, until: str | None = None) -> list[StageReport]:
+    """Run every stage (through ``until``, a stage name); returns their reports in order.
 
-    project: Path
-    seconds: dict[str, float] = field(default_factory=dict)
-    subjects: dict[str, dict] = field(default_factory=dict)
-    model: dict = field(default_factory=dict)
-
-
-def build_project(scans: str | os.PathLike, project: str | os.PathLike,
-                  scan_config: scan.Config = scan.Config(), normalize_config: normalize.Config = normalize.Config(),
-                  resample_config: resample.Config = resample.Config(), pca_config: pca.Config = pca.Config(),
-                  progress: Callable[[str, str], None] | None = None) -> BuildReport:
-    """Run the four stages; ``progress(stage, subject_id)`` is called after each subject."""
-    from pipeline.usd.resample_layer import read_face_layer
-
-    project = Path(project)
-    report = BuildReport(project)
-    tick = progress or (lambda stage, item: None)
-
-    start = time.perf_counter()
-    layers = scan.run_folder(scans, project, scan_config, progress=lambda sid: tick("scan", sid))
-    report.seconds["scan"] = time.perf_counter() - start
-    dirs = [layer.parent for layer in layers]
-
-    start = time.perf_counter()
-    for d in dirs:
-        normalize.run(d, normalize_config)
-        tick("normalize", d.name)
-    report.seconds["normalize"] = time.perf_counter() - start
-
-    start = time.perf_counter()
-    resample.run_group(dirs, resample_config, progress=lambda sid: tick("resample", sid))
-    report.seconds["resample"] = time.perf_counter() - start
-    for d in dirs:
-        face = read_face_layer(d / resample.LAYER_NAME)
-        report.subjects[d.name] = {"filled_percent": 100.0 * face.filled.mean(),
-                                   "sex": (face.subject or {}).get("sex", "unknown")}
-
-    start = time.perf_counter()
-    model = pca.build_model(project, pca_config)
-    pca.write_model_layer(project / pca.LAYER_NAME, model)
-    report.seconds["pca"] = time.perf_counter() - start
-    tick("pca", "model.usdc")
-    report.model = {"faces": model.n_subjects, "shape_components": model.shape.n_components,
-                    "texture_components": model.texture.n_components,
-                    "shape_variance": float(model.shape.explained_variance_ratio.sum()),
-                    "texture_variance": float(model.texture.explained_variance_ratio.sum())}
-    return report
+    configs : stage name -> that stage's Config (missing: the defaults).
+    progress : ``progress(stage, item)`` after each subject (or the model) a stage handles.
+    """
+    configs = configs or {}
+    names = [stage.NAME for stage in STAGES]
+    if until is not None and until not in names:
+        raise ValueError(f"unknown stage {until!r} (stages: {', '.join(names)})")
+    reports = []
+    for stage in STAGES:
+        config = configs.get(stage.NAME, stage.Config())
+        tick = (lambda name: lambda item: progress(name, item))(stage.NAME) if progress else None
+        reports.append(stage.run(project, config, force=force, progress=tick))
+        if stage.NAME == until:
+            break
+    return reports

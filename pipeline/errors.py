@@ -36,3 +36,7 @@ class AssetError(FaceStimError):
 
 class ValidationError(FaceStimError):
     """A USD layer written by a stage does not validate."""
+
+
+class WriteError(FaceStimError):
+    """A file could not be written (full disk, permissions); the previous file is left in place."""

@@ -8,13 +8,13 @@ import pytest
 import pipeline.usd  # noqa: F401  (registers the schema plugin first)
 from pipeline.errors import InputError
 from pipeline.geometry.layout import GridLayout
-from pipeline.model.pca import fit_morphable_model
-from pipeline.model.synthesis import synthetic_training_faces
+from pipeline.model.pca import TrainingSet, fit_morphable_model
 from pipeline.usd import model_layer
 from pipeline.usd.model_layer import read_model_layer, write_model_layer
 from pipeline.usd.plugin import MODEL_API, RESAMPLE_API
 from pipeline.usd.validate import validation_errors
 from pxr import Usd, UsdGeom, UsdSkel, Vt
+from tests.synthetic_faces import synthetic_training_faces
 
 SMALL = GridLayout(2, 3, 6, 5)
 
@@ -22,8 +22,9 @@ SMALL = GridLayout(2, 3, 6, 5)
 @pytest.fixture(scope="module")
 def model():
     points, colors, subjects, sex, age = synthetic_training_faces(SMALL, 4, 4, seed=1)
-    return fit_morphable_model(points, colors, SMALL, subjects, sex, age, variance=0.98,
-                               lattice_names=("a",), lattice_points=[[1.0, 2.0, 3.0]])
+    training = TrainingSet(points, colors, SMALL, subjects, sex, age, lattice_names=("a",),
+                           lattice_points=[[1.0, 2.0, 3.0]])
+    return fit_morphable_model(training, variance=0.98)
 
 
 @pytest.fixture(scope="module")
@@ -76,6 +77,23 @@ def test_prims_schemas_and_metadata(model, written):
                                model.texture.mean, atol=1e-6)
 
 
+def test_blend_shape_prims_are_named_as_their_tokens(tmp_path):
+    # Blender (5.0.1) names shape keys after skel:blendShapes; the prims must carry the same names
+    points, colors, subjects, sex, age = synthetic_training_faces(SMALL, 3, 3, seed=7)
+    small = fit_morphable_model(TrainingSet(points, colors, SMALL, subjects, sex, age), variance=0.98)
+    stage = Usd.Stage.Open(str(write_model_layer(tmp_path / "model.usdc", small)))
+    binding = UsdSkel.BindingAPI(stage.GetPrimAtPath(model_layer.FACE))
+    tokens = [str(t) for t in binding.GetBlendShapesAttr().Get()]
+    targets = binding.GetBlendShapeTargetsRel().GetTargets()
+    assert len(tokens) == len(targets) == small.shape.n_components >= 2
+    for i, (token, target) in enumerate(zip(tokens, targets)):
+        assert token == model_layer.shape_token(i) == f"shapePC{i + 1:03d}"
+        assert target == model_layer.FACE.AppendChild(token)
+        assert stage.GetPrimAtPath(target).IsA(UsdSkel.BlendShape)
+    shapes = [p.GetName() for p in stage.GetPrimAtPath(model_layer.FACE).GetChildren() if p.IsA(UsdSkel.BlendShape)]
+    assert shapes == tokens
+
+
 def test_blend_shapes_are_sigma_times_components_and_bound(model, written):
     stage = Usd.Stage.Open(str(written))
     face = stage.GetPrimAtPath(model_layer.FACE)
@@ -84,7 +102,7 @@ def test_blend_shapes_are_sigma_times_components_and_bound(model, written):
     tokens = [f"shapePC{j + 1:03d}" for j in range(k)]
     assert list(binding.GetBlendShapesAttr().Get()) == tokens
     targets = binding.GetBlendShapeTargetsRel().GetTargets()
-    assert [t.name for t in targets] == [f"ShapePC{j + 1:03d}" for j in range(k)]
+    assert [t.name for t in targets] == tokens
     for j, target in enumerate(targets):
         offsets = np.asarray(UsdSkel.BlendShape(stage.GetPrimAtPath(target)).GetOffsetsAttr().Get())
         np.testing.assert_allclose(offsets.reshape(-1), model.shape.sigmas[j] * model.shape.components[j], atol=1e-5)

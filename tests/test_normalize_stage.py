@@ -10,7 +10,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.geometry.normalize import GENERIC_MOUTH_WIDTH_MM
-from pipeline.usd.normalize_layer import read_normalized_scan
+from pipeline.usd.normalize_layer import read_normalized_landmarks, read_normalized_scan
 from pipeline.usd.validate import validation_errors
 from tests.test_scan_stage import LANDMARKS, plane_scan
 
@@ -31,7 +31,10 @@ def test_normalize_layer_composes_and_validates(cohort_project):
         assert validation_errors(layer) == []
         text = layer.read_text()
         assert "./scan.usdc" in text and "xformOp:transform" in text and "FaceStimNormalizeAPI" in text
-        scan, lm, info = read_normalized_scan(layer)
+        record, params = read_normalized_scan(layer)
+        lm = record.landmarks
+        assert record.subject_id == sid and record.scan.units == "mm" and params["method"] == "paper"
+        np.testing.assert_allclose(read_normalized_landmarks(layer).array(), lm.array())
         assert np.linalg.norm(lm["mouth_corner_l"] - lm["mouth_corner_r"]) == pytest.approx(GENERIC_MOUTH_WIDTH_MM)
         assert lm["eye_outer_l"][0] > 0 > lm["eye_outer_r"][0]
         assert abs(lm["eye_outer_l"][2] - lm["eye_outer_r"][2]) < 1e-3

@@ -8,8 +8,10 @@ import pytest
 import pipeline.usd  # noqa: F401  (registers the schema plugin first)
 from pipeline.errors import InputError
 from pipeline.geometry.layout import GridLayout, ResampledFace
-from pipeline.model.pca import (choose_components, compactness, components_for, fit_morphable_model, fit_pca,
-                                gram_decomposition, leave_one_out_residuals, leave_one_out_rms)
+from pipeline.model.pca import (TrainingSet, choose_components, compactness, components_for, fit_morphable_model,
+                                fit_pca, gram_decomposition, leave_one_out_residuals, leave_one_out_rms)
+from pipeline.project import Project
+from pipeline.records import Subject
 from pipeline.stages import pca as pca_stage
 from pipeline.usd.resample_layer import write_face_layer
 
@@ -163,15 +165,16 @@ def test_morphable_model_fits_shape_and_texture_independently():
     rng = np.random.default_rng(6)
     points = rng.normal(size=(6, SMALL.n_points, 3)) * 3
     colors = rng.random((6, SMALL.n_points, 3))
-    model = fit_morphable_model(points, colors, SMALL, [f"s{i}" for i in range(6)], ["female", "male"] * 3,
-                                np.arange(6) + 20.0, n_components=2, texture_components=4)
+    training = TrainingSet(points, colors, SMALL, tuple(f"s{i}" for i in range(6)), ("female", "male") * 3,
+                           np.arange(6) + 20.0)
+    model = fit_morphable_model(training, n_components=2, texture_components=4)
     assert (model.shape.n_components, model.texture.n_components) == (2, 4)
     assert model.variance_kept == 0.0
     np.testing.assert_allclose(model.texture.mean, colors.reshape(6, -1).mean(0))
     alone = fit_pca(colors.reshape(6, -1), n_components=4)
     np.testing.assert_allclose(model.texture.components, alone.components)
     with pytest.raises(ValueError, match="sex must list 6"):
-        fit_morphable_model(points, colors, SMALL, list("abcdef"), ["woman"] * 6)
+        TrainingSet(points, colors, SMALL, tuple("abcdef"), ("woman",) * 6)
 
 
 # ----------------------------------------------------------------------------- the pca stage
@@ -184,20 +187,24 @@ def _face(subject_id: str, layout: GridLayout = SMALL, seed: int = 0, sex: str =
     return ResampledFace(base + rng.normal(0, 1, (layout.n_points, 3)),
                          rng.random((layout.n_points, 3)).astype(np.float32), np.zeros(layout.n_points, bool),
                          layout, subject_id, ["a", "b"], np.array([[0.0, 0, 0], [seed, 1, 2]]),
-                         {"sex": sex, "age_years": 20.0 + seed})
+                         Subject(sex=sex, age_years=20.0 + seed))
 
 
-def _project(tmp_path, count: int = 4):
+def _project(tmp_path, count: int = 4) -> Project:
+    project = Project(tmp_path)
     for i in range(count):
-        write_face_layer(tmp_path / "subjects" / f"s{i + 1:03d}" / "resample.usdc",
+        write_face_layer(project.resample_layer(f"s{i + 1:03d}"),
                          _face(f"s{i + 1:03d}", seed=i, sex="female" if i % 2 else "male"))
-    return tmp_path
+    return project
 
 
 def test_stage_writes_model_from_project(tmp_path):
     project = _project(tmp_path, 5)
-    path = pca_stage.run(project, pca_stage.Config(components=3))
-    assert path == project / "model.usdc" and path.is_file()
+    report = pca_stage.run(project, pca_stage.Config(components=3))
+    path = project.model_layer
+    assert report.stage == "pca" and report.written == ["model.usdc"] and report.up_to_date == []
+    assert path == tmp_path / "model.usdc" and path.is_file()
+    assert report.details["model.usdc"]["shape_components"] == 3
     from pipeline.usd.model_layer import read_model_layer
 
     model = read_model_layer(path)
@@ -218,21 +225,21 @@ def test_stage_needs_three_subjects(tmp_path):
 
 def test_stage_rejects_a_different_grid_size(tmp_path):
     project = _project(tmp_path, 3)
-    bad = project / "subjects" / "s004" / "resample.usdc"
+    bad = project.resample_layer("s004")
     write_face_layer(bad, _face("s004", GridLayout(2, 3, 6, 4), seed=9))
     with pytest.raises(InputError) as info:
         pca_stage.run(project)
     assert str(info.value) == (f"{bad}: layout 2 x 3 patches of 6 x 4 samples differs from 2 x 3 patches of 6 x 5 "
-                               f"samples of {project / 'subjects' / 's001' / 'resample.usdc'} (every face of a "
+                               f"samples of {project.resample_layer('s001')} (every face of a "
                                "model shares one layout)")
-    assert not (project / "model.usdc").exists()
+    assert not project.model_layer.exists()
 
 
 def test_stage_rejects_a_different_topology(tmp_path):
     from pxr import Usd, UsdGeom, Vt
 
     project = _project(tmp_path, 3)
-    bad = project / "subjects" / "s002" / "resample.usdc"
+    bad = project.resample_layer("s002")
     stage = Usd.Stage.Open(str(bad))
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Subject/Face"))
     indices = np.array(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)[:, [0, 2, 1]]   # flipped winding
@@ -248,13 +255,13 @@ def test_stage_rejects_nan(tmp_path):
     face = _face("s003", seed=5)
     face.points[7, 1] = np.nan
     face.points[9, 0] = np.inf
-    write_face_layer(project / "subjects" / "s003" / "resample.usdc", face)
+    write_face_layer(project.resample_layer("s003"), face)
     with pytest.raises(InputError, match=r"s003/resample.usdc: 2 vertices have non-finite points \(first: vertex 7\)"):
         pca_stage.run(project)
 
 
 def test_stage_config_messages():
-    with pytest.raises(InputError, match=r"variance share must be in \(0, 1\], got 1.2"):
+    with pytest.raises(ValueError, match=r"variance share must be in \(0, 1\], got 1.2"):
         pca_stage.Config(variance=1.2)
-    with pytest.raises(InputError, match="components count must be >= 1, got 0"):
+    with pytest.raises(ValueError, match="components count must be >= 1, got 0"):
         pca_stage.Config(components=0)

@@ -220,72 +220,91 @@ def test_a_lattice_off_the_scan_fails_naming_the_lattice_point():
 
 @pytest.fixture(scope="module")
 def cohort_project(tmp_path_factory):
-    from pipeline.assets.default_cohort import write_cohort
-    from pipeline.model.cohort import CohortConfig
+    from pipeline.cohort.subjects import CohortConfig
+    from pipeline.cohort.writer import write_cohort
+    from pipeline.project import Project
     from pipeline.stages import normalize, scan
 
     root = tmp_path_factory.mktemp("resample")
     write_cohort(root / "scans", CohortConfig(groups=(("female", 2), ("male", 1)), texture_size=256))
-    dirs = [layer.parent for layer in scan.run_folder(root / "scans", root / "p")]
-    for d in dirs:
-        normalize.run(d)
-    return root, dirs
+    project = Project(root / "p", scans=root / "scans")
+    assert scan.run(project).written == ["s001", "s002", "s003"]
+    assert normalize.run(project).written == ["s001", "s002", "s003"]
+    return root, project
+
+
+def _temporary_files(project) -> list[Path]:
+    """Staged layers left behind (pipeline.atomic names them .<stem>.<pid>.<hex8>.tmp<suffix>)."""
+    return list(project.root.rglob(".*.tmp*"))
 
 
 def test_stage_scan_normalize_resample_on_files(cohort_project):
+    from pipeline.project import NORMALIZE_LAYER
     from pipeline.stages import resample
     from pipeline.usd.resample_layer import read_face_layer
     from pipeline.usd.validate import validation_errors
 
-    root, dirs = cohort_project
-    written = resample.run_group(dirs)
-    assert written == [d / "resample.usdc" for d in dirs]
-    assert not list(root.glob("p/subjects/*/resample.staging.usdc"))
+    root, project = cohort_project
+    ids = project.subject_ids(NORMALIZE_LAYER)
+    report = resample.run(project)
+    assert report.written == ids == ["s001", "s002", "s003"] and report.up_to_date == []
+    written = [project.resample_layer(s) for s in ids]
+    assert not _temporary_files(project)
     for path in written:
         assert validation_errors(path) == []
         face = read_face_layer(path)
         assert face.points.shape == (90000, 3) and np.all(np.isfinite(face.points))
-        assert face.subject_id == path.parent.name and face.subject["sex"] in ("female", "male")
+        assert face.subject_id == path.parent.name and face.subject.sex in ("female", "male")
+        assert report.details[face.subject_id]["sex"] == face.subject.sex
         assert face.lattice_names == list(LATTICE_NAMES) and face.lattice_points.shape == (42, 3)
         assert face.filled.mean() < 0.05
         assert abs(np.median(face.points[:, 2])) < 40  # the face around the normalised origin
     # one subject alone, on its own lattice
-    own = read_face_layer(resample.run(dirs[0]))
-    assert np.abs(own.points[:, :2]).max() < 150 and validation_errors(dirs[0] / "resample.usdc") == []
+    alone = resample.run(project, resample.Config(group_warp=False), subjects=["s001"])
+    assert alone.written == ["s001"]
+    own = read_face_layer(project.resample_layer("s001"))
+    assert np.abs(own.points[:, :2]).max() < 150 and validation_errors(project.resample_layer("s001")) == []
 
 
 def test_stage_errors_name_the_layer(cohort_project, tmp_path):
+    from pipeline.project import Project
     from pipeline.stages import resample
 
-    _, dirs = cohort_project
+    _, project = cohort_project
     with pytest.raises(InputError, match=r"normalize\.usda: no normalisation layer \(run `facestim normalize` first\)"):
-        resample.run(tmp_path)
-    before = {d: (d / "resample.usdc").stat().st_mtime_ns for d in dirs if (d / "resample.usdc").exists()}
+        resample.compute(tmp_path / "normalize.usda")
+    with pytest.raises(InputError, match=r"subjects: no subjects with normalize\.usda "
+                                         r"\(run `facestim normalize` first\)"):
+        resample.run(Project(tmp_path))
+    ids = project.subject_ids("normalize.usda")
+    before = {s: project.resample_layer(s).stat().st_mtime_ns for s in ids if project.resample_layer(s).exists()}
     with pytest.raises(InputError) as info:
-        resample.run_group(dirs, resample.Config(max_filled_fraction=0.0))
+        resample.run(project, resample.Config(max_filled_fraction=0.0))
     text = str(info.value)
-    assert text.startswith(str(dirs[0] / "normalize.usda") + ": s001: ") and "(limit 0 %)" in text
+    assert text.startswith(str(project.normalize_layer("s001")) + ": s001: ") and "(limit 0 %)" in text
     assert "\n" not in text
-    assert {d: (d / "resample.usdc").stat().st_mtime_ns for d in before} == before  # nothing changed
-    assert not any((d / "resample.staging.usdc").exists() for d in dirs)
-    with pytest.raises(InputError, match="max_filled_fraction is 2"):
+    assert {s: project.resample_layer(s).stat().st_mtime_ns for s in before} == before  # nothing changed
+    assert not _temporary_files(project)
+    with pytest.raises(ValueError, match=r"max filled share is 200 %; it must be in \[0, 100\] %"):
         resample.Config(max_filled_fraction=2)
 
 
 def test_lattice_figure(cohort_project, tmp_path):
     from PIL import Image
 
+    from pipeline.render.lattice import lattice_figure
     from pipeline.stages import resample
 
-    _, dirs = cohort_project
-    face = resample.compute(dirs[0])
-    path = resample.lattice_figure(face, tmp_path / "lattice.png")
+    _, project = cohort_project
+    face = resample.compute(project.normalize_layer("s001"))
+    path = lattice_figure(face, tmp_path / "lattice.png")
     assert path.stat().st_size < 300_000
     with Image.open(path) as img:
         assert img.size[0] > img.size[1] > 500
 
 
 def test_lee_perry_smith_through_scan_normalize_resample(shared_data, tmp_path):
+    from pipeline.project import Project
     from pipeline.stages import normalize, resample, scan
     from pipeline.usd.resample_layer import read_face_layer
     from pipeline.usd.validate import validation_errors
@@ -296,9 +315,12 @@ def test_lee_perry_smith_through_scan_normalize_resample(shared_data, tmp_path):
     for name in ("LeePerrySmith.obj", "LeePerrySmith.mtl", "Map-COL.jpg"):
         os.symlink(src / name, scans / name)
     shutil.copy(Path(__file__).parent / "data" / "lee_perry_smith.pp", scans / "LeePerrySmith.pp")
-    (layer,) = scan.run_folder(scans, tmp_path / "p")
-    normalize.run(layer.parent)
-    path = resample.run(layer.parent)
+    project = Project(tmp_path / "p", scans=scans)
+    (subject_id,) = scan.run(project).written
+    normalize.run(project)
+    # on its own lattice (the paper's method), as a single subject is resampled without a group
+    assert resample.run(project, resample.Config(group_warp=False)).written == [subject_id]
+    path = project.resample_layer(subject_id)
     assert validation_errors(path) == []
     face = read_face_layer(path)
     assert face.filled.mean() < 0.01 and np.all(np.isfinite(face.points))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
-from pipeline.geometry.rangefinder import RangeFinderConfig, scan_mesh
+from pipeline.cohort.rangefinder import RangeFinderConfig, scan_mesh
 from pipeline.geometry.surface import distance_to_surface, triangulate_grid
 from pipeline.io.ply import write_ply
 from pipeline.usd.scan_layer import read_scan_layer
@@ -38,8 +38,14 @@ def run_cli(*args) -> int:
 
 
 def nothing_written(project) -> bool:
+    """No layer (nor a temporary file of one) and no subject folder the failed run created."""
     subjects = project / "subjects"
-    return not subjects.exists() or not any(subjects.rglob("*.usd*"))
+    return not subjects.exists() or not any(subjects.iterdir())
+
+
+def no_temporary_files(project) -> bool:
+    """No staged layer left behind (pipeline.atomic names them .<stem>.<pid>.<hex8>.tmp<suffix>)."""
+    return not project.exists() or not list(project.rglob(".*.tmp*"))
 
 
 def test_range_grid_imports_and_validates(tmp_path):
@@ -47,18 +53,19 @@ def test_range_grid_imports_and_validates(tmp_path):
     assert run_cli("scan", tmp_path / "scans", "--project", tmp_path / "p") == 0
     layer = tmp_path / "p/subjects/s01/scan.usdc"
     assert validation_errors(layer) == []
-    scan, landmarks, source, info = read_scan_layer(layer)
+    record = read_scan_layer(layer)
+    scan, landmarks = record.scan, record.landmarks
     assert scan.points.shape == (121 * 121, 3) and scan.grid_shape == (121, 121)
-    assert scan.has_color and scan.declared_units == "mm" and source == "manual"
-    assert np.allclose(landmarks["nose_tip"], 0) and info["subject_id"] == "s01"
-    assert len(info["source_sha256"]) == 64
-    assert not list((tmp_path / "p").glob(".scan-staging-*"))
+    assert scan.has_color and scan.declared_units == "mm" and landmarks.source == "manual"
+    assert np.allclose(landmarks["nose_tip"], 0) and record.subject_id == "s01"
+    assert len(record.source_sha256) == 64
+    assert no_temporary_files(tmp_path / "p")
 
 
 def test_scan_without_colour_is_accepted_with_grey(tmp_path, caplog):
     plane_scan(tmp_path / "scans", colours=False)
     assert run_cli("scan", tmp_path / "scans", "--project", tmp_path / "p") == 0
-    scan, *_ = read_scan_layer(tmp_path / "p/subjects/s01/scan.usdc")
+    scan = read_scan_layer(tmp_path / "p/subjects/s01/scan.usdc").scan
     assert not scan.has_color and np.allclose(scan.colors, 0.5)
     assert any("colour" in r.getMessage() for r in caplog.records)
 
@@ -102,7 +109,7 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, ki
     import re
     assert re.search(message, err[0]), err[0]
     assert nothing_written(tmp_path / "p")
-    assert not list((tmp_path / "p").glob(".scan-staging-*"))
+    assert no_temporary_files(tmp_path / "p")
 
 
 def test_unknown_units_limit_is_five_percent_of_face_width(tmp_path, capsys):
@@ -123,7 +130,7 @@ def test_unknown_units_limit_is_five_percent_of_face_width(tmp_path, capsys):
     lm["nose_tip"] = [0.0, 0.0, 0.05]
     (folder / "s01.json").write_text(json.dumps({"landmarks": lm}))
     assert run_cli("scan", scans, "--project", tmp_path / "p") == 0
-    scan, *_ = read_scan_layer(tmp_path / "p/subjects/s01/scan.usdc")
+    scan = read_scan_layer(tmp_path / "p/subjects/s01/scan.usdc").scan
     assert scan.declared_units == "unknown"
 
 
@@ -155,11 +162,12 @@ def test_demo_builds_a_model_and_its_scan_landmarks_lie_on_the_surface(tmp_path)
         p.name for p in (project / "figures").glob("*.png")}
     for layer in sorted((tmp_path / "p/subjects").glob("*/scan.usdc")):
         assert validation_errors(layer) == []
-        scan, landmarks, source, info = read_scan_layer(layer)
-        assert source == "virtual" and info["subject"]["sex"] in ("female", "male")
-        assert 20 <= info["subject"]["age_years"] <= 29
+        record = read_scan_layer(layer)
+        scan, landmarks = record.scan, record.landmarks
+        assert landmarks.source == "virtual" and record.subject.sex in ("female", "male")
+        assert 20 <= record.subject.age_years <= 29
         tris = triangulate_grid(scan.grid_index, scan.grid_shape, scan.points)
-        names = sorted(landmarks)
+        names = landmarks.names
         d = distance_to_surface(np.array([landmarks[n] for n in names]), scan.points, tris)
         assert d.max() <= 1.0, names[int(np.argmax(d))]
         assert len(names) >= 25
@@ -176,14 +184,15 @@ def test_real_head_scan_imports_flagged_unknown_units(tmp_path, shared_data):
     assert run_cli("scan", scans, "--project", tmp_path / "p") == 0
     layer = tmp_path / "p/subjects/lps/scan.usdc"
     assert validation_errors(layer) == []
-    scan, landmarks, source, info = read_scan_layer(layer)
+    record = read_scan_layer(layer)
+    scan, landmarks = record.scan, record.landmarks
     assert scan.declared_units == "unknown" and scan.faces is not None and scan.has_color
-    assert source == "manual" and len(landmarks) == 12
+    assert landmarks.source == "manual" and len(landmarks) == 12
 
 
 def test_ict_identity_scans_and_imports(tmp_path, shared_data):
-    from pipeline.assets.default_cohort import write_virtual_scan
     from pipeline.assets.ict import identity, load_face_kit
+    from pipeline.cohort.writer import write_virtual_scan
 
     mesh, landmarks, _ = identity(load_face_kit(shared_data / "ict-facekit-light"), seed=5)
     scan = scan_mesh(mesh, landmarks, RangeFinderConfig(), seed=5)
@@ -191,8 +200,8 @@ def test_ict_identity_scans_and_imports(tmp_path, shared_data):
     assert run_cli("scan", tmp_path / "scans", "--project", tmp_path / "p") == 0
     layer = tmp_path / "p/subjects/ict05/scan.usdc"
     assert validation_errors(layer) == []
-    _, stored, _, _ = read_scan_layer(layer)
-    assert {"eye_outer_r", "mouth_corner_l", "ibug:0", "ibug:62"} <= set(stored)
+    stored = read_scan_layer(layer).landmarks
+    assert {"eye_outer_r", "mouth_corner_l", "ibug:0", "ibug:62"} <= set(stored.names)
 
 
 def test_clicks_lie_on_the_surface_the_scan_stage_checks(makehuman):
@@ -200,8 +209,8 @@ def test_clicks_lie_on_the_surface_the_scan_stage_checks(makehuman):
     mouth contour in a grazing dropout; its click must land on the full-grid triangulation
     (a triangulation of only the points near the landmark once kept a bridging triangle 44 mm
     off the surface)."""
-    from pipeline.assets.default_cohort import scan_seed
-    from pipeline.model.cohort import CohortConfig, generate_subject
+    from pipeline.cohort.subjects import CohortConfig, generate_subject
+    from pipeline.cohort.writer import scan_seed
 
     subject = generate_subject(makehuman, CohortConfig(), 25)
     scan = scan_mesh(subject.mesh, subject.landmarks, RangeFinderConfig(), scan_seed(0, 25))

@@ -10,32 +10,35 @@ import pipeline.usd  # noqa: F401  (registers the schema plugin first)
 from pipeline.errors import InputError
 from pipeline.geometry.layout import GridLayout, ResampledFace
 from pipeline.model import synthesis
-from pipeline.model.pca import fit_morphable_model
+from pipeline.model.pca import TrainingSet, fit_morphable_model
 from pipeline.model.synthesis import Coefficients
+from pipeline.project import Project
+from pipeline.records import Subject
 from pipeline.stages import face as face_stage
 from pipeline.stages import pca as pca_stage
 from pipeline.usd.resample_layer import read_face_layer, write_face_layer
+from tests.synthetic_faces import synthetic_training_faces, write_synthetic_subjects
 
 SMALL = GridLayout(2, 3, 6, 5)
 
 
 @pytest.fixture(scope="module")
 def data():
-    return synthesis.synthetic_training_faces(SMALL, 5, 5, seed=2)
+    return synthetic_training_faces(SMALL, 5, 5, seed=2)
 
 
 @pytest.fixture(scope="module")
 def full_model(data):
     points, colors, subjects, sex, age = data
-    return fit_morphable_model(points, colors, SMALL, subjects, sex, age, variance=None)
+    return fit_morphable_model(TrainingSet(points, colors, SMALL, subjects, sex, age), variance=None)
 
 
 @pytest.fixture(scope="module")
 def project(tmp_path_factory):
     """A project with 10 stand-in subjects (5 women, 5 men) and a model keeping every component."""
     root = tmp_path_factory.mktemp("project")
-    pca_stage.write_synthetic_subjects(root, SMALL, 5, 5, seed=2)
-    pca_stage.run(root, pca_stage.Config(components=99))
+    write_synthetic_subjects(root, SMALL, 5, 5, seed=2)
+    pca_stage.run(Project(root), pca_stage.Config(components=99))
     return root
 
 
@@ -98,7 +101,8 @@ def test_regression_recovers_a_planted_sex_and_age_effect():
     points = (base + male[:, None, None] * sex_effect + (age - 40)[:, None, None] * age_effect
               + identity.reshape(m, n, 3) + rng.normal(0, 0.01, (m, n, 3)))
     colors = rng.random((m, n, 3))
-    model = fit_morphable_model(points, colors, SMALL, [f"s{i}" for i in range(m)], sex, age, variance=None)
+    model = fit_morphable_model(TrainingSet(points, colors, SMALL, tuple(f"s{i}" for i in range(m)), tuple(sex), age),
+                                variance=None)
     regression = synthesis.fit_attributes(model)
     assert regression.attributes == ("sex", "age") and len(regression.rows) == m
     mean_points, _ = model.mean_face()
@@ -118,15 +122,17 @@ def test_regression_recovers_a_planted_sex_and_age_effect():
 def test_regression_drops_constant_and_unknown_attributes(full_model):
     regression = synthesis.fit_attributes(full_model)
     assert regression.attributes == ("sex", "age")
-    young = fit_morphable_model(np.random.default_rng(1).normal(size=(6, SMALL.n_points, 3)),
-                                np.random.default_rng(2).random((6, SMALL.n_points, 3)), SMALL,
-                                list("abcdef"), ["female"] * 6, [20, 21, 22, 23, -1, 25], variance=None)
+    young = fit_morphable_model(TrainingSet(np.random.default_rng(1).normal(size=(6, SMALL.n_points, 3)),
+                                            np.random.default_rng(2).random((6, SMALL.n_points, 3)), SMALL,
+                                            tuple("abcdef"), ("female",) * 6, [20, 21, 22, 23, -1, 25]),
+                                variance=None)
     regression = synthesis.fit_attributes(young)
     assert regression.attributes == ("age",) and list(regression.rows) == [0, 1, 2, 3, 5]
     with pytest.raises(ValueError, match="no sex direction: sex does not vary"):
         regression.direction("sex")
-    unknown = fit_morphable_model(np.random.default_rng(1).normal(size=(4, SMALL.n_points, 3)),
-                                  np.random.default_rng(2).random((4, SMALL.n_points, 3)), SMALL, list("abcd"))
+    unknown = fit_morphable_model(TrainingSet(np.random.default_rng(1).normal(size=(4, SMALL.n_points, 3)),
+                                              np.random.default_rng(2).random((4, SMALL.n_points, 3)), SMALL,
+                                              tuple("abcd")))
     with pytest.raises(ValueError, match="no attribute direction can be learnt"):
         synthesis.fit_attributes(unknown)
 
@@ -149,7 +155,8 @@ def test_random_faces_have_the_radius_and_are_deterministic(full_model):
 
 def test_projection_of_training_and_held_out_faces(data):
     points, colors, subjects, sex, age = data
-    model = fit_morphable_model(points[1:], colors[1:], SMALL, subjects[1:], sex[1:], age[1:], variance=None)
+    model = fit_morphable_model(TrainingSet(points[1:], colors[1:], SMALL, subjects[1:], sex[1:], age[1:]),
+                                variance=None)
     train = synthesis.project(model, points[4], colors[4])
     assert train.shape_rms_mm < 1e-6 and train.texture_rms < 1e-6
     np.testing.assert_allclose(train.coefficients.shape, model.shape.coefficients[3], atol=1e-8)
@@ -178,13 +185,13 @@ def test_stage_average_writes_the_mean_face(project):
     np.testing.assert_allclose(face.points, np.mean([f.points for f in training], 0), atol=1e-4)
     np.testing.assert_allclose(face.colors, np.mean([f.colors for f in training], 0), atol=1e-5)
     assert face.layout == SMALL and not face.filled.any() and face.lattice_names == []
-    assert face.subject["sex"] == "female"
-    assert face.subject["generator"].startswith("facestim ") and "average of 5 female subjects" in \
-        face.subject["generator"]
-    assert face.subject["age_years"] == pytest.approx(np.mean([f.subject["age_years"] for f in training]), abs=1e-4)
+    assert face.subject.sex == "female"
+    assert face.subject.generator.startswith("facestim ") and "average of 5 female subjects" in \
+        face.subject.generator
+    assert face.subject.age_years == pytest.approx(np.mean([f.subject.age_years for f in training]), abs=1e-4)
     ids = face_stage.average(project, "pair", subjects=["s002", "s009"])
     assert "average of 2 subjects (s002, s009)" in ids.description
-    assert read_face_layer(ids.path).subject["sex"] == "unknown"
+    assert read_face_layer(ids.path).subject.sex == "unknown"
 
 
 def test_stage_caricature_random_coefficients_attribute(project):
@@ -197,7 +204,7 @@ def test_stage_caricature_random_coefficients_attribute(project):
     r1 = face_stage.random_face(project, "r1", 2.0, 5)
     r2 = face_stage.random_face(project, "r2", 2.0, 5)
     assert r1.coefficients.radius == pytest.approx((2.0, 2.0))
-    assert read_face_layer(r1.path).subject["seed"] == 5
+    assert read_face_layer(r1.path).subject.seed == 5
     np.testing.assert_array_equal(read_face_layer(r1.path).points, read_face_layer(r2.path).points)
 
     parts = face_stage.parse_coefficients("shape=0.5,-1.2; texture=1")
@@ -207,11 +214,11 @@ def test_stage_caricature_random_coefficients_attribute(project):
 
     older = face_stage.attribute(project, "older", *face_stage.parse_attribute("age=+10"), "s001")
     subject = read_face_layer(older.path).subject
-    assert subject["age_years"] == pytest.approx(read_face_layer(
-        project / "subjects" / "s001" / "resample.usdc").subject["age_years"] + 10, abs=1e-4)
+    assert subject.age_years == pytest.approx(read_face_layer(
+        project / "subjects" / "s001" / "resample.usdc").subject.age_years + 10, abs=1e-4)
     assert "s001 moved +10 years along the age direction" in older.description
     male = face_stage.attribute(project, "male", *face_stage.parse_attribute("sex=1"), "s001")
-    assert read_face_layer(male.path).subject["sex"] == "male" and "moved +1 along the sex" in male.description
+    assert read_face_layer(male.path).subject.sex == "male" and "moved +1 along the sex" in male.description
     still = face_stage.attribute(project, "still", *face_stage.parse_attribute("sex=male"), "s008")
     np.testing.assert_allclose(still.coefficients.shape, face_stage.load_model(project).shape.coefficients[7],
                                atol=1e-12)
@@ -226,7 +233,7 @@ def test_stage_projects_a_scan(project, tmp_path):
     new = write_face_layer(tmp_path / "new" / "resample.usdc", bumped)
     held = face_stage.project_scan(project, "proj-new", new)
     assert held.shape_rms_mm > 0.1
-    assert f"projection of {new} into the model" in read_face_layer(held.path).subject["generator"]
+    assert f"projection of {new} into the model" in read_face_layer(held.path).subject.generator
     car = face_stage.caricature(project, "car-new", 1.2, new)
     assert car.description.startswith(f"caricature x1.2 of {new}")
 
@@ -259,7 +266,7 @@ def test_stage_messages(project, tmp_path):
 def test_cli_pca_face_figures(tmp_path, capsys):
     from pipeline.cli import main
 
-    pca_stage.write_synthetic_subjects(tmp_path, SMALL, 3, 3, seed=4)
+    write_synthetic_subjects(tmp_path, SMALL, 3, 3, seed=4)
     assert main(["-q", "pca", "--project", str(tmp_path), "--components", "3"]) == 0
     assert face_stage.load_model(tmp_path).shape.n_components == 3
     assert main(["-q", "face", "--project", str(tmp_path), "--name", "men", "--average", "--sex", "male"]) == 0
@@ -270,7 +277,8 @@ def test_cli_pca_face_figures(tmp_path, capsys):
     assert out.startswith(f"{scan}: reconstruction error ") and "mm RMS (shape)" in out
     assert main(["-q", "face", "--project", str(tmp_path), "--name", "x", "--random", "--radius", "2",
                  "--of", "s001"]) == 2
-    assert capsys.readouterr().err == "facestim: error: --of does not apply to --random\n"
+    # the Config check, prefixed by the CLI with the options it belongs to
+    assert capsys.readouterr().err == "facestim: error: face options: --of does not apply to --random\n"
     assert main(["-q", "face", "--project", str(tmp_path), "--name", "x", "--attribute", "age=30",
                  "--from", "s001"]) == 0
     assert main(["-q", "figures", "--project", str(tmp_path), "--out", str(tmp_path / "fig"), "--size", "48"]) == 0

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 import pipeline.usd  # noqa: F401  (registers the schema plugin first)
-from pipeline.errors import InputError, ValidationError
+from pipeline.errors import InputError, ValidationError, WriteError
 from pipeline.geometry.mesh import ScanData
+from pipeline.records import Landmarks, ScanRecord, Subject
 from pipeline.usd import convert, layers, paths
 from pipeline.usd.layers import add_sublayer, new_stage, open_stage, save_stage, set_default_prim
 from pipeline.usd.scan_layer import POINT_WIDTH_MM, read_scan_layer, write_scan_layer
@@ -50,8 +51,14 @@ LANDMARKS = {
     "eye_outer_r": np.array([-4.0, 3.0, 0.5]),
     "mouth_corner_l": np.array([3.0, -2.0, 1.0]),
 }
-SUBJECT = {"sex": "female", "age_years": 31.5, "ethnicity": "asian 1.00", "seed": 7,
-           "generator": "facestim cohort 0.1.0 / MakeHuman hm08 (anny 0.6.2)"}
+SUBJECT = Subject(sex="female", age_years=31.5, ethnicity="asian 1.00", seed=7,
+                  generator="facestim cohort 0.1.0 / MakeHuman hm08 (anny 0.6.2)")
+
+
+def _record(scan: ScanData, source: str = "manual", subject_id: str = "s001", subject: Subject | None = None,
+            source_sha256: str = "", landmarks=None) -> ScanRecord:
+    return ScanRecord(subject_id, scan, Landmarks(LANDMARKS if landmarks is None else landmarks, source),
+                      subject=subject, source_sha256=source_sha256)
 
 
 def _write_text(path: Path, text: str) -> Path:
@@ -133,8 +140,9 @@ def test_failed_save_leaves_nothing_behind(tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(layers, "_export", broken_export)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(WriteError, match=r"scan\.usdc: cannot write the file: disk full$") as info:
         save_stage(_stage_with("Subject"), tmp_path / "scan.usdc")
+    assert "\n" not in str(info.value) and info.value.path == str(tmp_path / "scan.usdc")
     assert list(tmp_path.iterdir()) == []
 
 
@@ -242,10 +250,10 @@ def test_validator_accepts_a_clean_layer(tmp_path):
 @pytest.mark.parametrize("kind", ["points", "range", "mesh"])
 def test_scan_layer_roundtrip(tmp_path, kind):
     scan = _scan(kind)
-    path = write_scan_layer(tmp_path / "scan.usdc", scan, LANDMARKS, "virtual", "s001",
-                            subject=SUBJECT, source_sha256="ab" * 32)
+    path = write_scan_layer(tmp_path / "scan.usdc", _record(scan, "virtual", subject=SUBJECT, source_sha256="ab" * 32))
     assert validation_errors(path) == []
-    back, landmarks, source, info = read_scan_layer(path)
+    record = read_scan_layer(path)
+    back, landmarks = record.scan, record.landmarks
 
     np.testing.assert_array_equal(back.points, scan.points.astype(np.float32).astype(np.float64))
     np.testing.assert_array_equal(back.colors, scan.colors)
@@ -261,15 +269,16 @@ def test_scan_layer_roundtrip(tmp_path, kind):
         assert back.grid_index is None and back.grid_shape is None
     assert (back.has_color, back.device, back.notes) == (True, scan.device, scan.notes)
     assert (back.units, back.declared_units) == ("mm", "mm")
-    assert sorted(landmarks) == sorted(LANDMARKS)
+    assert isinstance(landmarks, Landmarks) and landmarks.names == sorted(LANDMARKS)
     for name, value in LANDMARKS.items():
         np.testing.assert_array_equal(landmarks[name], value)
-    assert source == "virtual"
-    assert info == {"subject_id": "s001", "source_sha256": "ab" * 32, "source_file": "", "subject": SUBJECT}
+    assert landmarks.source == "virtual"
+    assert (record.subject_id, record.source_sha256, record.source_file, record.subject) == \
+        ("s001", "ab" * 32, "", SUBJECT)
 
 
 def test_scan_layer_prims_and_schemas(tmp_path):
-    path = write_scan_layer(tmp_path / "scan.usdc", _scan("range"), LANDMARKS, "manual", "s001", subject=SUBJECT)
+    path = write_scan_layer(tmp_path / "scan.usdc", _record(_scan("range"), "manual", subject=SUBJECT))
     stage = open_stage(path)
     root, prim = stage.GetPrimAtPath(paths.SUBJECT), stage.GetPrimAtPath(paths.SCAN)
     assert stage.GetDefaultPrim() == root and root.IsA(UsdGeom.Xform) and root.HasAPI("FaceStimSubjectAPI")
@@ -287,19 +296,19 @@ def test_scan_layer_prims_and_schemas(tmp_path):
 
 
 def test_mesh_scan_is_an_unsubdivided_triangle_mesh(tmp_path):
-    path = write_scan_layer(tmp_path / "scan.usdc", _scan("mesh"), LANDMARKS, "manual", "s001")
+    path = write_scan_layer(tmp_path / "scan.usdc", _record(_scan("mesh")))
     stage = open_stage(path)
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath(paths.SCAN))
     assert mesh and mesh.GetSubdivisionSchemeAttr().Get() == UsdGeom.Tokens.none
     assert set(mesh.GetFaceVertexCountsAttr().Get()) == {3}
     assert not stage.GetPrimAtPath(paths.SUBJECT).HasAPI("FaceStimSubjectAPI")
-    assert read_scan_layer(path)[3]["subject"] is None
+    assert read_scan_layer(path).subject is None
 
 
 def test_unknown_units_and_grey_scans_roundtrip(tmp_path):
     scan = _scan("points")
     scan.units, scan.declared_units, scan.has_color = "unknown", "unknown", False
-    back = read_scan_layer(write_scan_layer(tmp_path / "scan.usdc", scan, LANDMARKS, "manual", "s1"))[0]
+    back = read_scan_layer(write_scan_layer(tmp_path / "scan.usdc", _record(scan, subject_id="s1"))).scan
     assert (back.units, back.declared_units, back.has_color) == ("unknown", "unknown", False)
 
 
@@ -308,18 +317,20 @@ def test_source_file_is_recorded_as_an_absolute_path(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     scan = _scan("points")
     scan.source = Path("raw.ply")
-    path = write_scan_layer(tmp_path / "scan.usdc", scan, LANDMARKS, "manual", "s1")
+    path = write_scan_layer(tmp_path / "scan.usdc", _record(scan, subject_id="s1"))
     (tmp_path / "raw.ply").unlink()  # provenance, not a dependency: still valid
     assert validation_errors(path) == []
-    assert read_scan_layer(path)[3]["source_file"] == str((tmp_path / "raw.ply").resolve())
+    record = read_scan_layer(path)
+    assert record.source_file == str((tmp_path / "raw.ply").resolve())
+    assert record.scan.source == (tmp_path / "raw.ply").resolve()
 
 
 @pytest.mark.parametrize("kind", ["points", "mesh"])
 def test_scan_layer_is_byte_identical_when_written_twice(tmp_path, kind):
-    args = (_scan(kind), LANDMARKS, "virtual", "s001")
-    first = write_scan_layer(tmp_path / "a.usdc", *args, subject=SUBJECT).read_bytes()
-    second = write_scan_layer(tmp_path / "b.usdc", *args, subject=SUBJECT).read_bytes()
-    again = write_scan_layer(tmp_path / "a.usdc", *args, subject=SUBJECT).read_bytes()
+    record = _record(_scan(kind), "virtual", subject=SUBJECT)
+    first = write_scan_layer(tmp_path / "a.usdc", record).read_bytes()
+    second = write_scan_layer(tmp_path / "b.usdc", record).read_bytes()
+    again = write_scan_layer(tmp_path / "a.usdc", record).read_bytes()
     assert first == second == again
 
 
@@ -327,34 +338,45 @@ def test_scan_layer_is_byte_identical_across_processes(tmp_path):
     code = textwrap.dedent(f"""
         import sys
         sys.path.insert(0, {str(Path(__file__).parent)!r})
-        from test_usd import _scan, LANDMARKS, SUBJECT
+        from test_usd import _record, _scan, SUBJECT
         from pipeline.usd.scan_layer import write_scan_layer
-        write_scan_layer(sys.argv[1], _scan("range"), LANDMARKS, "virtual", "s001", subject=SUBJECT)
+        write_scan_layer(sys.argv[1], _record(_scan("range"), "virtual", subject=SUBJECT))
     """)
     subprocess.run([sys.executable, "-c", code, str(tmp_path / "child.usdc")], check=True)
-    here = write_scan_layer(tmp_path / "here.usdc", _scan("range"), LANDMARKS, "virtual", "s001", subject=SUBJECT)
+    here = write_scan_layer(tmp_path / "here.usdc", _record(_scan("range"), "virtual", subject=SUBJECT))
     assert (tmp_path / "child.usdc").read_bytes() == here.read_bytes()
 
 
+@pytest.mark.parametrize("make, error, message", [
+    (lambda: Landmarks(LANDMARKS, "guessed"), ValueError,
+     "^landmark source 'guessed' is not one of manual, virtual, automatic$"),
+    (lambda: Landmarks({"chin": np.array([0.0, np.nan, 0.0])}), ValueError,
+     "^landmark 'chin' must be 3 finite numbers, got "),
+    (lambda: Subject(height_cm=170), TypeError, "unexpected keyword argument 'height_cm'"),
+    (lambda: Subject(sex="f"), ValueError, "^subject sex 'f' is not one of female, male, unknown$"),
+])
+def test_scan_records_check_landmarks_and_subjects(make, error, message):
+    with pytest.raises(error, match=message):
+        make()
+
+
 @pytest.mark.parametrize("change, message", [
-    (lambda a: a.update(landmark_source="guessed"), "landmark source 'guessed' not one of"),
-    (lambda a: a.update(landmarks={"chin": np.array([0.0, np.nan, 0.0])}), "landmark 'chin' must be 3 finite numbers"),
-    (lambda a: a.update(subject={"height_cm": 170}), r"unknown subject key\(s\) \['height_cm'\]"),
-    (lambda a: a.update(subject={"sex": "f"}), "subject sex 'f' not one of"),
-    (lambda a: a["scan"].points.__setitem__((0, 0), np.inf), "scan points hold 1 non-finite rows"),
-    (lambda a: setattr(a["scan"], "colors", a["scan"].colors[:5]), r"scan colors must have shape \(60, 3\)"),
-    (lambda a: setattr(a["scan"], "declared_units", "furlong"), "declared units 'furlong' not one of"),
+    (lambda s: s.points.__setitem__((0, 0), np.inf), "scan points hold 1 non-finite rows"),
+    (lambda s: setattr(s, "colors", s.colors[:5]), r"scan colors must have shape \(60, 3\)"),
+    (lambda s: setattr(s, "declared_units", "furlong"), "declared units 'furlong' not one of"),
 ])
 def test_write_scan_layer_checks_inputs(tmp_path, change, message):
-    args = {"scan": _scan("points"), "landmarks": dict(LANDMARKS), "landmark_source": "manual", "subject": None}
-    change(args)
-    with pytest.raises(ValueError, match=message):
-        write_scan_layer(tmp_path / "scan.usdc", args["scan"], args["landmarks"], args["landmark_source"], "s1",
-                         subject=args["subject"])
+    scan = _scan("points")
+    scan.source = tmp_path / "raw.ply"
+    change(scan)
+    with pytest.raises(InputError, match=message) as info:
+        write_scan_layer(tmp_path / "out" / "scan.usdc", _record(scan, subject_id="s1"))
+    assert str(info.value).startswith(f"{tmp_path / 'raw.ply'}: ") and "\n" not in str(info.value)
     assert list(tmp_path.iterdir()) == []
 
 
 def test_read_scan_layer_rejects_other_layers(tmp_path):
     path = save_stage(_stage_with("Subject"), tmp_path / "empty.usdc")
-    with pytest.raises(ValueError, match=r"no /Subject/Scan prim with FaceStimScanAPI"):
+    with pytest.raises(InputError, match=r"empty\.usdc: no /Subject/Scan prim with FaceStimScanAPI "
+                                         r"\(not a scan layer\)"):
         read_scan_layer(path)

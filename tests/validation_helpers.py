@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.assets.ict import KIT_FILE, identity, load_face_kit
+from pipeline.cohort.rangefinder import RangeFinderConfig, RangeScan, scan_mesh
 from pipeline.geometry.lattice import LatticeRules
 from pipeline.geometry.layout import DEFAULT_LAYOUT, GridLayout
 from pipeline.geometry.mesh import ScanData, TexturedMesh
 from pipeline.geometry.normalize import normalization
-from pipeline.geometry.rangefinder import RangeFinderConfig, RangeScan, scan_mesh
 from pipeline.geometry.resample import ReferenceFace, Resampling, mean_reference, resample_scan
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -65,8 +65,9 @@ def scan_subject(mesh: TexturedMesh, landmarks: dict[str, np.ndarray], seed: int
 
 def resample_all(faces: list[ScannedFace], group_reference: bool = True, layout: GridLayout = DEFAULT_LAYOUT,
                  rules: LatticeRules = LatticeRules(), max_filled_fraction: float = 0.05, **kw) -> ReferenceFace | None:
-    """Resample every face in place, warping from the group's mean landmarks (the stage's
-    ``run_group``) or, with ``group_reference=False``, each on its own lattice. Returns the reference."""
+    """Resample every face in place, warping from the group's mean landmarks (as the resample
+    stage does with ``Config(group_warp=True)``, its default) or, with ``group_reference=False``,
+    each on its own lattice (``group_warp=False``). Returns the reference."""
     reference = mean_reference([f.landmarks for f in faces]) if group_reference else None
     for f in faces:
         f.resampling = resample_scan(f.scan, f.landmarks, layout, max_filled_fraction, f.subject_id, rules,
@@ -123,9 +124,9 @@ def cohort_subjects(makehuman, count: int = 20, seed: int = 0, texture_size: int
     """(scanned faces, reference vertices, reference faces, eye_face) for ``count`` default-cohort
     subjects (half women, half men), each scanned at its cohort scan seed. The reference geometry
     is the subjects' mean head (they share the hm08 template topology)."""
-    from pipeline.assets.default_cohort import scan_seed
-    from pipeline.model.cohort import CohortConfig, generate_subject
-    from pipeline.model.hm08_head import PART_SKIN, head_template
+    from pipeline.cohort.hm08_head import PART_SKIN, head_template
+    from pipeline.cohort.subjects import CohortConfig, generate_subject
+    from pipeline.cohort.writer import scan_seed
 
     config = CohortConfig(groups=(("female", count - count // 2), ("male", count // 2)),
                           texture_size=texture_size, seed=seed)

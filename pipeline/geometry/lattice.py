@@ -77,6 +77,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.geometry.landmarks import REQUIRED_LANDMARKS
 
 __all__ = [
     "ROW_LINES", "COLUMN_LINES", "LATTICE_NAMES", "REQUIRED", "LatticeRules", "Lattice",
@@ -86,7 +87,7 @@ __all__ = [
 ROW_LINES: tuple[str, ...] = ("forehead_top", "brow", "eye", "nose_base", "mouth", "chin")
 COLUMN_LINES: tuple[str, ...] = ("contour_r", "eye_outer_r", "eye_inner_r", "midline",
                                  "eye_inner_l", "eye_outer_l", "contour_l")
-REQUIRED: tuple[str, ...] = ("eye_outer_r", "eye_outer_l", "mouth_corner_r", "mouth_corner_l")
+REQUIRED: tuple[str, ...] = REQUIRED_LANDMARKS
 
 
 def lattice_name(row: int, col: int) -> str:

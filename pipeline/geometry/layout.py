@@ -17,6 +17,8 @@ from functools import cached_property
 
 import numpy as np
 
+from pipeline.records import Subject
+
 
 @dataclass(frozen=True)
 class GridLayout:
@@ -92,7 +94,7 @@ class ResampledFace:
     points : (n, 3) float64, mm, normalised frame; colors : (n, 3) float32 linear RGB
     filled : (n,) bool, True where no ray hit the scan and the point was interpolated
     lattice_names / lattice_points : the patch lattice used, (k,) names and (k, 3) mm
-    subject : metadata dict (sex, age_years, ethnicity, seed, generator) or None
+    subject : the subject's metadata (pipeline.records.Subject) or None when unknown
     """
 
     points: np.ndarray
@@ -102,4 +104,4 @@ class ResampledFace:
     subject_id: str
     lattice_names: list[str]
     lattice_points: np.ndarray
-    subject: dict | None = None
+    subject: Subject | None = None

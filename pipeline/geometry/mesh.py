@@ -114,6 +114,8 @@ class ScanData:
     grid_shape : (rows, cols) of that grid, else None
     units : 'mm' (converted) or 'unknown'
     declared_units : what the file or user declared: 'mm', 'cm', 'm', ... or 'unknown'
+    source_files : files read besides ``source`` (an OBJ's .mtl and texture, a range image's
+        depth and colour images), so a build notices when one of them changes
     """
 
     points: np.ndarray
@@ -127,3 +129,4 @@ class ScanData:
     declared_units: str = "mm"
     device: str = ""
     notes: list[str] = field(default_factory=list)
+    source_files: list[Path] = field(default_factory=list)

@@ -16,10 +16,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.geometry.landmarks import REQUIRED_LANDMARKS
+
 #: Mouth width |M_R M_L| of the generic expression model, mm: the MakeHuman hm08 base mesh
 #: (whose FACS targets the expression stage uses), measured between its mouth-corner vertices.
 GENERIC_MOUTH_WIDTH_MM = 49.32
-REFERENCE_POINTS = ("eye_outer_r", "eye_outer_l", "mouth_corner_r", "mouth_corner_l")
+REFERENCE_POINTS = REQUIRED_LANDMARKS  # the four points every scan must carry
 #: Reference triangles flatter than this (sine of the smallest angle) are degenerate.
 MIN_TRIANGLE_SINE = 0.05
 METHODS = ("paper", "rigid")

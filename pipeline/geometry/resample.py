@@ -52,19 +52,14 @@ from pipeline.geometry.layout import DEFAULT_LAYOUT, GridLayout
 from pipeline.geometry.mesh import ScanData
 from pipeline.geometry.raycast import RayCaster
 from pipeline.geometry.surface import triangulate_grid
+from pipeline.tolerances import MAX_FILLED_FRACTION, OFF_SCAN_DISTANCE_MM, OFF_SCAN_SPACINGS, STEP_MM
 
 __all__ = ["ResampleError", "Resampling", "ReferenceFace", "WarpRules", "LandmarkWarp", "mean_reference",
            "is_warp_control", "CHIN_JAW_POINTS", "sample_positions", "scan_triangles", "cloud_surface", "fill_harmonic",
            "patch_label", "resample_scan", "DEFAULT_MAX_FILLED_FRACTION", "STEP_MM", "OFF_SCAN_DISTANCE_MM"]
 
-#: Above this fraction of filled (no-hit) samples a resampling fails.
-DEFAULT_MAX_FILLED_FRACTION = 0.05
-#: A lattice point over a hole is off the scan when no scan point lies within this distance (mm,
-#: in x-y) or OFF_SCAN_SPACINGS x the scan's point spacing, whichever is larger.
-OFF_SCAN_DISTANCE_MM = 10.0
-OFF_SCAN_SPACINGS = 4.0
-#: Neighbouring samples whose depths differ by more than this (mm) lie on different surfaces.
-STEP_MM = 10.0
+#: Limits of a resampling, defined in pipeline.tolerances.
+DEFAULT_MAX_FILLED_FRACTION = MAX_FILLED_FRACTION
 #: The scan surface is built only over the samples' x-y bounding box grown by this (mm).
 CROP_MARGIN_MM = 15.0
 #: Rays start this far (mm) above the highest scan point.

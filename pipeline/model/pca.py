@@ -27,12 +27,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.geometry.layout import GridLayout
+from pipeline.records import SEXES
+from pipeline.tolerances import RANK_TOLERANCE
 
 #: Default share of the total variance the kept components must reach.
 DEFAULT_VARIANCE = 0.98
-#: Gram eigenvalues below this fraction of the largest are numerical zeros (rank deficiency:
-#: centred data of M faces have rank <= M - 1). Singular values below ~1e-6 of the largest.
-RANK_TOLERANCE = 1e-12
 
 
 @dataclass(frozen=True)
@@ -273,8 +272,42 @@ def leave_one_out_rms(data: np.ndarray, per: int = 1, max_components: int | None
 # ----------------------------------------------------------------------------- the morphable model
 
 
-#: Sexes a subject may have (as in FaceStimSubjectAPI).
-SEXES = ("female", "male", "unknown")
+@dataclass(frozen=True)
+class TrainingSet:
+    """M faces in one layout, the input of :func:`fit_morphable_model`.
+
+    points : (M, n, 3) float64, mm; colors : (M, n, 3) float64, linear RGB; layout : their layout;
+    subjects : M ids; sex : M of pipeline.records.SEXES (default unknown); age_years : (M,) float64
+    (-1 unknown); lattice_names / lattice_points : the faces' mean patch lattice, (k,) and (k, 3) mm.
+    """
+
+    points: np.ndarray
+    colors: np.ndarray
+    layout: GridLayout
+    subjects: tuple[str, ...]
+    sex: tuple[str, ...] | None = None
+    age_years: np.ndarray | None = None
+    lattice_names: tuple[str, ...] = ()
+    lattice_points: np.ndarray | None = None
+
+    def __post_init__(self):
+        points = np.asarray(self.points, np.float64)
+        colors = np.asarray(self.colors, np.float64)
+        m = len(self.subjects)
+        if points.shape[0] != m or colors.shape != points.shape or points.ndim != 3 or points.shape[2] != 3:
+            raise ValueError(f"points {points.shape} and colors {colors.shape} must both be ({m}, n, 3)")
+        sex = tuple(str(s) for s in (self.sex if self.sex is not None else ["unknown"] * m))
+        bad = [s for s in sex if s not in SEXES]
+        if bad or len(sex) != m:
+            raise ValueError(f"sex must list {m} of {SEXES}, got {bad[:1] or len(sex)}")
+        age = np.asarray(self.age_years if self.age_years is not None else np.full(m, -1.0), np.float64)
+        if age.shape != (m,):
+            raise ValueError(f"age_years must be ({m},), got {age.shape}")
+        lattice = np.zeros((0, 3)) if self.lattice_points is None else np.asarray(self.lattice_points, np.float64)
+        for name, value in (("points", points), ("colors", colors), ("subjects", tuple(str(s) for s in self.subjects)),
+                            ("sex", sex), ("age_years", age), ("lattice_names", tuple(self.lattice_names)),
+                            ("lattice_points", lattice.reshape(-1, 3))):
+            object.__setattr__(self, name, value)
 
 
 @dataclass(frozen=True)
@@ -320,36 +353,21 @@ class MorphableModel:
             raise ValueError(f"subject {subject_id!r} is not in the model (subjects: {shown})") from None
 
 
-def fit_morphable_model(points: np.ndarray, colors: np.ndarray, layout: GridLayout, subjects, sex=None, age_years=None,
-                        variance: float | None = DEFAULT_VARIANCE, n_components: int | None = None,
-                        texture_variance: float | None = None, texture_components: int | None = None,
-                        lattice_names=(), lattice_points=None) -> MorphableModel:
-    """Fit shape and texture PCA to M faces.
+def fit_morphable_model(training: TrainingSet, variance: float | None = DEFAULT_VARIANCE,
+                        n_components: int | None = None, texture_variance: float | None = None,
+                        texture_components: int | None = None) -> MorphableModel:
+    """Fit shape and texture PCA to the faces of ``training``.
 
-    points : (M, n, 3) float, mm; colors : (M, n, 3) float, linear RGB; subjects : M ids;
-    sex : M of SEXES (default unknown); age_years : (M,) (default -1). Components are chosen by
-    ``variance``/``n_components`` (see :func:`fit_pca`); ``texture_variance``/``texture_components``
-    override them for texture (default: the same rule). ``variance_kept`` records the shape rule
-    (0 for a fixed count). lattice_names / lattice_points : the training faces' mean patch lattice.
+    Components are chosen by ``variance``/``n_components`` (see :func:`fit_pca`);
+    ``texture_variance``/``texture_components`` override them for texture (default: the same
+    rule). ``variance_kept`` records the shape rule (0 for a fixed count).
     """
-    points = np.asarray(points, np.float64)
-    colors = np.asarray(colors, np.float64)
-    m = len(subjects)
-    if points.shape[0] != m or colors.shape != points.shape or points.ndim != 3 or points.shape[2] != 3:
-        raise ValueError(f"points {points.shape} and colors {colors.shape} must both be ({m}, n, 3)")
-    sex = tuple(str(s) for s in (sex if sex is not None else ["unknown"] * m))
-    bad = [s for s in sex if s not in SEXES]
-    if bad or len(sex) != m:
-        raise ValueError(f"sex must list {m} of {SEXES}, got {bad[:1] or len(sex)}")
-    age = np.asarray(age_years if age_years is not None else np.full(m, -1.0), np.float64)
-    if age.shape != (m,):
-        raise ValueError(f"age_years must be ({m},), got {age.shape}")
+    m = len(training.subjects)
     tex_rule = (texture_variance, texture_components)
     if tex_rule == (None, None):
         tex_rule = (variance, n_components)
-    shape = fit_pca(points.reshape(m, -1), variance, n_components)
-    texture = fit_pca(colors.reshape(m, -1), *tex_rule)
+    shape = fit_pca(training.points.reshape(m, -1), variance, n_components)
+    texture = fit_pca(training.colors.reshape(m, -1), *tex_rule)
     kept = 0.0 if n_components is not None else float(variance or 0.0)
-    lattice = np.zeros((0, 3)) if lattice_points is None else np.asarray(lattice_points, np.float64).reshape(-1, 3)
-    return MorphableModel(shape, texture, layout, tuple(str(s) for s in subjects), sex, age, kept,
-                          tuple(lattice_names), lattice)
+    return MorphableModel(shape, texture, training.layout, training.subjects, training.sex, training.age_years, kept,
+                          training.lattice_names, training.lattice_points)

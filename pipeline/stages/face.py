@@ -17,27 +17,92 @@ from __future__ import annotations
 
 import logging
 import os
-import re
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
 from pipeline import __version__
+from pipeline.config import flag_of, option
 from pipeline.errors import InputError
 from pipeline.geometry.layout import ResampledFace
 from pipeline.model import synthesis
 from pipeline.model.pca import MorphableModel
 from pipeline.model.synthesis import Coefficients
+from pipeline.project import MODEL_LAYER, Project
+from pipeline.provenance import Provenance, file_sha256
+from pipeline.records import Subject
 from pipeline.usd.model_layer import read_model_layer
 from pipeline.usd.resample_layer import read_face_layer, write_face_layer
 
 log = logging.getLogger(__name__)
 
-MODEL_LAYER = "model.usdc"
-FACES_DIR = "faces"
-LAYER_NAME = "face.usdc"
-_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+NAME = "face"
+#: The recipe's modes and the options each accepts (every other option must stay unset).
+MODES: dict[str, tuple[str, ...]] = {
+    "average": ("sex", "subjects"), "caricature": ("of", "relative_to"), "random": ("radius", "seed"),
+    "coefficients": (), "attribute": ("source",), "project_scan": (),
+}
+
+
+@dataclass(frozen=True)
+class Config:
+    """One synthesised face: exactly one mode (average ... project_scan) and that mode's options.
+    Coefficients, radii and factors are in SD units."""
+
+    average: bool = option(False, "average of the training subjects (--sex, --subjects)", mode=True)
+    caricature: float | None = option(None, "scale a face's deviation from a mean (1.5 caricature, 0.5 "
+                                            "anti-caricature; --of, --relative-to)", mode=True, metavar="FACTOR")
+    random: bool = option(False, "random face at --radius R from --seed S", mode=True)
+    coefficients: str | None = option(None, '"shape=0.5,-1.2;texture=0.3" (SD units)', mode=True, metavar="SPEC")
+    attribute: str | None = option(None, "move a face (--from) along a regression direction: age=+10 (change), "
+                                         "age=35 or sex=1 / sex=male (target)", mode=True, metavar="A=V")
+    project_scan: str | None = option(None, "project a resample.usdc into the model and write its "
+                                            "reconstruction; prints the error", mode=True, metavar="LAYER")
+    sex: Literal["female", "male"] | None = option(None, "--average: only this sex")
+    subjects: str | None = option(None, "--average: comma-separated subject ids")
+    of: str | None = option(None, "--caricature: subject id or face layer path")
+    relative_to: Literal["all", "female", "male"] | None = option(None, "--caricature: reference mean (none: all)")
+    radius: float | None = option(None, "--random: Mahalanobis radius (typical faces: about sqrt(k))")
+    seed: int | None = option(None, "--random: seed (none: 0)")
+    source: str | None = option(None, "--attribute: subject id or face layer path", flag="--from")
+
+    @property
+    def mode(self) -> str:
+        given = [m for m in MODES if getattr(self, m) not in (None, False)]
+        if len(given) != 1:
+            raise ValueError("give exactly one of " + ", ".join(flag_of(_field(m)) for m in MODES))
+        return given[0]
+
+    def __post_init__(self):
+        mode = self.mode
+        for f in fields(self):
+            if f.name not in MODES and getattr(self, f.name) is not None and f.name not in MODES[mode]:
+                raise ValueError(f"{flag_of(f)} does not apply to {flag_of(_field(mode))}")
+
+
+def _field(name: str):
+    return next(f for f in fields(Config) if f.name == name)
+
+
+def run(project, name: str, config: Config) -> "FaceResult":
+    """Synthesise the face ``config`` describes as ``<project>/faces/<name>/face.usdc``."""
+    mode = config.mode
+    if mode == "average":
+        subjects = [s.strip() for s in config.subjects.split(",") if s.strip()] if config.subjects else None
+        return average(project, name, sex=config.sex, subjects=subjects)
+    if mode == "caricature":
+        return caricature(project, name, config.caricature, config.of, config.relative_to or "all")
+    if mode == "random":
+        if config.radius is None:
+            raise InputError("--random needs --radius R (Mahalanobis distance in SD units)")
+        return random_face(project, name, config.radius, config.seed or 0)
+    if mode == "coefficients":
+        return from_coefficients(project, name, **parse_coefficients(config.coefficients))
+    if mode == "attribute":
+        return attribute(project, name, *parse_attribute(config.attribute), config.source)
+    return project_scan(project, name, config.project_scan)
 
 
 @dataclass(frozen=True)
@@ -56,8 +121,12 @@ class FaceResult:
 # ----------------------------------------------------------------------------- I/O
 
 
-def model_path(project: str | os.PathLike) -> Path:
-    return Path(project) / MODEL_LAYER
+def _project(project) -> Project:
+    return project if isinstance(project, Project) else Project(project)
+
+
+def model_path(project) -> Path:
+    return _project(project).model_layer
 
 
 def load_model(project: str | os.PathLike) -> MorphableModel:
@@ -68,12 +137,9 @@ def load_model(project: str | os.PathLike) -> MorphableModel:
     return read_model_layer(path)
 
 
-def face_path(project: str | os.PathLike, name: str) -> Path:
+def face_path(project, name: str) -> Path:
     """``<project>/faces/<name>/face.usdc``; InputError for a name that is not a plain folder name."""
-    if not _NAME.match(name or ""):
-        raise InputError(f"face name {name!r} must start with a letter or digit and hold only letters, digits, "
-                         "'.', '_' and '-'")
-    return Path(project) / FACES_DIR / name / LAYER_NAME
+    return _project(project).face_layer(name)
 
 
 def _describe_model(model: MorphableModel) -> str:
@@ -90,11 +156,12 @@ def write_face(project: str | os.PathLike, name: str, model: MorphableModel, coe
     if outside > 0.001:
         log.info("%s: %.1f%% of the colour values lie outside [0, 1] and are clipped", name, 100 * outside)
     generator = f"facestim {__version__} face: {description}; {_describe_model(model)}"
-    subject = {"sex": sex, "age_years": float(age_years), "seed": int(seed), "generator": generator}
+    subject = Subject(sex=sex, age_years=age_years, seed=seed, generator=generator)
     face = ResampledFace(points=points, colors=np.clip(colors, 0.0, 1.0).astype(np.float32),
                          filled=np.zeros(model.n_points, bool), layout=model.layout, subject_id=name,
                          lattice_names=[], lattice_points=np.zeros((0, 3)), subject=subject)
-    return write_face_layer(path, face)
+    provenance = Provenance(NAME, {"recipe": description}, {MODEL_LAYER: file_sha256(model_path(project))})
+    return write_face_layer(path, face, provenance)
 
 
 def _value_error(exc: ValueError, project) -> InputError:
@@ -139,9 +206,8 @@ def _source(project, model: MorphableModel, source: str | os.PathLike):
     path = Path(source)
     if path.suffix.lower() in (".usdc", ".usda", ".usd") and path.is_file():
         face, projection = _projection(model, path)
-        subject = face.subject or {}
-        return (projection.coefficients, str(path), subject.get("sex", "unknown"),
-                float(subject.get("age_years", -1.0)))
+        subject = face.subject or Subject()
+        return projection.coefficients, str(path), subject.sex, subject.age_years
     shown = ", ".join(model.subjects[:5]) + (", ..." if model.n_subjects > 5 else "")
     raise InputError(f"{str(source)!r} is neither a training subject ({shown}) nor a face layer file",
                      model_path(project))
@@ -281,9 +347,8 @@ def project_scan(project, name: str, scan: str | os.PathLike) -> FaceResult:
     model = load_model(project)
     scan = Path(scan)
     face, projection = _projection(model, scan)
-    subject = face.subject or {}
+    subject = face.subject or Subject()
     description = (f"projection of {scan} into the model (reconstruction error {projection.shape_rms_mm:.3f} mm "
                    f"RMS shape, {projection.texture_rms:.4f} RMS texture)")
-    path = write_face(project, name, model, projection.coefficients, description, subject.get("sex", "unknown"),
-                      float(subject.get("age_years", -1.0)))
+    path = write_face(project, name, model, projection.coefficients, description, subject.sex, subject.age_years)
     return FaceResult(path, projection.coefficients, description, projection.shape_rms_mm, projection.texture_rms)

@@ -3,33 +3,46 @@ normalisation (section 4.2) as an xform op on /Subject with FaceStimNormalizeAPI
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
+from pipeline.atomic import Staging
+from pipeline.config import option
 from pipeline.errors import InputError
-from pipeline.geometry.normalize import (GENERIC_MOUTH_WIDTH_MM, REFERENCE_POINTS, Normalization,
-                                         NormalizationError, normalization, protrusion)
+from pipeline.geometry.landmarks import REQUIRED_LANDMARKS
+from pipeline.geometry.normalize import GENERIC_MOUTH_WIDTH_MM, Normalization, NormalizationError, normalization, protrusion
+from pipeline.project import SCAN_LAYER, Project
+from pipeline.provenance import Provenance, file_sha256
+from pipeline.stages import Progress, StageReport, Timer, is_up_to_date, tick
 from pipeline.usd.normalize_layer import write_normalize_layer
 from pipeline.usd.scan_layer import read_scan_layer
 
-LAYER_NAME = "normalize.usda"
-SCAN_LAYER = "scan.usdc"
+NAME = "normalize"
 
 
 @dataclass(frozen=True)
 class Config:
-    """method : "paper" (scale the mouth width to ``mouth_width_mm``) or "rigid" (metric scans keep
-    their size); mouth_width_mm : the generic expression model's mouth width."""
+    """How faces are put into the normalised frame."""
 
-    method: str = "paper"
-    mouth_width_mm: float = GENERIC_MOUTH_WIDTH_MM
+    method: Literal["paper", "rigid"] = option(
+        "paper", "paper: scale the mouth width to --mouth-width-mm (paper 4.2); rigid: keep the metric size "
+                 "(needs scans of known units)")
+    mouth_width_mm: float = option(GENERIC_MOUTH_WIDTH_MM, "mouth width of the generic expression model (mm), "
+                                                           "the paper method's target")
+
+    def __post_init__(self):
+        if self.method not in ("paper", "rigid"):
+            raise ValueError(f"method {self.method!r} is not 'paper' or 'rigid'")
+        if not self.mouth_width_mm > 0:
+            raise ValueError(f"mouth_width_mm must be > 0, got {self.mouth_width_mm:g}")
 
 
 def compute(scan_path: Path, config: Config = Config()) -> Normalization:
     """The checked normalisation of a scan layer; InputError naming the layer on bad landmarks."""
-    scan, landmarks, _, _ = read_scan_layer(scan_path)
-    missing = [n for n in REFERENCE_POINTS if n not in landmarks]
+    record = read_scan_layer(scan_path)
+    scan, landmarks = record.scan, record.landmarks.points
+    missing = [n for n in REQUIRED_LANDMARKS if n not in landmarks]
     if missing:
         raise InputError(f"missing landmark {missing[0]!r} needed for normalisation", scan_path)
     if config.method == "rigid" and scan.units == "unknown":
@@ -48,10 +61,23 @@ def compute(scan_path: Path, config: Config = Config()) -> Normalization:
     return result
 
 
-def run(subject_dir: str | os.PathLike, config: Config = Config()) -> Path:
-    """Normalise one subject; returns the written normalize.usda."""
-    subject_dir = Path(subject_dir)
-    scan_path = subject_dir / SCAN_LAYER
-    if not scan_path.is_file():
-        raise InputError("no scan layer (run `facestim scan` first)", scan_path)
-    return write_normalize_layer(subject_dir / LAYER_NAME, scan_path, compute(scan_path, config))
+def run(project: Project, config: Config = Config(), subjects=None, *, force: bool = False,
+        progress: Progress = None) -> StageReport:
+    """Normalise the subjects' scans (all that have scan.usdc, or the given ids); unchanged ones
+    are skipped; the layers land together."""
+    report = StageReport(NAME)
+    with Timer(report):
+        ids = project.select(subjects, SCAN_LAYER, needed_by="scan")
+        project.remove_stale_temps()
+        with Staging() as batch:
+            for subject_id in ids:
+                scan_path = project.scan_layer(subject_id)
+                target = project.normalize_layer(subject_id)
+                provenance = Provenance(NAME, config, {SCAN_LAYER: file_sha256(scan_path)})
+                if is_up_to_date(target, provenance, force):
+                    report.up_to_date.append(subject_id)
+                else:
+                    write_normalize_layer(target, scan_path, compute(scan_path, config), provenance, batch)
+                    report.written.append(subject_id)
+                tick(progress, subject_id)
+    return report

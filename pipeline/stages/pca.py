@@ -8,24 +8,26 @@ one layout and topology and hold only finite values, fits independent shape and 
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from pxr import Sdf
 
+from pipeline.config import option
 from pipeline.errors import InputError
 from pipeline.geometry.layout import GridLayout
-from pipeline.model.pca import DEFAULT_VARIANCE, MorphableModel, fit_morphable_model
+from pipeline.model.pca import DEFAULT_VARIANCE, MorphableModel, TrainingSet, fit_morphable_model
+from pipeline.project import MODEL_LAYER, RESAMPLE_LAYER, Project
+from pipeline.provenance import Provenance, file_sha256
+from pipeline.stages import Progress, StageReport, Timer, is_up_to_date, tick
 from pipeline.usd import paths
 from pipeline.usd.model_layer import write_model_layer
 from pipeline.usd.resample_layer import read_face_layer
 
 log = logging.getLogger(__name__)
 
-LAYER_NAME = "model.usdc"
-RESAMPLE_LAYER = "resample.usdc"
+NAME = "pca"
 #: Fewest training faces the stage accepts (2 give a one-component model, 3 the least with a
 #: leave-one-out error).
 MIN_SUBJECTS = 3
@@ -33,37 +35,27 @@ MIN_SUBJECTS = 3
 
 @dataclass(frozen=True)
 class Config:
-    """Which components to keep.
+    """Which components the model keeps (``components`` wins over ``variance``)."""
 
-    variance : share of the total variance to reach (0 < v <= 1, default 0.98), used when
-    ``components`` is None. components : a fixed count (capped at the data's rank, M - 1).
-    texture_variance / texture_components : the same for texture when it should differ (None: as shape).
-    """
-
-    variance: float = DEFAULT_VARIANCE
-    components: int | None = None
-    texture_variance: float | None = None
-    texture_components: int | None = None
+    variance: float = option(DEFAULT_VARIANCE, "share of the total variance the kept components reach (0-1)")
+    components: int | None = option(None, "keep this many components instead (capped at the data's rank, M - 1)")
+    texture_variance: float | None = option(None, "texture's share, when it should differ from shape's")
+    texture_components: int | None = option(None, "texture's component count, when it should differ from shape's")
 
     def __post_init__(self):
         for name in ("variance", "texture_variance"):
             value = getattr(self, name)
             if value is not None and not 0 < value <= 1:
-                raise InputError(f"{name.replace('_', ' ')} share must be in (0, 1], got {value:g}")
+                raise ValueError(f"{name.replace('_', ' ')} share must be in (0, 1], got {value:g}")
         for name in ("components", "texture_components"):
             value = getattr(self, name)
             if value is not None and int(value) < 1:
-                raise InputError(f"{name.replace('_', ' ')} count must be >= 1, got {value}")
+                raise ValueError(f"{name.replace('_', ' ')} count must be >= 1, got {value}")
 
 
 def describe_layout(layout: GridLayout) -> str:
     return (f"{layout.patch_rows} x {layout.patch_cols} patches of {layout.grid_rows} x {layout.grid_cols} "
             f"samples")
-
-
-def find_faces(project: str | os.PathLike) -> list[Path]:
-    """The project's resampled-face layers, sorted by subject id."""
-    return sorted((Path(project) / "subjects").glob(f"*/{RESAMPLE_LAYER}"), key=lambda p: p.parent.name)
 
 
 def _face_vertex_indices(path: Path) -> np.ndarray | None:
@@ -80,13 +72,10 @@ def _check_finite(values: np.ndarray, what: str, path: Path) -> None:
                          path)
 
 
-def load_faces(layers: list[Path]):
-    """Read and check resampled faces for the model.
-
-    Returns (points (M, n, 3) float64 mm, colors (M, n, 3) float64, layout, subjects, sex,
-    age_years (M,), lattice_names, lattice_points (k, 3) mean over faces or empty). InputError
-    naming the offending file for a layout, topology or non-finite value that does not fit.
-    """
+def load_faces(layers: list[Path]) -> TrainingSet:
+    """Read and check resampled faces for the model; the lattice is the faces' mean (or empty
+    when they differ). InputError naming the offending file for a layout, topology or
+    non-finite value that does not fit."""
     if len(layers) < MIN_SUBJECTS:
         raise InputError(f"{len(layers)} resampled face(s) found, the model needs at least {MIN_SUBJECTS}")
     first = None
@@ -109,59 +98,62 @@ def load_faces(layers: list[Path]):
         _check_finite(face.points, "points", path)
         _check_finite(face.colors, "colours", path)
         points[i], colors[i] = face.points, face.colors
-        subject = face.subject or {}
         subjects.append(face.subject_id)
-        sex.append(subject.get("sex", "unknown"))
-        age.append(float(subject.get("age_years", -1.0)))
+        sex.append(face.subject.sex if face.subject else "unknown")
+        age.append(face.subject.age_years if face.subject else -1.0)
         lattices.append((tuple(face.lattice_names), np.asarray(face.lattice_points, np.float64)))
     names = lattices[0][0]
     if all(n == names and p.shape == lattices[0][1].shape for n, p in lattices):
         lattice = np.mean([p for _, p in lattices], axis=0).reshape(-1, 3)
     else:
         names, lattice = (), np.zeros((0, 3))
-    return points, colors, first.layout, subjects, sex, np.array(age), names, lattice
+    return TrainingSet(points, colors, first.layout, tuple(subjects), tuple(sex), np.array(age), names, lattice)
 
 
-def build_model(project: str | os.PathLike, config: Config = Config()) -> MorphableModel:
-    """The morphable model of a project's resampled faces (nothing written)."""
-    project = Path(project)
-    layers = find_faces(project)
-    if len(layers) < MIN_SUBJECTS:
-        raise InputError(f"{len(layers)} resampled face(s) ({RESAMPLE_LAYER}) found, the model needs at least "
-                         f"{MIN_SUBJECTS} (run `facestim resample` first)", project / "subjects")
-    points, colors, layout, subjects, sex, age, names, lattice = load_faces(layers)
+def build_model(project: Project, config: Config = Config(), subjects=None) -> MorphableModel:
+    """The morphable model of the project's resampled faces (all, or the given ids); nothing written."""
+    ids = _training_ids(project, subjects)
+    training = load_faces([project.resample_layer(s) for s in ids])
     try:
-        model = fit_morphable_model(points, colors, layout, subjects, sex, age, config.variance, config.components,
-                                    config.texture_variance, config.texture_components, names, lattice)
+        model = fit_morphable_model(training, config.variance, config.components, config.texture_variance,
+                                    config.texture_components)
     except ValueError as exc:
-        raise InputError(str(exc), project / "subjects") from None
+        raise InputError(str(exc), project.subjects_dir) from None
     for what, pca in (("shape", model.shape), ("texture", model.texture)):
         log.info("%s: %d components explain %.1f%% of the variance of %d faces", what, pca.n_components,
                  100 * pca.explained_variance_ratio.sum(), model.n_subjects)
     return model
 
 
-def run(project: str | os.PathLike, config: Config = Config()) -> Path:
-    """Fit the model of a project and write ``<project>/model.usdc``; returns its path."""
-    project = Path(project)
-    return write_model_layer(project / LAYER_NAME, build_model(project, config))
+def _training_ids(project: Project, subjects) -> list[str]:
+    ids = project.select(subjects, RESAMPLE_LAYER, needed_by="resample") if subjects is not None else \
+        project.subject_ids(RESAMPLE_LAYER)
+    if len(ids) < MIN_SUBJECTS:
+        raise InputError(f"{len(ids)} resampled face(s) ({RESAMPLE_LAYER}) found, the model needs at least "
+                         f"{MIN_SUBJECTS} (run `facestim resample` first)", project.subjects_dir)
+    return ids
 
 
-def write_synthetic_subjects(project: str | os.PathLike, layout: GridLayout = GridLayout(), n_female: int = 30,
-                             n_male: int = 30, seed: int = 0) -> list[Path]:
-    """Write stand-in ``subjects/<id>/resample.usdc`` layers of synthetic face-like data
-    (:func:`pipeline.model.synthesis.synthetic_training_faces`), for tests, benchmarks and figures
-    until resampled scans exist. Returns the written paths (ids s001...)."""
-    from pipeline.geometry.layout import ResampledFace
-    from pipeline.model.synthesis import synthetic_training_faces
-    from pipeline.usd.resample_layer import write_face_layer
-
-    points, colors, subjects, sex, age = synthetic_training_faces(layout, n_female, n_male, seed)
-    written = []
-    for i, subject_id in enumerate(subjects):
-        face = ResampledFace(points[i], colors[i].astype(np.float32), np.zeros(layout.n_points, bool), layout,
-                             subject_id, [], np.zeros((0, 3)),
-                             {"sex": sex[i], "age_years": float(age[i]),
-                              "generator": f"facestim synthetic_training_faces (seed {seed})"})
-        written.append(write_face_layer(Path(project) / "subjects" / subject_id / RESAMPLE_LAYER, face))
-    return written
+def run(project: Project, config: Config = Config(), subjects=None, *, force: bool = False,
+        progress: Progress = None) -> StageReport:
+    """Fit the model of the project's resampled faces (all, or the given ids) and write
+    ``<project>/model.usdc``; skipped when no face and no option changed."""
+    report = StageReport(NAME)
+    with Timer(report):
+        ids = _training_ids(project, subjects)
+        inputs = {f"{s}/{RESAMPLE_LAYER}": file_sha256(project.resample_layer(s)) for s in ids}
+        provenance = Provenance(NAME, config, inputs)
+        if is_up_to_date(project.model_layer, provenance, force):
+            report.up_to_date.append(MODEL_LAYER)
+        else:
+            project.remove_stale_temps()
+            model = build_model(project, config, ids)
+            write_model_layer(project.model_layer, model, provenance)
+            report.written.append(MODEL_LAYER)
+            report.details[MODEL_LAYER] = {
+                "faces": model.n_subjects, "shape_components": model.shape.n_components,
+                "texture_components": model.texture.n_components,
+                "shape_variance": float(model.shape.explained_variance_ratio.sum()),
+                "texture_variance": float(model.texture.explained_variance_ratio.sum())}
+        tick(progress, MODEL_LAYER)
+    return report

@@ -11,15 +11,14 @@ from __future__ import annotations
 
 import csv
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Literal
 
 import numpy as np
 
-from pipeline.assets.anny import sha256_of
+from pipeline.atomic import Staging
+from pipeline.config import option
 from pipeline.errors import InputError, LandmarkError
 from pipeline.geometry.landmarks import REQUIRED_LANDMARKS
 from pipeline.geometry.mesh import ScanData
@@ -27,17 +26,24 @@ from pipeline.geometry.surface import distance_to_surface, triangulate_grid
 from pipeline.io import read_scan
 from pipeline.io.landmark_files import read_landmarks
 from pipeline.io.scans_folder import SUBJECTS_CSV, ScanEntry, find_scans
+from pipeline.project import Project
+from pipeline.provenance import Provenance, digest, file_sha256, plain, recorded_inputs
+from pipeline.records import Landmarks, ScanRecord, Subject
+from pipeline.stages import Progress, StageReport, Timer, is_up_to_date, tick
 from pipeline.tolerances import LANDMARK_SURFACE_LIMIT_FACE_FRACTION, LANDMARK_SURFACE_LIMIT_MM
+from pipeline.usd.layers import read_layer_data
 from pipeline.usd.scan_layer import write_scan_layer
 
-LAYER_NAME = "scan.usdc"
+NAME = "scan"
+Units = Literal["mm", "cm", "dm", "m", "in"]
 
 
 @dataclass(frozen=True)
 class Config:
-    """units : declared units for files that do not state them (None = unknown)."""
+    """How scan files are read."""
 
-    units: str | None = None
+    units: Units | None = option(None, "units of scan and landmark files that do not declare them "
+                                       "(none: unknown, resolved by normalisation)")
 
 
 def face_width(landmarks: dict[str, np.ndarray]) -> float:
@@ -77,7 +83,7 @@ def check_landmarks(landmarks: dict[str, np.ndarray], scan: ScanData, path: Path
                             f"(limit {rule})", path)
 
 
-def read_subjects_csv(folder: Path) -> dict[str, dict]:
+def read_subjects_csv(folder: Path) -> dict[str, Subject]:
     """Optional subject metadata (``subjects.csv``: subject_id, sex, age_years, ethnicity, seed, generator)."""
     path = folder / SUBJECTS_CSV
     if not path.exists():
@@ -88,61 +94,88 @@ def read_subjects_csv(folder: Path) -> dict[str, dict]:
             if "subject_id" not in row:
                 raise InputError("has no subject_id column", path)
             try:
-                out[row["subject_id"]] = {
-                    "sex": row.get("sex") or "unknown",
-                    "age_years": float(row.get("age_years") or -1),
-                    "ethnicity": row.get("ethnicity") or "",
-                    "seed": int(row.get("seed") or -1),
-                    "generator": row.get("generator") or "",
-                }
+                out[row["subject_id"]] = Subject(
+                    sex=row.get("sex") or "unknown",
+                    age_years=float(row.get("age_years") or -1),
+                    ethnicity=row.get("ethnicity") or "",
+                    seed=int(row.get("seed") or -1),
+                    generator=row.get("generator") or "",
+                )
             except ValueError as exc:
                 raise InputError(f"line {lineno}: {exc}", path) from None
     return out
 
 
-def run(entry: ScanEntry, project: str | os.PathLike, config: Config = Config(),
-        subject: dict | None = None) -> Path:
-    """Import one scan; returns the written layer path (``<project>/subjects/<id>/scan.usdc``)."""
+def import_scan(entry: ScanEntry, config: Config = Config(), subject: Subject | None = None) -> ScanRecord:
+    """Read and check one scan and its landmarks (nothing written)."""
     scan = read_scan(entry.scan_path, units=config.units)
     # landmark files that do not state their units share the scan file's
     landmark_units = config.units or (None if scan.declared_units == "unknown" else scan.declared_units)
-    landmarks, source = read_landmarks(entry.landmark_path, units=landmark_units)
-    check_landmarks(landmarks, scan, entry.landmark_path)
-    out = Path(project) / "subjects" / entry.subject_id / LAYER_NAME
-    out.parent.mkdir(parents=True, exist_ok=True)
+    points, source = read_landmarks(entry.landmark_path, units=landmark_units)
+    check_landmarks(points, scan, entry.landmark_path)
+    return ScanRecord(entry.subject_id, scan, Landmarks(points, source), subject,
+                      source_sha256=file_sha256(entry.scan_path))
+
+
+def _sidecar_name(path: Path, scans: Path) -> str:
+    """A side file as recorded: relative to the scans folder when inside it, else absolute."""
     try:
-        # validated before it is moved into place: nothing invalid ever appears at ``out``
-        return write_scan_layer(out, scan, landmarks, source, entry.subject_id, subject=subject,
-                                source_sha256=sha256_of(entry.scan_path))
-    except BaseException:
-        if not any(out.parent.iterdir()):
-            out.parent.rmdir()
-        raise
+        relative = os.path.relpath(path, scans)
+    except ValueError:  # another drive
+        return str(Path(path).resolve())
+    return str(Path(path).resolve()) if relative.startswith("..") else Path(relative).as_posix()
 
 
-def run_folder(scans: str | os.PathLike, project: str | os.PathLike, config: Config = Config(),
-               progress: Callable[[str], None] | None = None) -> list[Path]:
-    """Import every scan of a scans folder; returns the layer paths.
+def _inputs(entry: ScanEntry, subject: Subject | None, sidecars, scans: Path) -> dict[str, str] | None:
+    """Provenance inputs of one subject: the scan, landmark and side files and its subjects.csv
+    row. None when a side file recorded earlier is gone (the layer must be rebuilt)."""
+    inputs = {f"scan:{entry.scan_path.name}": file_sha256(entry.scan_path),
+              f"landmarks:{entry.landmark_path.name}": file_sha256(entry.landmark_path),
+              f"{SUBJECTS_CSV}:{entry.subject_id}": digest(plain(subject)) if subject else "none"}
+    for name in sidecars:
+        path = scans / name
+        if not path.is_file():
+            return None
+        inputs[f"sidecar:{name}"] = file_sha256(path)
+    return inputs
 
-    Layers are written into a staging folder inside the project and moved into place only when
-    every scan has imported, so a bad file leaves the project as it was.
-    """
-    scans, project = Path(scans), Path(project)
-    entries = find_scans(scans)
-    meta = read_subjects_csv(scans)
-    project.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".scan-staging-", dir=project))
-    try:
-        for entry in entries:
-            run(entry, staging, config, meta.get(entry.subject_id))
-            if progress:
-                progress(entry.subject_id)
-        written = []
-        for entry in entries:
-            target = project / "subjects" / entry.subject_id
-            target.mkdir(parents=True, exist_ok=True)
-            os.replace(staging / "subjects" / entry.subject_id / LAYER_NAME, target / LAYER_NAME)
-            written.append(target / LAYER_NAME)
-        return written
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+
+def run(project: Project, config: Config = Config(), subjects=None, *, force: bool = False,
+        progress: Progress = None) -> StageReport:
+    """Import every scan of ``project.scans`` (or the given subject ids) into
+    ``subjects/<id>/scan.usdc``. Unchanged scans are skipped. Layers land together: a bad file
+    leaves the project as it was."""
+    report = StageReport(NAME)
+    if project.scans is None:
+        raise InputError("the scan stage needs a scans folder (facestim scan SCANS --project DIR)")
+    with Timer(report):
+        entries = find_scans(project.scans)
+        if subjects is not None:
+            wanted = set(s.strip() for s in subjects.split(",")) if isinstance(subjects, str) else set(subjects)
+            unknown = sorted(wanted - {e.subject_id for e in entries})
+            if unknown:
+                raise InputError(f"no scan for subject {unknown[0]!r}", project.scans)
+            entries = [e for e in entries if e.subject_id in wanted]
+        meta = read_subjects_csv(project.scans)
+        project.root.mkdir(parents=True, exist_ok=True)
+        project.remove_stale_temps()
+        with Staging() as batch:
+            for entry in entries:
+                subject = meta.get(entry.subject_id)
+                target = project.scan_layer(entry.subject_id)
+                # side files (an OBJ's texture, ...) are known once the scan was read: take the
+                # ones the layer recorded, so checking an unchanged scan reads no scan file
+                recorded = recorded_inputs(read_layer_data(target)) if not force else {}
+                sidecars = [k.split(":", 1)[1] for k in recorded if k.startswith("sidecar:")]
+                inputs = _inputs(entry, subject, sidecars, project.scans)
+                if inputs is not None and is_up_to_date(target, Provenance(NAME, config, inputs), force):
+                    report.up_to_date.append(entry.subject_id)
+                else:
+                    record = import_scan(entry, config, subject)
+                    sidecars = [_sidecar_name(p, project.scans) for p in record.scan.source_files]
+                    inputs = _inputs(entry, subject, sidecars, project.scans)
+                    write_scan_layer(target, record, Provenance(NAME, config, inputs), staging=batch)
+                    report.written.append(entry.subject_id)
+                tick(progress, entry.subject_id)
+    return report
+

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import logging
 import os
-import secrets
 from pathlib import Path
 
 from pxr import Sdf, Tf, Usd, UsdGeom
 
+from pipeline.atomic import Staging, atomic_write
 from pipeline.errors import InputError, ValidationError
+from pipeline.provenance import LAYER_DATA_KEY, Provenance
 
 logger = logging.getLogger(__name__)
 
@@ -58,51 +59,66 @@ def set_default_prim(stage: Usd.Stage, prim: Usd.Prim | Sdf.Path | str) -> Usd.P
     return prim
 
 
-def _temp_path(path: Path) -> Path:
-    """A fresh hidden name next to ``path`` ending in the same extension (format by extension)."""
-    return path.with_name(f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
-
-
 def _export(layer: Sdf.Layer, target: Path) -> None:
     """Write ``layer`` to ``target``; raises OSError when USD reports failure."""
     try:
         ok = layer.Export(str(target))
     except Tf.ErrorException as exc:
-        raise OSError(f"{target}: USD could not write the layer: {str(exc).strip().splitlines()[-1]}") from exc
+        raise OSError(f"USD could not write the layer: {str(exc).strip().splitlines()[-1]}") from exc
     if not ok:
-        raise OSError(f"{target}: USD could not write the layer")
+        raise OSError("USD could not write the layer")
 
 
-def save_stage(stage: Usd.Stage, path: str | os.PathLike, validate: bool = False) -> Path:
-    """Write the stage's root layer to ``path`` atomically; returns the path.
+def save_stage(stage: Usd.Stage, path: str | os.PathLike, validate: bool = False,
+               provenance: Provenance | None = None, staging: Staging | None = None) -> Path:
+    """Write the stage's root layer to ``path`` atomically (:mod:`pipeline.atomic`); returns the path.
 
-    The layer is exported to a temporary file in the same folder (same extension, so the
-    same format) and moved over ``path`` with ``os.replace``. With ``validate`` the temporary
-    file is validated first (:func:`pipeline.usd.validate.validation_errors`), so an invalid
-    layer never appears at ``path``. On any exception the temporary file is removed and
-    ``path`` is untouched. A layer already open at ``path`` in this process is reloaded so
-    later opens see the new content. Raises ValidationError when the root layer has no
-    defaultPrim or does not validate, ValueError for a non-USD extension, OSError when
-    writing fails.
+    The layer is exported to a temporary file beside ``path`` (same extension, so the same
+    format, and relative asset paths resolve as they will at ``path``). With ``validate`` the
+    temporary file is validated first (:func:`pipeline.usd.validate.validation_errors`), so an
+    invalid layer never appears at ``path``. ``provenance`` is recorded in the root layer's
+    customLayerData (:mod:`pipeline.provenance`). With ``staging`` the file waits in its
+    temporary name until the batch commits; otherwise it is moved into place now. On any
+    exception the temporary file is removed and ``path`` is untouched. A layer already open at
+    ``path`` in this process is reloaded after the move. Raises ValidationError when the root
+    layer has no defaultPrim or does not validate, ValueError for a non-USD extension,
+    WriteError (one line) when writing fails, e.g. on a full disk.
     """
     path = Path(path)
     _check_extension(path)
     layer = stage.GetRootLayer()
     if not layer.defaultPrim:
         raise ValidationError("layer has no defaultPrim (every facestim layer sets one)", path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temp_path(path)
-    try:
+    if provenance is not None:
+        data = dict(layer.customLayerData)
+        data[LAYER_DATA_KEY] = provenance.to_layer_data()
+        layer.customLayerData = data
+
+    def write(tmp: Path) -> None:
         _export(layer, tmp)
         if validate:
             _raise_if_invalid(tmp, path)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _reload_if_open(path)
-    logger.debug("saved %s", path)
+
+    if staging is not None:
+        staging.write(path, write)
+    else:
+        atomic_write(path, write)
+        _reload_if_open(path)
+    logger.debug("saved %s%s", path, " (staged)" if staging is not None else "")
     return path
+
+
+def read_layer_data(path: str | os.PathLike) -> dict | None:
+    """The root layer's customLayerData of a USD file (metadata only: fast for large crate
+    files); None when the file is missing or unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(path), metadataOnly=True)
+    except Tf.ErrorException:
+        return None
+    return None if layer is None else dict(layer.customLayerData)
 
 
 def _raise_if_invalid(written: Path, path: Path) -> None:

@@ -13,8 +13,9 @@ Layout (prim paths are stable; scripts use them)::
                                 "root"); FaceStimMorphableModelAPI (eigenvalues, explained variance,
                                 subjects, sex, age, training coefficients); FaceStimResampleAPI
                                 (the layout, the training faces' mean lattice)
-    /Model/Face/ShapePC001 ...  BlendShape per shape component k: offsets = sigma_k U_k (mm), so a
-                                blend weight is the coefficient in SD units (pipeline.model.pca)
+    /Model/Face/shapePC001 ...  BlendShape per shape component k, named as its token: offsets =
+                                sigma_k U_k (mm), so a blend weight is the coefficient in SD units
+                                (pipeline.model.pca)
     primvars:faceStim:texturePC001 ...
                                 color3f[] vertex primvars on /Model/Face: sigma_k V_k, the linear RGB
                                 change for +1 SD of texture component k (values may be negative)
@@ -22,7 +23,10 @@ Layout (prim paths are stable; scripts use them)::
 The single rigidly bound joint makes the setup a complete, composable UsdSkel rig that usdview
 (UsdSkelImaging) poses and DCC importers (Blender's USD importer) read as shape keys; texture
 components cannot be driven by UsdSkel and are plain primvars. Blend-shape tokens are
-``shapePC001``...; texture primvars ``faceStim:texturePC001``....
+``shapePC001``... and each BlendShape prim bears its token's name (token i <-> target i), as
+importers that name shape keys after the tokens (Blender 5.0.1) then agree with the prim
+names; readers pair tokens with shapes through skel:blendShapeTargets, not by name. Texture
+primvars are ``faceStim:texturePC001``....
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from pxr import Gf, Sdf, UsdGeom, UsdSkel, Vt
 from pipeline.errors import InputError
 from pipeline.geometry.layout import GridLayout
 from pipeline.model.pca import PCA, MorphableModel
+from pipeline.provenance import Provenance
 from pipeline.usd import convert
 from pipeline.usd.layers import new_stage, open_stage, save_stage, set_default_prim
 from pipeline.usd.plugin import MODEL_API, RESAMPLE_API
@@ -51,13 +56,8 @@ _RS = "faceStim:resample:"
 
 
 def shape_token(k: int) -> str:
-    """Blend-shape token of shape component k (0-based): 'shapePC001' for k = 0."""
+    """Blend-shape token of shape component k (0-based), also its BlendShape prim's name: 'shapePC001' for k = 0."""
     return f"shapePC{k + 1:03d}"
-
-
-def shape_prim_name(k: int) -> str:
-    """BlendShape prim name of shape component k (0-based): 'ShapePC001'."""
-    return f"ShapePC{k + 1:03d}"
 
 
 def texture_primvar(k: int) -> str:
@@ -127,7 +127,7 @@ def build_model_stage(model: MorphableModel, path: str | os.PathLike | None = No
     binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
     targets = []
     for k, offsets in enumerate(model.shape.scaled_components):
-        shape = UsdSkel.BlendShape.Define(stage, FACE.AppendChild(shape_prim_name(k)))
+        shape = UsdSkel.BlendShape.Define(stage, FACE.AppendChild(tokens[k]))
         shape.CreateOffsetsAttr(convert.vec3f_array(offsets.reshape(-1, 3)))
         targets.append(shape.GetPath())
     binding.CreateBlendShapeTargetsRel().SetTargets(targets)
@@ -158,10 +158,11 @@ def build_model_stage(model: MorphableModel, path: str | os.PathLike | None = No
     return stage
 
 
-def write_model_layer(path: str | os.PathLike, model: MorphableModel) -> Path:
-    """Author ``path`` (model.usdc): validated, saved atomically; returns the path."""
+def write_model_layer(path: str | os.PathLike, model: MorphableModel, provenance: Provenance | None = None) -> Path:
+    """Author ``path`` (model.usdc): validated, saved atomically (with ``provenance`` in its
+    customLayerData); returns the path."""
     path = Path(path)
-    return save_stage(build_model_stage(model, path), path, validate=True)
+    return save_stage(build_model_stage(model, path), path, validate=True, provenance=provenance)
 
 
 def _get(prim, name: str):

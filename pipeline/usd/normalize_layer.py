@@ -10,14 +10,17 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, UsdGeom, Vt
 
-from pipeline.geometry.mesh import ScanData
+from pipeline.atomic import Staging
 from pipeline.geometry.normalize import REFERENCE_POINTS, Normalization
+from pipeline.provenance import Provenance
+from pipeline.records import Landmarks, ScanRecord
 from pipeline.usd import paths
 from pipeline.usd.layers import add_sublayer, new_stage, open_stage, save_stage, set_default_prim
 from pipeline.usd.plugin import NORMALIZE_API
 from pipeline.usd.scan_layer import read_scan_layer
 
 _NS = "faceStim:normalize:"
+_LM = "faceStim:landmarks:"
 
 
 def usd_matrix(normalization: Normalization) -> Gf.Matrix4d:
@@ -25,9 +28,10 @@ def usd_matrix(normalization: Normalization) -> Gf.Matrix4d:
     return Gf.Matrix4d(*normalization.matrix.T.ravel().tolist())
 
 
-def write_normalize_layer(path: str | os.PathLike, scan_layer: str | os.PathLike,
-                          normalization: Normalization) -> Path:
-    """Author ``path`` (normalize.usda) over ``scan_layer``; validated and saved atomically."""
+def write_normalize_layer(path: str | os.PathLike, scan_layer: str | os.PathLike, normalization: Normalization,
+                          provenance: Provenance | None = None, staging: Staging | None = None) -> Path:
+    """Author ``path`` (normalize.usda) over ``scan_layer``; validated and saved atomically
+    (or staged)."""
     path = Path(path)
     stage = new_stage(path)
     add_sublayer(stage, scan_layer, path)
@@ -47,21 +51,32 @@ def write_normalize_layer(path: str | os.PathLike, scan_layer: str | os.PathLike
     }
     for name, (kind, value) in values.items():
         subject.CreateAttribute(_NS + name, kind, variability=Sdf.VariabilityUniform).Set(value)
-    return save_stage(stage, path, validate=True)
+    return save_stage(stage, path, validate=True, provenance=provenance, staging=staging)
 
 
-def read_normalized_scan(path: str | os.PathLike) -> tuple[ScanData, dict[str, np.ndarray], dict]:
+def read_normalized_scan(path: str | os.PathLike) -> tuple[ScanRecord, dict]:
     """The scan of a composed normalize.usda in the normalised frame (mm): points and landmarks
-    transformed by the scan prim's local-to-world matrix. info adds ``normalize`` parameters."""
-    scan, landmarks, source, info = read_scan_layer(path)
+    transformed by the scan prim's local-to-world matrix; and the normalisation parameters
+    {method, scale, mouthWidthBefore}."""
+    record = read_scan_layer(path)
     stage = open_stage(path)
     prim = stage.GetPrimAtPath(paths.SCAN)
     world = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(0.0), dtype=np.float64)
     apply = lambda p: np.asarray(p, np.float64) @ world[:3, :3] + world[3, :3]  # noqa: E731
-    scan.points = apply(scan.points)
-    scan.units = "mm"
-    landmarks = {n: apply(p) for n, p in landmarks.items()}
+    record.scan.points = apply(record.scan.points)
+    record.scan.units = "mm"
+    record.landmarks = record.landmarks.mapped(apply)
     subject = stage.GetPrimAtPath(paths.SUBJECT)
-    info = {**info, "landmark_source": source,
-            "normalize": {n: subject.GetAttribute(_NS + n).Get() for n in ("method", "scale", "mouthWidthBefore")}}
-    return scan, landmarks, info
+    return record, {n: subject.GetAttribute(_NS + n).Get() for n in ("method", "scale", "mouthWidthBefore")}
+
+
+def read_normalized_landmarks(path: str | os.PathLike) -> Landmarks:
+    """Only the landmarks of a composed normalize.usda, in the normalised frame (mm): reads no
+    points, so a group of 60 subjects takes milliseconds."""
+    stage = open_stage(path)
+    prim = stage.GetPrimAtPath(paths.SCAN)
+    world = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(0.0), dtype=np.float64)
+    names = [str(n) for n in prim.GetAttribute(_LM + "names").Get() or []]
+    positions = np.asarray(prim.GetAttribute(_LM + "positions").Get(), np.float64).reshape(-1, 3)
+    positions = positions @ world[:3, :3] + world[3, :3]
+    return Landmarks(dict(zip(names, positions)), str(prim.GetAttribute(_LM + "source").Get()))

@@ -10,18 +10,21 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, UsdGeom, Vt
 
+from pipeline.atomic import Staging
 from pipeline.errors import InputError
 from pipeline.geometry.layout import GridLayout, ResampledFace
+from pipeline.provenance import Provenance
 from pipeline.usd import convert, paths
 from pipeline.usd.layers import new_stage, open_stage, save_stage, set_default_prim
 from pipeline.usd.plugin import RESAMPLE_API
-from pipeline.usd.scan_layer import author_subject_api, read_subject_api
+from pipeline.usd.subject_api import author_subject_api, read_subject_api
 
 _NS = "faceStim:resample:"
 
 
-def write_face_layer(path: str | os.PathLike, face: ResampledFace) -> Path:
-    """Author and atomically save (validated) a resampled or synthesised face."""
+def write_face_layer(path: str | os.PathLike, face: ResampledFace, provenance: Provenance | None = None,
+                     staging: Staging | None = None) -> Path:
+    """Author and atomically save (validated; or stage) a resampled or synthesised face."""
     path = Path(path)
     n = face.layout.n_points
     if face.points.shape != (n, 3) or face.colors.shape != (n, 3) or face.filled.shape != (n,):
@@ -29,7 +32,7 @@ def write_face_layer(path: str | os.PathLike, face: ResampledFace) -> Path:
     stage = new_stage(path)
     root = UsdGeom.Xform.Define(stage, paths.SUBJECT)
     set_default_prim(stage, root.GetPrim())
-    if face.subject:
+    if face.subject is not None:
         author_subject_api(root.GetPrim(), face.subject)
     mesh = UsdGeom.Mesh.Define(stage, paths.FACE)
     faces = face.layout.faces
@@ -54,7 +57,7 @@ def write_face_layer(path: str | os.PathLike, face: ResampledFace) -> Path:
     prim.CreateAttribute(_NS + "latticePoints", Sdf.ValueTypeNames.Point3fArray,
                          variability=Sdf.VariabilityUniform).Set(
         convert.vec3f_array(np.asarray(face.lattice_points, np.float64).reshape(-1, 3)))
-    return save_stage(stage, path, validate=True)
+    return save_stage(stage, path, validate=True, provenance=provenance, staging=staging)
 
 
 def read_face_layer(path: str | os.PathLike) -> ResampledFace:

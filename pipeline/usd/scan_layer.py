@@ -22,11 +22,15 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
-from pipeline.geometry.landmarks import LANDMARK_SOURCES
+from pipeline.atomic import Staging
+from pipeline.errors import InputError
 from pipeline.geometry.mesh import UNITS_TO_MM, ScanData
+from pipeline.provenance import Provenance
+from pipeline.records import Landmarks, ScanRecord
 from pipeline.usd import convert, paths
 from pipeline.usd.layers import new_stage, open_stage, save_stage, set_default_prim
-from pipeline.usd.plugin import LANDMARKS_API, SCAN_API, SUBJECT_API
+from pipeline.usd.plugin import LANDMARKS_API, SCAN_API
+from pipeline.usd.subject_api import author_subject_api, read_subject_api, set_schema_attribute as _set
 
 logger = logging.getLogger(__name__)
 
@@ -34,17 +38,6 @@ logger = logging.getLogger(__name__)
 POINT_WIDTH_MM = 0.5
 #: Tokens allowed for faceStim:scan:declaredUnits (see schemas/schema.usda).
 DECLARED_UNITS: tuple[str, ...] = (*UNITS_TO_MM, "unknown")
-#: Tokens allowed for faceStim:subject:sex.
-SEXES: tuple[str, ...] = ("female", "male", "unknown")
-#: Subject metadata keys -> (schema attribute, Python type).
-SUBJECT_FIELDS: dict[str, tuple[str, type]] = {
-    "sex": ("faceStim:subject:sex", str),
-    "age_years": ("faceStim:subject:ageYears", float),
-    "ethnicity": ("faceStim:subject:ethnicity", str),
-    "seed": ("faceStim:subject:seed", int),
-    "generator": ("faceStim:subject:generator", str),
-}
-
 _SCAN = "faceStim:scan:"
 _LM = "faceStim:landmarks:"
 
@@ -73,31 +66,6 @@ def _check_scan(scan: ScanData) -> int:
     if scan.declared_units not in DECLARED_UNITS:
         raise ValueError(f"declared units {scan.declared_units!r} not one of {DECLARED_UNITS}")
     return n
-
-
-def _check_landmarks(landmarks: dict[str, np.ndarray], source: str) -> tuple[list[str], np.ndarray]:
-    """Sorted names and (k, 3) float64 positions; raises ValueError naming a bad entry."""
-    if source not in LANDMARK_SOURCES:
-        raise ValueError(f"landmark source {source!r} not one of {LANDMARK_SOURCES}")
-    names = sorted(landmarks)
-    positions = np.zeros((len(names), 3))
-    for i, name in enumerate(names):
-        value = np.asarray(landmarks[name], dtype=np.float64)
-        if value.shape != (3,) or not np.isfinite(value).all():
-            raise ValueError(f"landmark {name!r} must be 3 finite numbers, got {value!r}")
-        positions[i] = value
-    return names, positions
-
-
-def _check_subject(subject: dict) -> dict:
-    """Subject metadata with known keys and types; raises ValueError naming a bad key."""
-    unknown = sorted(set(subject) - set(SUBJECT_FIELDS))
-    if unknown:
-        raise ValueError(f"unknown subject key(s) {unknown}; known: {sorted(SUBJECT_FIELDS)}")
-    clean = {key: SUBJECT_FIELDS[key][1](value) for key, value in subject.items()}
-    if "sex" in clean and clean["sex"] not in SEXES:
-        raise ValueError(f"subject sex {clean['sex']!r} not one of {SEXES}")
-    return clean
 
 
 # --------------------------------------------------------------------------- writing
@@ -143,13 +111,6 @@ def _author_primvars(geom: UsdGeom.PointBased, scan: ScanData) -> None:
         primvar.Set(convert.vec2i_array(scan.grid_index))
 
 
-def _set(prim: Usd.Prim, name: str, value) -> None:
-    """Author a schema attribute (the schema definition supplies its type)."""
-    attr = prim.GetAttribute(name)
-    if not attr.Set(value):
-        raise RuntimeError(f"could not set {prim.GetPath()}.{name} to {value!r}")
-
-
 def _author_scan_api(prim: Usd.Prim, scan: ScanData, subject_id: str, source_sha256: str) -> None:
     """Apply and fill FaceStimScanAPI."""
     prim.ApplyAPI(SCAN_API)
@@ -164,71 +125,47 @@ def _author_scan_api(prim: Usd.Prim, scan: ScanData, subject_id: str, source_sha
     _set(prim, _SCAN + "gridSize", Gf.Vec2i(int(rows), int(cols)))
 
 
-def _author_landmarks_api(prim: Usd.Prim, names: list[str], positions: np.ndarray, source: str) -> None:
+def _author_landmarks_api(prim: Usd.Prim, landmarks: Landmarks) -> None:
     """Apply and fill FaceStimLandmarksAPI (names sorted)."""
     prim.ApplyAPI(LANDMARKS_API)
-    _set(prim, _LM + "names", convert.token_array(names))
-    _set(prim, _LM + "positions", convert.vec3f_array(positions.reshape(-1, 3)))
-    _set(prim, _LM + "source", source)
+    _set(prim, _LM + "names", convert.token_array(landmarks.names))
+    _set(prim, _LM + "positions", convert.vec3f_array(landmarks.array()))
+    _set(prim, _LM + "source", landmarks.source)
 
 
-def author_subject_api(prim: Usd.Prim, subject: dict) -> None:
-    """Apply FaceStimSubjectAPI and author the given fields (in a fixed order)."""
-    prim.ApplyAPI(SUBJECT_API)
-    for key, (attr_name, _) in SUBJECT_FIELDS.items():
-        if key in subject:
-            _set(prim, attr_name, subject[key])
-
-
-def build_scan_stage(
-    scan: ScanData,
-    landmarks: dict[str, np.ndarray],
-    landmark_source: str,
-    subject_id: str,
-    subject: dict | None = None,
-    source_sha256: str = "",
-    path: str | os.PathLike | None = None,
-) -> Usd.Stage:
+def build_scan_stage(record: ScanRecord, path: str | os.PathLike | None = None) -> Usd.Stage:
     """The scan layer as an unsaved in-memory stage (see :func:`write_scan_layer`)."""
-    _check_scan(scan)
-    names, positions = _check_landmarks(landmarks, landmark_source)
-    subject = _check_subject(subject) if subject else None
+    _check_scan(record.scan)
     stage = new_stage(path)
     root = UsdGeom.Xform.Define(stage, paths.SUBJECT).GetPrim()
     set_default_prim(stage, root)
-    if subject is not None:
-        author_subject_api(root, subject)
-    geom = _define_geometry(stage, scan)
-    _author_primvars(geom, scan)
-    _author_scan_api(geom.GetPrim(), scan, subject_id, source_sha256)
-    _author_landmarks_api(geom.GetPrim(), names, positions, landmark_source)
+    if record.subject is not None:
+        author_subject_api(root, record.subject)
+    geom = _define_geometry(stage, record.scan)
+    _author_primvars(geom, record.scan)
+    _author_scan_api(geom.GetPrim(), record.scan, record.subject_id, record.source_sha256)
+    _author_landmarks_api(geom.GetPrim(), record.landmarks)
     return stage
 
 
-def write_scan_layer(
-    path: str | os.PathLike,
-    scan: ScanData,
-    landmarks: dict[str, np.ndarray],
-    landmark_source: str,
-    subject_id: str,
-    subject: dict | None = None,
-    source_sha256: str = "",
-) -> Path:
+def write_scan_layer(path: str | os.PathLike, record: ScanRecord, provenance: Provenance | None = None,
+                     staging: Staging | None = None) -> Path:
     """Write and validate the scan layer; returns ``path``.
 
-    scan : ScanData; points (n, 3) float64 mm (raw units if declared_units is 'unknown'),
-        colors (n, 3) linear RGB, faces (m, 3) int or None, grid_index (n, 2) int or None
-    landmarks : {name: (3,) float64}, same frame and units as scan.points
-    landmark_source : one of pipeline.geometry.landmarks.LANDMARK_SOURCES
-    subject : optional {sex, age_years, ethnicity, seed, generator} (any subset)
-    source_sha256 : hex SHA-256 of the source file ('' when synthesised)
+    record.scan : points (n, 3) float64 mm (raw units if declared_units is 'unknown'),
+    colors (n, 3) linear RGB, faces (m, 3) int or None, grid_index (n, 2) int or None;
+    record.landmarks : same frame and units as the points.
 
     ``path`` should end in .usdc (crate; .usda works but is large and slow). The file is
-    validated before it is moved into place, so nothing invalid is ever left at ``path``.
-    Raises ValueError on bad inputs, ValidationError if the layer does not validate.
+    validated before it is moved into place (or staged, with ``staging``), so nothing invalid
+    is ever left at ``path``. Raises ValueError on bad arrays, ValidationError if the layer does
+    not validate, WriteError when it cannot be written.
     """
-    stage = build_scan_stage(scan, landmarks, landmark_source, subject_id, subject, source_sha256, path)
-    return save_stage(stage, path, validate=True)
+    try:
+        stage = build_scan_stage(record, path)
+    except ValueError as exc:
+        raise InputError(str(exc), record.scan.source) from None
+    return save_stage(stage, path, validate=True, provenance=provenance, staging=staging)
 
 
 # --------------------------------------------------------------------------- reading
@@ -252,31 +189,18 @@ def _read_geometry(prim: Usd.Prim) -> tuple[np.ndarray, np.ndarray | None]:
     return points, faces
 
 
-def read_subject_api(prim: Usd.Prim) -> dict | None:
-    """Authored FaceStimSubjectAPI fields as {key: value}, or None when the API is absent."""
-    if not prim.HasAPI(SUBJECT_API):
-        return None
-    out = {}
-    for key, (attr_name, kind) in SUBJECT_FIELDS.items():
-        attr = prim.GetAttribute(attr_name)
-        if attr.HasAuthoredValue():
-            out[key] = kind(attr.Get())
-    return out
-
-
-def read_scan_layer(path: str | os.PathLike) -> tuple[ScanData, dict[str, np.ndarray], str, dict]:
-    """Read a scan layer written by :func:`write_scan_layer`.
-
-    Returns (scan, landmarks {name: (3,) float64}, landmark_source, info) where info holds
-    subject_id, source_sha256, source_file (str) and subject (dict or None). Points come back
-    as float64 from float32 storage; colors (n, 3) float32; grid_index (n, 2) int32.
-    Raises InputError if the file cannot be opened, ValueError if it is not a scan layer.
-    """
+def read_scan_layer(path: str | os.PathLike) -> ScanRecord:
+    """Read a scan layer written by :func:`write_scan_layer` (points float64 from float32
+    storage; colours (n, 3) float32; grid_index (n, 2) int32). InputError (one line, naming
+    the file) when it cannot be opened or is not a scan layer."""
     stage = open_stage(path)
     prim = stage.GetPrimAtPath(paths.SCAN)
     if not prim or not prim.HasAPI(SCAN_API):
-        raise ValueError(f"{path}: no {paths.SCAN} prim with {SCAN_API}")
-    points, faces = _read_geometry(prim)
+        raise InputError(f"no {paths.SCAN} prim with {SCAN_API} (not a scan layer)", path)
+    try:
+        points, faces = _read_geometry(prim)
+    except ValueError as exc:
+        raise InputError(str(exc), path) from None
     primvars = UsdGeom.PrimvarsAPI(prim)
     colors = convert.to_numpy(UsdGeom.Gprim(prim).GetDisplayColorAttr().Get()).astype(np.float32)
     grid_pv = primvars.GetPrimvar(paths.GRID_INDEX_PRIMVAR)
@@ -299,11 +223,10 @@ def read_scan_layer(path: str | os.PathLike) -> tuple[ScanData, dict[str, np.nda
     )
     names = [str(n) for n in _get(prim, _LM + "names")]
     positions = convert.to_numpy(_get(prim, _LM + "positions")).astype(np.float64).reshape(-1, 3)
-    landmarks = {name: positions[i].copy() for i, name in enumerate(names)}
-    info = {
-        "subject_id": str(_get(prim, _SCAN + "subjectId")),
-        "source_sha256": str(_get(prim, _SCAN + "sourceSha256")),
-        "source_file": source_file,
-        "subject": read_subject_api(stage.GetPrimAtPath(paths.SUBJECT)),
-    }
-    return scan, landmarks, str(_get(prim, _LM + "source")), info
+    try:
+        landmarks = Landmarks({name: positions[i] for i, name in enumerate(names)}, str(_get(prim, _LM + "source")))
+    except ValueError as exc:
+        raise InputError(str(exc), path) from None
+    return ScanRecord(subject_id=str(_get(prim, _SCAN + "subjectId")), scan=scan, landmarks=landmarks,
+                      subject=read_subject_api(stage.GetPrimAtPath(paths.SUBJECT)),
+                      source_sha256=str(_get(prim, _SCAN + "sourceSha256")), source_file=source_file)
