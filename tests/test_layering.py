@@ -129,3 +129,11 @@ def test_checker_allows_lookalikes_and_the_maths_packages():
         "from pipeline.errors import InputError\n"
     )
     assert forbidden_imports(source, "pipeline.geometry", "ok.py") == []
+
+
+def test_tests_mirror_the_package():
+    """Every test folder is named after a pipeline subpackage (tests/ mirrors pipeline/)."""
+    tests = Path(__file__).resolve().parent
+    folders = sorted(d.name for d in tests.iterdir() if d.is_dir() and (d / "__init__.py").exists())
+    assert folders, "no test folders found"
+    assert [f for f in folders if not (PIPELINE / f / "__init__.py").is_file()] == []

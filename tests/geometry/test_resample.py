@@ -314,7 +314,7 @@ def test_lee_perry_smith_through_scan_normalize_resample(shared_data, tmp_path):
     scans.mkdir()
     for name in ("LeePerrySmith.obj", "LeePerrySmith.mtl", "Map-COL.jpg"):
         os.symlink(src / name, scans / name)
-    shutil.copy(Path(__file__).parent / "data" / "lee_perry_smith.pp", scans / "LeePerrySmith.pp")
+    shutil.copy(Path(__file__).parents[1] / "data" / "lee_perry_smith.pp", scans / "LeePerrySmith.pp")
     project = Project(tmp_path / "p", scans=scans)
     (subject_id,) = scan.run(project).written
     normalize.run(project)

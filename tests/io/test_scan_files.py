@@ -23,7 +23,7 @@ from pipeline.io.ply import read_ply, write_ply
 from pipeline.io.xyzrgb import read_xyzrgb
 from pipeline.tolerances import DEFAULT_GREY_ALBEDO
 
-LEE = Path(__file__).resolve().parents[2] / "shared" / "data" / "lee-perry-smith" / "LeePerrySmith.obj"
+LEE = Path(__file__).resolve().parents[3] / "shared" / "data" / "lee-perry-smith" / "LeePerrySmith.obj"
 
 
 def srgb_decode(c):

@@ -180,7 +180,7 @@ def test_real_head_scan_imports_flagged_unknown_units(tmp_path, shared_data):
     for name in ("LeePerrySmith.mtl", "Map-COL.jpg", "Infinite-Level_02_Tangent_SmoothUV.jpg"):
         os.symlink(source / name, scans / name)
     os.symlink(source / "LeePerrySmith.obj", scans / "lps.obj")
-    shutil.copy(os.path.join(os.path.dirname(__file__), "data", "lee_perry_smith.pp"), scans / "lps.pp")
+    shutil.copy(os.path.join(os.path.dirname(os.path.dirname(__file__)), "data", "lee_perry_smith.pp"), scans / "lps.pp")
     assert run_cli("scan", scans, "--project", tmp_path / "p") == 0
     layer = tmp_path / "p/subjects/lps/scan.usdc"
     assert validation_errors(layer) == []

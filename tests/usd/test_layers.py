@@ -338,7 +338,7 @@ def test_scan_layer_is_byte_identical_across_processes(tmp_path):
     code = textwrap.dedent(f"""
         import sys
         sys.path.insert(0, {str(Path(__file__).parent)!r})
-        from test_usd import _record, _scan, SUBJECT
+        from test_layers import _record, _scan, SUBJECT
         from pipeline.usd.scan_layer import write_scan_layer
         write_scan_layer(sys.argv[1], _record(_scan("range"), "virtual", subject=SUBJECT))
     """)

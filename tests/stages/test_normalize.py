@@ -12,7 +12,7 @@ from pipeline.cli import main
 from pipeline.geometry.normalize import GENERIC_MOUTH_WIDTH_MM
 from pipeline.usd.normalize_layer import read_normalized_landmarks, read_normalized_scan
 from pipeline.usd.validate import validation_errors
-from tests.test_scan_stage import LANDMARKS, plane_scan
+from tests.stages.test_scan import LANDMARKS, plane_scan
 
 
 @pytest.fixture(scope="module")
