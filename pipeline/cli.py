@@ -51,7 +51,7 @@ def _project(args):
 
 
 def _cohort_config(args):
-    from pipeline.cohort.subjects import CohortConfig
+    from pipeline.cohort.config import CohortConfig
 
     ethnicity = []
     for part in args.ethnicity.split(","):
@@ -70,7 +70,7 @@ def _cohort_config(args):
 
 
 def _finder_config(args):
-    from pipeline.cohort.rangefinder import RangeFinderConfig
+    from pipeline.cohort.config import RangeFinderConfig
 
     return RangeFinderConfig(distance_mm=args.distance_mm, width=args.width, height=args.height,
                              noise_mm=args.noise_mm, pose_deg=args.pose_deg, holes=args.holes)
@@ -87,9 +87,7 @@ def cmd_cohort(args) -> int:
 
 
 def _add_cohort_options(p: argparse.ArgumentParser) -> None:
-    from pipeline.cohort.rangefinder import RangeFinderConfig
-    from pipeline.cohort.subjects import CohortConfig
-    from pipeline.cohort.writer import COHORT_POSE_DEG
+    from pipeline.cohort.config import COHORT_POSE_DEG, CohortConfig, RangeFinderConfig
 
     cohort, finder = CohortConfig(), RangeFinderConfig()
     counts = dict(cohort.groups)
@@ -200,13 +198,14 @@ def cmd_build(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    from pipeline.project import Project
     from pipeline.render.figures import write_figures
 
     start = time.perf_counter()
-    project = _project(args)
-    args.out = args.scans = project.root / "scans"
+    args.out = args.scans = Project(args.project).demo_scans_dir
     cmd_cohort(args)
     cmd_build(args)
+    project = _project(args)
     written = write_figures(project.root, project.figures_dir)
     log.info("wrote %d figures to %s", len(written), project.figures_dir)
     log.info("demo finished in %.1f s: project %s", time.perf_counter() - start, project.root)

@@ -12,6 +12,7 @@
     <project>/stimuli/<design>/stimulus.usda  stimulus designs (planned)
     <project>/renders/<design>/               rendered images + manifest.csv (planned)
     <project>/figures/                        figures of the model (facestim figures, demo)
+    <project>/scans/                          the demo's virtual scans (a scans folder)
 
 Subject ids and face names are plain folder names: a letter or digit first, then letters,
 digits, ``.``, ``_`` or ``-``. Listing skips hidden files, so temporary files of an interrupted
@@ -82,6 +83,7 @@ class Project:
     stimuli_dir = _folder("stimuli", "<project>/stimuli: stimulus designs")
     renders_dir = _folder("renders", "<project>/renders: rendered images")
     figures_dir = _folder("figures", "<project>/figures: figures of the model")
+    demo_scans_dir = _folder("scans", "<project>/scans: the demo's virtual scans (a scans folder)")
 
     def subject_dir(self, subject_id: str) -> Path:
         return self.subjects_dir / check_name(subject_id, "subject id")

@@ -8,7 +8,6 @@ its data is never copied into the repository. Cache folder: the ``cache`` argume
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 import shutil
@@ -19,7 +18,9 @@ import zipfile
 from functools import lru_cache
 from pathlib import Path
 
+from pipeline.atomic import atomic_write
 from pipeline.errors import AssetError
+from pipeline.provenance import file_sha256
 
 log = logging.getLogger(__name__)
 
@@ -44,18 +45,9 @@ def _download_hint(folder: Path) -> str:
             f"access (or set {CACHE_ENV} to a folder holding {ANNY_WHEEL})")
 
 
-def sha256_of(path: Path) -> str:
-    """Hex sha256 of a file, read in 1 MiB blocks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def verify_wheel(path: Path) -> None:
     """Raise AssetError naming the file when its sha256 is not the pinned one."""
-    got = sha256_of(path)
+    got = file_sha256(path)
     if got != ANNY_SHA256:
         raise AssetError(
             f"sha256 {got[:16]}… does not match the pinned {ANNY_SHA256[:16]}… for anny {ANNY_VERSION}; "
@@ -79,7 +71,7 @@ def _download(folder: Path) -> Path:
             raise AssetError(f"no cached wheel and the download failed ({last[0]}); {_download_hint(folder)}",
                              folder / ANNY_WHEEL)
         verify_wheel(fetched)
-        os.replace(fetched, folder / ANNY_WHEEL)
+        atomic_write(folder / ANNY_WHEEL, lambda tmp: os.replace(fetched, tmp))
     return folder / ANNY_WHEEL
 
 

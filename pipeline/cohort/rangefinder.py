@@ -39,23 +39,22 @@ sample (raster order) for the range noise. The same inputs and seed give identic
 from __future__ import annotations
 
 import io
-import json
 import math
-import numbers
 import os
-import tempfile
 import zipfile
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pipeline.atomic import atomic_write
+from pipeline.cohort.config import RangeFinderConfig, _is_int  # noqa: F401  (RangeFinderConfig re-exported)
 from pipeline.errors import InputError, LandmarkError
 from pipeline.geometry.mesh import ScanData, TexturedMesh, luminance
 from pipeline.geometry.raycast import RayCaster
 from pipeline.geometry.surface import triangulate_grid
-from pipeline.tolerances import DARK_DROPOUT_LUMINANCE, GRAZING_DROPOUT_DEG, LANDMARK_SURFACE_LIMIT_MM
+from pipeline.tolerances import LANDMARK_SURFACE_LIMIT_MM
 
 __all__ = [
     "RangeFinderConfig",
@@ -81,106 +80,7 @@ _SNAP_MARGIN_MM = 3.0
 _NEAR_MM = 1.0
 
 
-def _is_int(value) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _is_real(value) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
-
-
-@dataclass(frozen=True)
-class RangeFinderConfig:
-    """Settings of the virtual range finder (see the module docstring for frames and dropouts).
-
-    distance_mm : sensor origin to the subject's centre along the optical axis, mm, > 0
-    width, height : sensor size in pixels, 1 ... 8192
-    field_of_view_deg : horizontal field of view, deg, in (0, 170). The default 22 deg spans
-        389 x 292 mm at 1 m (0.61 mm per pixel): a 250 mm wide head fills ~64 % of the width,
-        leaving room for +-20 deg of yaw, and the ~200 mm from chin to hairline fits the height.
-    noise_mm : standard deviation of Gaussian range noise along each ray, mm, >= 0
-    grazing_dropout_deg : samples seen at a larger angle between ray and normal drop out, deg,
-        in (0, 90]
-    dark_luminance : samples with a lower albedo luminance (linear, 0-1) drop out, in [0, 1]
-    pose_deg : yaw, pitch and roll are each uniform in [-pose_deg, +pose_deg], deg, in [0, 90];
-        0 = frontal
-    holes : number of random circular holes cut into the range image, >= 0
-    hole_radius_px : radius of each hole, pixels, > 0
-    landmark_jitter_mm : an annotator's click error: the reported landmark is the true one plus a
-        2-D Gaussian offset in the surface's tangent plane with this standard deviation per
-        tangent axis (mean offset length sqrt(pi/2) * sigma ~ 1.25 sigma), mm, >= 0; 0 = exact
-    landmarks_on_scan : the annotator clicks on the scan surface (as MeshLab's point picking
-        does): each jittered landmark moves to the closest point of the triangulated range image.
-        Landmarks whose surface dropped out (the face contour at grazing angles) land on the
-        nearest surviving surface, as a person's click would. False = report them unsnapped.
-    """
-
-    distance_mm: float = 1000.0
-    width: int = 640
-    height: int = 480
-    field_of_view_deg: float = 22.0
-    noise_mm: float = 0.2
-    grazing_dropout_deg: float = GRAZING_DROPOUT_DEG
-    dark_luminance: float = DARK_DROPOUT_LUMINANCE
-    pose_deg: float = 20.0
-    holes: int = 0
-    hole_radius_px: float = 12.0
-    landmark_jitter_mm: float = 0.5
-    landmarks_on_scan: bool = True
-
-    def __post_init__(self):
-        def real(name, lo, hi, lo_open, hi_open, text):
-            value = getattr(self, name)
-            if not _is_real(value) or not math.isfinite(value):
-                raise InputError(f"RangeFinderConfig.{name} is {value!r}; it must be a finite number {text}")
-            if (value <= lo if lo_open else value < lo) or (value >= hi if hi_open else value > hi):
-                raise InputError(f"RangeFinderConfig.{name} is {value!r}; it must be {text}")
-            object.__setattr__(self, name, float(value))  # plain float (numpy scalars -> JSON)
-
-        def integer(name, lo, hi, text):
-            value = getattr(self, name)
-            if not _is_int(value) or not lo <= value <= hi:
-                raise InputError(f"RangeFinderConfig.{name} is {value!r}; it must be an integer {text}")
-            object.__setattr__(self, name, int(value))
-
-        inf = math.inf
-        real("distance_mm", 0.0, inf, True, True, "> 0 mm")
-        integer("width", 1, 8192, "in [1, 8192] pixels")
-        integer("height", 1, 8192, "in [1, 8192] pixels")
-        real("field_of_view_deg", 0.0, 170.0, True, True, "in (0, 170) deg")
-        real("noise_mm", 0.0, inf, False, True, ">= 0 mm")
-        real("grazing_dropout_deg", 0.0, 90.0, True, False, "in (0, 90] deg")
-        real("dark_luminance", 0.0, 1.0, False, False, "in [0, 1]")
-        real("pose_deg", 0.0, 90.0, False, False, "in [0, 90] deg")
-        integer("holes", 0, 10_000, "in [0, 10000]")
-        real("hole_radius_px", 0.0, inf, True, True, "> 0 pixels")
-        real("landmark_jitter_mm", 0.0, inf, False, True, ">= 0 mm")
-        if not isinstance(self.landmarks_on_scan, bool):
-            raise InputError(f"RangeFinderConfig.landmarks_on_scan is {self.landmarks_on_scan!r}; it must be a bool")
-
-    @property
-    def focal_px(self) -> float:
-        """Focal length in pixels: (width / 2) / tan(field_of_view_deg / 2)."""
-        return (self.width / 2.0) / math.tan(math.radians(self.field_of_view_deg) / 2.0)
-
-    def to_json(self) -> str:
-        """Canonical JSON (sorted keys) of all fields."""
-        return json.dumps(asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, text: str) -> "RangeFinderConfig":
-        """Inverse of :meth:`to_json`; unknown keys are an error."""
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise InputError(f"range finder config is not valid JSON: {exc}") from None
-        if not isinstance(data, dict):
-            raise InputError("range finder config JSON must be an object")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputError(f"range finder config has unknown keys {unknown}")
-        return cls(**data)
+# RangeFinderConfig lives in pipeline.cohort.config (light to import: the CLI reads its defaults)
 
 
 @dataclass(frozen=True, eq=False)
@@ -543,7 +443,7 @@ def save_truth(path: str | os.PathLike, scan: RangeScan,
     scan always gives the same bytes (``np.savez`` stamps the current time). Members are deflated
     at level 1, except the barycentrics, which do not compress and are stored (~3 MB and ~20 ms
     for 120k samples). Written to a temporary file in the same folder, then moved into place
-    with ``os.replace``. Returns the path written. ``template``, when given, is the scanned mesh
+    (:func:`pipeline.atomic.atomic_write`). Returns the path written. ``template``, when given, is the scanned mesh
     (the ground-truth head): its ``template_vertices`` (mm, mesh frame) and ``template_faces``
     are stored too, so the file alone can map every sample to its place on the head.
     """
@@ -554,9 +454,8 @@ def save_truth(path: str | os.PathLike, scan: RangeScan,
         arrays["template_vertices"] = np.ascontiguousarray(template.vertices, dtype=np.float64)
         arrays["template_faces"] = np.ascontiguousarray(template.faces, dtype=np.int64)
         keys += ["template_vertices", "template_faces"]
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh, zipfile.ZipFile(fh, "w") as zf:
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh, zipfile.ZipFile(fh, "w") as zf:
             for key in keys:
                 buf = io.BytesIO()
                 np.lib.format.write_array(buf, arrays[key], allow_pickle=False)
@@ -565,12 +464,8 @@ def save_truth(path: str | os.PathLike, scan: RangeScan,
                 info.external_attr = 0o644 << 16
                 info.create_system = 3
                 zf.writestr(info, buf.getvalue(), compresslevel=1)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+
+    atomic_write(path, write)
     return path
 
 

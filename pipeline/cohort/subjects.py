@@ -33,14 +33,11 @@ from scipy.interpolate import griddata
 from scipy.ndimage import gaussian_filter, zoom
 
 from pipeline.assets.makehuman import MakeHumanAssets
+from pipeline.cohort.config import ETHNICITIES, GENERATED_SEXES, CohortConfig  # noqa: F401  (re-exported)
 from pipeline.cohort.hm08_head import PART_EYE_L, PART_EYE_R, PART_SKIN, HeadTemplate, head_template
 from pipeline.errors import InputError
 from pipeline.geometry.mesh import TexturedMesh
-from pipeline.records import SEXES
 
-ETHNICITIES = ("african", "asian", "caucasian")
-#: The sexes a generated subject can have (every sex of pipeline.records.SEXES but "unknown").
-GENERATED_SEXES = tuple(s for s in SEXES if s != "unknown")
 DETAIL_FOLDERS = ("nose", "mouth", "eyes", "chin", "cheek", "forehead", "eyebrows", "head", "ears")
 #: head targets that are not face-shape detail (age, fat, placement) and are left alone
 _SKIPPED_HEAD = ("head/head-age", "head/head-fat", "head/head-trans", "head/head-angle")
@@ -51,49 +48,6 @@ LIP_TONE = (0.42, 0.14, 0.12)
 BROW_TONE = (0.035, 0.025, 0.02)
 
 
-@dataclass(frozen=True)
-class CohortConfig:
-    """What cohort to generate.
-
-    groups : (sex, count) pairs, e.g. (("female", 30), ("male", 30)) as in the paper
-    ethnicity : (name, share) pairs, shares summing to 1, names from ETHNICITIES
-    age_years : (low, high) uniform range (the paper: people in their 20s)
-    detail_sd : SD of each face-detail modifier (MakeHuman units, range [-1, 1])
-    texture_size : albedo texture edge (pixels)
-    seed : master seed; subject k uses default_rng((seed, k))
-    """
-
-    groups: tuple[tuple[str, int], ...] = (("female", 30), ("male", 30))
-    ethnicity: tuple[tuple[str, float], ...] = (("asian", 1.0),)
-    age_years: tuple[float, float] = (20.0, 29.0)
-    detail_sd: float = 0.3
-    texture_size: int = 1024
-    seed: int = 0
-
-    def __post_init__(self):
-        for sex, count in self.groups:
-            if sex not in GENERATED_SEXES:
-                raise InputError(f"unknown sex {sex!r} in cohort groups (use one of {', '.join(GENERATED_SEXES)})")
-            if count < 0:
-                raise InputError(f"negative subject count {count} for {sex}")
-        if sum(c for _, c in self.groups) == 0:
-            raise InputError("the cohort has no subjects (all counts are 0)")
-        for name, share in self.ethnicity:
-            if name not in ETHNICITIES:
-                raise InputError(f"unknown ethnicity {name!r} (use {', '.join(ETHNICITIES)})")
-            if share < 0:
-                raise InputError(f"negative ethnicity share {share} for {name}")
-        if abs(sum(s for _, s in self.ethnicity) - 1.0) > 1e-6:
-            raise InputError(f"ethnicity shares sum to {sum(s for _, s in self.ethnicity):.3f}, not 1")
-        low, high = self.age_years
-        if not 1.0 <= low <= high <= 90.0:
-            raise InputError(f"age range {low}-{high} years is outside MakeHuman's 1-90")
-        if not 0.0 <= self.detail_sd <= 1.0:
-            raise InputError(f"detail_sd {self.detail_sd} is outside [0, 1]")
-
-    @property
-    def count(self) -> int:
-        return sum(c for _, c in self.groups)
 
 
 @dataclass

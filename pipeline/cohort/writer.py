@@ -27,12 +27,13 @@ from typing import Callable
 import numpy as np
 
 from pipeline import __version__
+from pipeline.atomic import atomic_write_bytes
 from pipeline.assets.anny import ANNY_VERSION, default_data
 from pipeline.assets.makehuman import MakeHumanAssets
+from pipeline.cohort.config import COHORT_POSE_DEG  # noqa: F401  (re-exported)
 from pipeline.cohort.rangefinder import RangeFinderConfig, RangeScan, save_truth, scan_mesh
 from pipeline.cohort.subjects import CohortConfig, generate_subject
 from pipeline.geometry.mesh import TexturedMesh
-from pipeline.io._common import atomic_write_bytes
 from pipeline.io.landmark_files import write_landmarks_json
 from pipeline.io.ply import write_ply
 from pipeline.io.scans_folder import COHORT_JSON, SUBJECTS_CSV
@@ -41,10 +42,6 @@ log = logging.getLogger(__name__)
 
 GENERATOR = f"facestim {__version__} cohort / MakeHuman hm08 (anny {ANNY_VERSION}, CC0)"
 SUBJECT_COLUMNS = ("subject_id", "sex", "age_years", "ethnicity", "seed", "generator")
-#: Head-pose limit for the cohort's virtual scans. The range finder's own default is +-20 deg;
-#: at 20 deg of yaw a frontal scanner loses enough of the far cheek that 2 of the 60 default
-#: subjects exceed the resample stage's 5 % fill limit, so the cohort is scanned within +-15 deg.
-COHORT_POSE_DEG = 15.0
 
 
 def ethnicity_label(shares: dict[str, float]) -> str:

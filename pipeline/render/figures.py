@@ -29,6 +29,7 @@ from pipeline.errors import InputError
 from pipeline.model import synthesis
 from pipeline.model.pca import MorphableModel
 from pipeline.render.raster import DEFAULT_AMBIENT, TEXTURE_AMBIENT, fit_view, render_srgb
+from pipeline.atomic import atomic_write
 from pipeline.stages.face import load_model
 
 #: Neutral linear albedo for shape renders.
@@ -208,9 +209,5 @@ def write_figures(project: str | os.PathLike, out_dir: str | os.PathLike, size: 
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     for name, image in figures(model, size).items():
-        path = out_dir / name
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
-        image.save(tmp, optimize=True)
-        os.replace(tmp, path)
-        written.append(path)
+        written.append(atomic_write(out_dir / name, lambda tmp: image.save(tmp, format="PNG", optimize=True)))
     return written

@@ -23,10 +23,11 @@ from pipeline.config import option
 from pipeline.errors import InputError
 from pipeline.geometry.lattice import LatticeRules
 from pipeline.geometry.layout import DEFAULT_LAYOUT, GridLayout, ResampledFace
-from pipeline.geometry.resample import DEFAULT_MAX_FILLED_FRACTION, ReferenceFace, WarpRules, mean_reference, resample_scan
+from pipeline.geometry.warp import ReferenceFace, WarpRules, mean_reference
 from pipeline.project import NORMALIZE_LAYER, SCAN_LAYER, Project
 from pipeline.provenance import Provenance, digest, file_sha256, recorded_inputs
 from pipeline.stages import Progress, StageReport, Timer, is_up_to_date, tick
+from pipeline.tolerances import MAX_FILLED_FRACTION
 from pipeline.usd.layers import read_layer_data
 from pipeline.usd.normalize_layer import read_normalized_landmarks, read_normalized_scan
 from pipeline.usd.resample_layer import write_face_layer
@@ -40,7 +41,7 @@ NAME = "resample"
 class Config:
     """How faces are resampled into the shared layout."""
 
-    max_filled_fraction: float = option(DEFAULT_MAX_FILLED_FRACTION,
+    max_filled_fraction: float = option(MAX_FILLED_FRACTION,
                                         "fail when more than this share of a face's points must be filled "
                                         "(no scan surface under them)", flag="--max-filled", percent=True,
                                         metavar="PERCENT")
@@ -66,6 +67,8 @@ def group_reference(project: Project, subject_ids) -> ReferenceFace:
 def compute(normalize_layer: Path, config: Config = Config(), reference: ReferenceFace | None = None) -> ResampledFace:
     """Resample one subject's normalize.usda against ``reference`` (None: its own lattice);
     nothing written."""
+    from pipeline.geometry.resample import resample_scan  # scipy and Embree: only when a face is resampled
+
     if not normalize_layer.is_file():
         raise InputError("no normalisation layer (run `facestim normalize` first)", normalize_layer)
     record, _ = read_normalized_scan(normalize_layer)

@@ -22,9 +22,6 @@ from pipeline.config import option
 from pipeline.errors import InputError, LandmarkError
 from pipeline.geometry.landmarks import REQUIRED_LANDMARKS
 from pipeline.geometry.mesh import ScanData
-from pipeline.geometry.surface import distance_to_surface, triangulate_grid
-from pipeline.io import read_scan
-from pipeline.io.landmark_files import read_landmarks
 from pipeline.io.scans_folder import SUBJECTS_CSV, ScanEntry, find_scans
 from pipeline.project import Project
 from pipeline.provenance import Provenance, digest, file_sha256, plain, recorded_inputs
@@ -57,6 +54,8 @@ def face_width(landmarks: dict[str, np.ndarray]) -> float:
 def scan_surface(scan: ScanData) -> tuple[np.ndarray, np.ndarray | None]:
     """(vertices, triangles or None) of the scan surface: its mesh, its triangulated range grid,
     or, for an unstructured cloud, the points alone."""
+    from pipeline.geometry.surface import triangulate_grid
+
     if scan.faces is not None:
         return scan.points, scan.faces
     if scan.grid_index is not None and scan.grid_shape is not None:
@@ -74,6 +73,8 @@ def check_landmarks(landmarks: dict[str, np.ndarray], scan: ScanData, path: Path
         rule = f"{LANDMARK_SURFACE_LIMIT_FACE_FRACTION:.0%} of the face width"
     else:
         limit, unit, rule = LANDMARK_SURFACE_LIMIT_MM, "mm", f"{LANDMARK_SURFACE_LIMIT_MM:g} mm"
+    from pipeline.geometry.surface import distance_to_surface  # Embree: only when a scan is imported
+
     names = sorted(landmarks)
     vertices, faces = scan_surface(scan)
     dist = distance_to_surface(np.array([landmarks[n] for n in names]), vertices, faces)
@@ -108,6 +109,9 @@ def read_subjects_csv(folder: Path) -> dict[str, Subject]:
 
 def import_scan(entry: ScanEntry, config: Config = Config(), subject: Subject | None = None) -> ScanRecord:
     """Read and check one scan and its landmarks (nothing written)."""
+    from pipeline.io import read_scan
+    from pipeline.io.landmark_files import read_landmarks
+
     scan = read_scan(entry.scan_path, units=config.units)
     # landmark files that do not state their units share the scan file's
     landmark_units = config.units or (None if scan.declared_units == "unknown" else scan.declared_units)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pxr import Usd
 
+from pipeline.errors import InputError
 from pipeline.records import Subject
 from pipeline.usd.plugin import SUBJECT_API
 
@@ -34,4 +35,7 @@ def read_subject_api(prim: Usd.Prim) -> Subject | None:
     """The prim's Subject (schema defaults for unauthored fields), or None without the API."""
     if not prim or not prim.HasAPI(SUBJECT_API):
         return None
-    return Subject(**{key: prim.GetAttribute(attr_name).Get() for key, attr_name in SUBJECT_ATTRIBUTES.items()})
+    try:
+        return Subject(**{key: prim.GetAttribute(attr_name).Get() for key, attr_name in SUBJECT_ATTRIBUTES.items()})
+    except ValueError as exc:
+        raise InputError(f"{prim.GetPath()}: {exc}", prim.GetStage().GetRootLayer().realPath or None) from None

@@ -13,7 +13,6 @@ from pipeline.model import synthesis
 from pipeline.model.pca import TrainingSet, fit_morphable_model
 from pipeline.model.synthesis import Coefficients
 from pipeline.project import Project
-from pipeline.records import Subject
 from pipeline.stages import face as face_stage
 from pipeline.stages import pca as pca_stage
 from pipeline.usd.resample_layer import read_face_layer, write_face_layer
