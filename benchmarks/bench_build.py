@@ -1,55 +1,99 @@
-"""60 cohort scans -> model: total and per-stage seconds of `facestim build` (issue 3 targets:
-<= 60 s in total, resample <= 0.5 s per scan, PCA <= 1 s), plus the model's compactness.
+"""60 cohort scans -> model: `facestim build` per stage, the rerun on unchanged scans, peak memory.
 
-The cohort itself is generated first and not timed (see bench_cohort.py).
+Targets: the whole build <= 60 s, resample <= 0.5 s per scan, PCA <= 1 s (issue 3); a second
+build over unchanged scans <= 5 % of the first and changing no byte (issue 6). Each build runs in
+a fresh Python process (as the CLI does: interpreter start, imports, the stages), so the wall
+times and the peak resident memory (the child's ru_maxrss) are those a user sees. The cohort is
+generated first and not timed (see bench_cohort.py).
+
 Usage: .venv/bin/python benchmarks/bench_build.py [--count 60] [--keep DIR]
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
+import resource
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-from pipeline.assets.default_cohort import write_cohort
-from pipeline.build import build_project
-from pipeline.cli import COHORT_POSE_DEG
-from pipeline.geometry.rangefinder import RangeFinderConfig
-from pipeline.model.cohort import CohortConfig
-from pipeline.model.pca import fit_pca
-from pipeline.stages.pca import find_faces, load_faces
+from _table import Row, print_table
+
+from pipeline.cohort.rangefinder import RangeFinderConfig
+from pipeline.cohort.subjects import CohortConfig
+from pipeline.cohort.writer import COHORT_POSE_DEG, write_cohort
+
+#: The build in a child process; prints each stage's report as JSON.
+_CHILD = """
+import json, sys
+from pipeline.build import build
+from pipeline.project import Project
+reports = build(Project(sys.argv[1], sys.argv[2]))
+print(json.dumps([{"stage": r.stage, "written": len(r.written), "up_to_date": len(r.up_to_date),
+                   "seconds": r.seconds, "details": r.details} for r in reports]))
+"""
 
 
-def main() -> None:
+def _child_build(project: Path, scans: Path) -> tuple[list[dict], float, float]:
+    """(reports, wall seconds, peak RSS in MiB) of one build in a fresh process."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    start = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", _CHILD, str(project), str(scans)], check=True,
+                         capture_output=True, text=True).stdout
+    wall = time.perf_counter() - start
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss  # KiB, max over waited children
+    return json.loads(out.splitlines()[-1]), wall, (peak if peak > before else before) / 1024
+
+
+def _layer_bytes(project: Path) -> dict[str, str]:
+    return {str(p.relative_to(project)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(project.rglob("*.usd?"))}
+
+
+def rows(argv: list[str] | None = None) -> list[Row]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--count", type=int, default=60)
-    parser.add_argument("--keep", help="project directory to keep (default: temporary)")
-    args = parser.parse_args()
+    parser.add_argument("--count", type=int, default=60, help="cohort size (default 60)")
+    parser.add_argument("--keep", help="folder to keep the scans and project in (default: temporary)")
+    args = parser.parse_args(argv)
     root = Path(args.keep or tempfile.mkdtemp(prefix="bench-build-"))
     half = args.count // 2
     write_cohort(root / "scans", CohortConfig(groups=(("female", args.count - half), ("male", half))),
                  RangeFinderConfig(pose_deg=COHORT_POSE_DEG))
-    start = time.perf_counter()
-    report = build_project(root / "scans", root / "project")
-    total = time.perf_counter() - start
-    n = len(report.subjects)
-    print(f"facestim build: {n} cohort scans -> model.usdc ({report.model['shape_components']} shape / "
-          f"{report.model['texture_components']} texture components)")
-    print(f"{'stage':<12}{'seconds':>10}{'s / scan':>10}   target")
-    targets = {"resample": "<= 0.5 s / scan", "pca": "<= 1 s (PCA incl. reading + writing model.usdc)"}
-    for stage, seconds in report.seconds.items():
-        per = "" if stage == "pca" else f"{seconds / n:.3f}"
-        print(f"{stage:<12}{seconds:>10.2f}{per:>10}   {targets.get(stage, '')}")
-    print(f"{'total':<12}{total:>10.2f}{'':>10}   <= 60 s")
-    # the PCA maths alone, on the faces just written
-    points, colors, *_ = load_faces(find_faces(root / "project"))
-    for name, data in (("shape", points), ("texture", colors)):
-        t = time.perf_counter()
-        fit_pca(data.reshape(len(data), -1))
-        print(f"PCA maths alone ({name}): {time.perf_counter() - t:.3f} s")
-    filled = [v["filled_percent"] for v in report.subjects.values()]
-    print(f"filled points per face: mean {sum(filled) / n:.2f} %, max {max(filled):.2f} %")
+    project = root / "project"
+    first, first_wall, first_peak = _child_build(project, root / "scans")
+    layers = _layer_bytes(project)
+    second, second_wall, _ = _child_build(project, root / "scans")
+    changed = sum(1 for k, v in _layer_bytes(project).items() if layers.get(k) != v)
+    n = args.count
+    by_stage = {r["stage"]: r for r in first}
+    model = by_stage["pca"]["details"]["model.usdc"]
+    filled = [v["filled_percent"] for v in by_stage["resample"]["details"].values()]
+    out = [Row("build", f"{n} scans -> model.usdc, wall (fresh process)", f"{first_wall:.1f} s", "<= 60 s")]
+    for stage in ("scan", "normalize", "resample"):
+        seconds = by_stage[stage]["seconds"]
+        out.append(Row(stage, f"stage seconds ({n} subjects)", f"{seconds:.2f} s = {seconds / n:.3f} s/scan",
+                       "<= 0.5 s/scan" if stage == "resample" else ""))
+    out.append(Row("pca", f"read {n} faces, fit, write model.usdc", f"{by_stage['pca']['seconds']:.2f} s", ""))
+    out.append(Row("pca", "components kept (shape / texture)",
+                   f"{model['shape_components']} / {model['texture_components']}", ""))
+    out.append(Row("resample", "filled points per face (mean / max)",
+                   f"{sum(filled) / len(filled):.2f} / {max(filled):.2f} %", "< 5 %"))
+    out.append(Row("build", "peak resident memory (first build)", f"{first_peak:.0f} MiB", ""))
+    written = sum(r["written"] for r in second)
+    out.append(Row("rebuild", "second build, unchanged scans, wall", f"{second_wall:.2f} s", ""))
+    out.append(Row("rebuild", "second / first build (wall)", f"{100 * second_wall / first_wall:.1f} %", "<= 5 %"))
+    out.append(Row("rebuild", "second build: in-process stage seconds",
+                   f"{sum(r['seconds'] for r in second):.2f} s", ""))
+    out.append(Row("rebuild", "layers written / bytes changed", f"{written} / {changed}", "0 / 0"))
+    return out
+
+
+def main() -> None:
+    print_table(rows(), title=__doc__.splitlines()[0])
 
 
 if __name__ == "__main__":

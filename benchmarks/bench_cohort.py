@@ -2,6 +2,8 @@
 
 Target (issue 2): <= 1 s per subject for generation + virtual scan on the 2-core machine.
 Usage: .venv/bin/python benchmarks/bench_cohort.py [--count 60] [--out DIR]
+``rows(argv)`` returns the figures (benchmarks/_table.py); without ``--out`` the scans go to a
+temporary folder that is removed afterwards.
 """
 
 from __future__ import annotations
@@ -11,22 +13,34 @@ import tempfile
 import time
 from pathlib import Path
 
+from _table import Row, print_table
+
 from pipeline.assets.anny import default_data
-from pipeline.assets.default_cohort import GENERATOR, scan_seed, write_virtual_scan
 from pipeline.assets.makehuman import MakeHumanAssets
-from pipeline.geometry.rangefinder import RangeFinderConfig, scan_mesh
-from pipeline.model.cohort import CohortConfig, generate_subject
+from pipeline.cohort.rangefinder import RangeFinderConfig, scan_mesh
+from pipeline.cohort.subjects import CohortConfig, generate_subject
+from pipeline.cohort.writer import GENERATOR, scan_seed, write_virtual_scan
+from pipeline.project import Project
 from pipeline.stages import scan as scan_stage
 
+TITLE = "bench_cohort: cohort generation + virtual scan, seconds per subject"
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--count", type=int, default=60)
-    parser.add_argument("--out", help="scans folder (default: a temporary one)")
-    args = parser.parse_args()
-    out = Path(args.out or tempfile.mkdtemp(prefix="bench-cohort-"))
-    half = args.count // 2
-    config = CohortConfig(groups=(("female", args.count - half), ("male", half)))
+
+def rows(argv: list[str] | None = None) -> list[Row]:
+    """The cohort figures for the options in ``argv`` (default: the command line)."""
+    options = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    options.add_argument("--count", type=int, default=60)
+    options.add_argument("--out", help="scans folder (default: a temporary one, removed afterwards)")
+    args = options.parse_args(argv)
+    if args.out:
+        return _measure(Path(args.out), args.count)
+    with tempfile.TemporaryDirectory(prefix="bench-cohort-") as tmp:
+        return _measure(Path(tmp), args.count)
+
+
+def _measure(out: Path, count: int) -> list[Row]:
+    half = count // 2
+    config = CohortConfig(groups=(("female", count - half), ("male", half)))
     finder = RangeFinderConfig()
     t0 = time.perf_counter()
     assets = MakeHumanAssets(default_data())
@@ -46,20 +60,28 @@ def main() -> None:
         steps["write files"] += time.perf_counter() - t
         points += len(scan.points)
     t = time.perf_counter()
-    scan_stage.run_folder(out, out / "project")
+    scan_stage.run(Project(out / "project", scans=out))
     steps_import = time.perf_counter() - t
     n = config.count
-    print(f"cohort benchmark: {n} subjects, {finder.width}x{finder.height} sensor, "
-          f"{points / n:,.0f} points per scan on average")
-    print(f"{'step':<34}{'total s':>10}{'s / subject':>14}")
-    print(f"{'open wheel + parse base mesh':<34}{setup:>10.2f}{'':>14}")
-    for name, total in steps.items():
-        print(f"{name:<34}{total:>10.2f}{total / n:>14.3f}")
+
+    def per_subject(stage: str, total: float, target: str = "") -> Row:
+        return Row("cohort", stage, f"{total / n:.3f} s / subject ({total:.2f} s)", target)
+
     gen_scan = steps["generate subject"] + steps["virtual scan"]
-    print(f"{'generate + virtual scan':<34}{gen_scan:>10.2f}{gen_scan / n:>14.3f}   (target <= 1 s / subject)")
     everything = setup + sum(steps.values())
-    print(f"{'cohort command total':<34}{everything:>10.2f}{everything / n:>14.3f}")
-    print(f"{'scan stage import (scan.usdc)':<34}{steps_import:>10.2f}{steps_import / n:>14.3f}")
+    return [
+        Row("cohort", "subjects (sensor)", f"{n} ({finder.width}x{finder.height})"),
+        Row("cohort", "points per scan, mean", f"{points / n:,.0f}"),
+        Row("cohort", "open wheel + parse base mesh", f"{setup:.2f} s"),
+        *(per_subject(name, total) for name, total in steps.items()),
+        per_subject("generate + virtual scan", gen_scan, "<= 1 s / subject"),
+        per_subject("cohort command total", everything),
+        per_subject("scan stage import (scan.usdc)", steps_import),
+    ]
+
+
+def main() -> None:
+    print_table(rows(), title=TITLE)
 
 
 if __name__ == "__main__":

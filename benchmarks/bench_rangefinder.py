@@ -2,6 +2,10 @@
 
     python benchmarks/bench_rangefinder.py [--repeat 5]
 
+``rows(argv)`` returns the figures (benchmarks/_table.py): per mesh, the triangles, rays and kept
+points, the median seconds of a scan (fresh and with a reused ray caster) and of ``save_truth``,
+and the truth file's size.
+
 Meshes: a bumpy 20k-triangle ellipsoid head stand-in (built in code) and, where ../shared/data is
 present, the ICT-FaceKit neutral head (cm -> mm, all parts, ~53k triangles after triangulation)
 and its face + head/neck parts only.
@@ -17,12 +21,14 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from _table import Row, print_table
 
+from pipeline.cohort.rangefinder import RangeFinderConfig, save_truth, scan_mesh
 from pipeline.geometry.mesh import TexturedMesh, triangulate_polygons
 from pipeline.geometry.raycast import RayCaster
-from pipeline.geometry.rangefinder import RangeFinderConfig, save_truth, scan_mesh
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+TITLE = "bench_rangefinder: virtual range finder, median times"
 
 
 def bumpy_head() -> TexturedMesh:
@@ -60,12 +66,16 @@ def time_it(fn, repeat):
     return statistics.median(times)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
+def rows(argv: list[str] | None = None) -> list[Row]:
+    """The range-finder figures for the options in ``argv`` (default: the command line)."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     cfg = RangeFinderConfig(holes=3)
-    rows = []
+    out_rows = [Row("rangefinder", "sensor (RangeFinderConfig)", f"{cfg.width}x{cfg.height}"),
+                Row("rangefinder", "field of view / pose", f"{cfg.field_of_view_deg} / +-{cfg.pose_deg} deg"),
+                Row("rangefinder", "landmarks", "30"),
+                Row("rangefinder", "repeats (times are medians)", f"{args.repeat}")]
     for mesh in [bumpy_head(), *ict_heads()]:
         lm = {f"v{i}": mesh.vertices[mesh.faces[i * 97, 0]] for i in range(30)}
         scan = scan_mesh(mesh, lm, cfg, seed=0)
@@ -76,17 +86,20 @@ def main() -> None:
             out = Path(tmp) / "s.truth.npz"
             t_save = time_it(lambda: save_truth(out, scan), args.repeat)
             size = out.stat().st_size / 1e6
-        rows.append(
-            (mesh.name, len(mesh.faces), scan.drop_counts["rays"], len(scan.points),
-             t_scan * 1e3, t_reuse * 1e3, t_save * 1e3, size)
-        )
-    head = ("mesh", "triangles", "rays", "kept", "scan ms", "scan, reused caster ms", "save_truth ms", "truth MB")
-    print(f"RangeFinderConfig {cfg.width}x{cfg.height}, fov {cfg.field_of_view_deg} deg, "
-          f"pose +-{cfg.pose_deg} deg, 30 landmarks, median of {args.repeat}")
-    print(" | ".join(head))
-    print(" | ".join("---" for _ in head))
-    for r in rows:
-        print(f"{r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]:.0f} | {r[5]:.0f} | {r[6]:.0f} | {r[7]:.1f}")
+        stage = f"rangefinder: {mesh.name}"
+        out_rows += [
+            Row(stage, "triangles / rays / kept points",
+                f"{len(mesh.faces):,} / {scan.drop_counts['rays']:,} / {len(scan.points):,}"),
+            Row(stage, "scan", f"{t_scan * 1e3:.0f} ms"),
+            Row(stage, "scan, reused caster", f"{t_reuse * 1e3:.0f} ms"),
+            Row(stage, "save_truth", f"{t_save * 1e3:.0f} ms"),
+            Row(stage, "truth file", f"{size:.1f} MB"),
+        ]
+    return out_rows
+
+
+def main() -> None:
+    print_table(rows(), title=TITLE)
 
 
 if __name__ == "__main__":

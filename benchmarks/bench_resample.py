@@ -1,6 +1,6 @@
 """Resampling: time per scan and correspondence validity; prints a table (not a test).
 
-    python benchmarks/bench_resample.py [--n 20] [--figure docs/lattice.png]
+    python benchmarks/bench_resample.py [--n 20] [--figure docs/lattice.png] [--detail]
 
 Subjects: the first ``n`` of a default-cohort configuration (half women, half men, cohort seed 0,
 each at its cohort scan seed) and ``n`` ICT-FaceKit identities (weights ~ N(0, 1), seeded; where
@@ -9,13 +9,17 @@ noise, 0.5 mm annotation jitter) and normalised as the stages do. Correspondence
 tests/validation_helpers.py): per resampled index, each subject's distance on the common reference
 head from the index's mean anatomical place, over the face outside the eye openings and filled
 points; mean and 95th percentile over indices x subjects. Two sampling methods: each face on its
-own lattice (the paper's) and the group warp (the stage's ``run_group``). Seconds: the pure
-resampling of a normalised scan (triangulation, ray casting, hole filling), mean over the scans;
-and the stage's ``run`` per subject on files (reading normalize.usda, writing resample.usdc).
+own lattice (the paper's, ``resample.Config(group_warp=False)``) and the group warp (the stage's
+default). Seconds: the pure resampling of a normalised scan (triangulation, ray casting, hole
+filling), mean over the scans; and the stage's ``run`` on files per subject (reading the group's
+normalize.usda landmarks and each scan, writing resample.usdc; forced, after a warm-up run).
 
-Below the table, where the group warp's errors remain: per patch (5 rows x 6 columns as laid out
-on the face, the subject's right on the left) the 95th percentile (mm) and the share (%) of all
-pairs above 3 mm that lies in the patch.
+Targets: resample <= 0.5 s / scan (issue 3); correspondence mean <= 1.5 mm, p95 <= 3 mm.
+``rows(argv)`` returns the figures (benchmarks/_table.py).
+
+``--detail`` also prints, before the table, where the group warp's errors remain: per patch (5
+rows x 6 columns as laid out on the face, the subject's right on the left) the 95th percentile
+(mm) and the share (%) of all pairs above 3 mm that lies in the patch.
 
 ``--figure PATH`` writes the lattice figure of the first cohort subject (group warp).
 """
@@ -24,21 +28,19 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+import numpy as np
+from _table import Row, print_table  # also makes the repository root importable (tests/)
 
-import numpy as np  # noqa: E402
+import pipeline.usd  # noqa: F401  (registers the schema plugin)
+from pipeline.geometry.layout import ResampledFace
+from pipeline.geometry.resample import mean_reference, resample_scan
+from tests import validation_helpers as vh
 
-
-import pipeline.usd  # noqa: E402,F401  (registers the schema plugin)
-from pipeline.geometry.layout import ResampledFace  # noqa: E402
-from pipeline.geometry.resample import mean_reference, resample_scan  # noqa: E402
-from tests import validation_helpers as vh  # noqa: E402
+TITLE = "bench_resample: resampling time per scan and correspondence validity"
 
 
 def measure(faces, ref_v, ref_f, eye, max_filled):
@@ -89,28 +91,30 @@ def print_breakdown(name: str, result: dict) -> None:
 
 
 def stage_seconds(count: int = 3) -> float:
-    from pipeline.assets.default_cohort import write_cohort
-    from pipeline.model.cohort import CohortConfig
+    from pipeline.cohort.subjects import CohortConfig
+    from pipeline.cohort.writer import write_cohort
+    from pipeline.project import Project
     from pipeline.stages import normalize, resample, scan
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         write_cohort(root / "scans", CohortConfig(groups=(("female", count),), texture_size=256))
-        dirs = [layer.parent for layer in scan.run_folder(root / "scans", root / "p")]
-        for d in dirs:
-            normalize.run(d)
-        resample.run(dirs[0])  # warm-up
+        project = Project(root / "p", scans=root / "scans")
+        scan.run(project)
+        normalize.run(project)
+        resample.run(project)  # warm-up
         start = time.perf_counter()
-        for d in dirs:
-            resample.run(d)
-        return (time.perf_counter() - start) / len(dirs)
+        report = resample.run(project, force=True)
+        return (time.perf_counter() - start) / len(report.written)
 
 
-def main() -> None:
+def rows(argv: list[str] | None = None) -> list[Row]:
+    """The resampling figures for the options in ``argv`` (default: the command line)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=20, help="subjects per data set (default 20)")
     parser.add_argument("--figure", type=Path, help="write the lattice figure of the first cohort subject here")
-    args = parser.parse_args()
+    parser.add_argument("--detail", action="store_true", help="also print the group warp's per-patch errors")
+    args = parser.parse_args(argv)
 
     from pipeline.assets.anny import default_data
     from pipeline.assets.makehuman import MakeHumanAssets
@@ -119,7 +123,7 @@ def main() -> None:
     cohort = vh.cohort_subjects(MakeHumanAssets(default_data()), args.n, seed=0)
     results["cohort"] = measure(*cohort, max_filled=1.0)
     if args.figure:
-        from pipeline.stages.resample import lattice_figure
+        from pipeline.render.lattice import lattice_figure
 
         face = cohort[0][0]
         reference = mean_reference([f.landmarks for f in cohort[0]])
@@ -129,25 +133,25 @@ def main() -> None:
     if vh.ICT_PATH.exists():
         results["ICT"] = measure(*vh.ict_subjects(args.n, seed=0), max_filled=1.0)
 
-    sets = list(results)
-    rows = [("resample s / scan (pure)", "seconds", "{:.3f}"),
-            ("correspondence mean (mm)", "mean", "{:.2f}"),
-            ("correspondence p95 (mm)", "p95", "{:.2f}"),
-            ("filled % (mean / max)", None, None),
-            ("indices x subjects used", "pairs", "{:,}")]
-    print(f"\nresampling, {args.n} subjects per data set (targets: mean <= 1.5 mm, p95 <= 3 mm)\n")
-    header = f"{'':28s}" + "".join(f"{s + ' / ' + m:>26s}" for s in sets for m in results[s])
-    print(header)
-    for label, key, fmt in rows:
-        cells = []
-        for s in sets:
-            for m, r in results[s].items():
-                cells.append(f"{r['filled_mean']:.2f} / {r['filled_max']:.2f}" if key is None else fmt.format(r[key]))
-        print(f"{label:28s}" + "".join(f"{c:>26s}" for c in cells))
-    for s in sets:
-        print_breakdown(s, results[s]["group warp"])
-    print(f"\nstage run() per subject on files (read normalize.usda, resample, write resample.usdc): "
-          f"{stage_seconds():.3f} s")
+    out = [Row("resample", "subjects per data set", f"{args.n}")]
+    for s, methods in results.items():
+        for m, r in methods.items():
+            stage = f"resample: {s} / {m}"
+            out += [Row(stage, "s / scan (pure)", f"{r['seconds']:.3f} s / scan", "<= 0.5 s / scan"),
+                    Row(stage, "correspondence mean / p95", f"{r['mean']:.2f} / {r['p95']:.2f} mm", "<= 1.5 / <= 3 mm"),
+                    Row(stage, "filled (mean / max)", f"{r['filled_mean']:.2f} / {r['filled_max']:.2f} %"),
+                    Row(stage, "indices x subjects used", f"{r['pairs']:,} pairs")]
+    if args.detail:
+        for s in results:
+            print_breakdown(s, results[s]["group warp"])
+        print()
+    out.append(Row("resample: stage run() on files", "s / scan (read + resample + write)",
+                   f"{stage_seconds():.3f} s / scan", "<= 0.5 s / scan"))
+    return out
+
+
+def main() -> None:
+    print_table(rows(), title=TITLE)
 
 
 if __name__ == "__main__":

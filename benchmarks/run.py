@@ -1,0 +1,49 @@
+"""Run every benchmark and print one table (stage, figure, value, target).
+
+    .venv/bin/python benchmarks/run.py            # the figures quoted in the issue notes (~5 min here)
+    .venv/bin/python benchmarks/run.py --quick    # small sizes, to check that everything runs
+    .venv/bin/python benchmarks/run.py --only build,pca
+
+Each benchmark module (``bench_*.py``) measures its figures in ``rows(argv)``; their own options
+are documented in each module (run it alone with ``--help``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import time
+
+from _table import Row, print_table
+
+#: Benchmark name -> (module, arguments for the full run, arguments for --quick).
+BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
+    "cohort": ("bench_cohort", [], ["--count", "2"]),
+    "rangefinder": ("bench_rangefinder", [], ["--repeat", "1"]),
+    "resample": ("bench_resample", [], ["--n", "2"]),
+    "pca": ("bench_pca", [], ["--repeat", "1", "--components", "5"]),
+    "build": ("bench_build", [], ["--count", "4"]),
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small sizes (checks that every benchmark runs)")
+    parser.add_argument("--only", help=f"comma-separated benchmarks (default all: {', '.join(BENCHMARKS)})")
+    args = parser.parse_args()
+    names = [n.strip() for n in args.only.split(",")] if args.only else list(BENCHMARKS)
+    unknown = [n for n in names if n not in BENCHMARKS]
+    if unknown:
+        parser.error(f"unknown benchmark {unknown[0]!r} (benchmarks: {', '.join(BENCHMARKS)})")
+    rows: list[Row] = []
+    for name in names:
+        module, full, quick = BENCHMARKS[name]
+        start = time.perf_counter()
+        rows += importlib.import_module(module).rows(quick if args.quick else full)
+        rows.append(Row(name, "benchmark wall time", f"{time.perf_counter() - start:.0f} s"))
+    print_table(rows, title="facestim benchmarks" + (" (--quick: small sizes, not the quoted figures)"
+                                                      if args.quick else ""))
+
+
+if __name__ == "__main__":
+    main()
