@@ -17,7 +17,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from pipeline.geometry.layout import GridLayout, ResampledFace
-from pipeline.io._common import atomic_write_bytes
+from pipeline.atomic import atomic_write_bytes
 from pipeline.render.raster import fit_view, linear_to_srgb, render_srgb
 
 BORDER = (20, 90, 200)
