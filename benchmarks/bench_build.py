@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import resource
+import os
 import subprocess
 import sys
 import tempfile
@@ -39,14 +39,19 @@ print(json.dumps([{"stage": r.stage, "written": len(r.written), "up_to_date": le
 
 
 def _child_build(project: Path, scans: Path) -> tuple[list[dict], float, float]:
-    """(reports, wall seconds, peak RSS in MiB) of one build in a fresh process."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    """(reports, wall seconds, peak RSS in MiB) of one build in a fresh process (its own rusage,
+    from wait4, so earlier children of this process do not count)."""
     start = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", _CHILD, str(project), str(scans)], check=True,
-                         capture_output=True, text=True).stdout
+    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(project), str(scans)], stdout=subprocess.PIPE,
+                            text=True)
+    out = proc.stdout.read()
+    proc.stdout.close()
+    _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - start
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss  # KiB, max over waited children
-    return json.loads(out.splitlines()[-1]), wall, (peak if peak > before else before) / 1024
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise RuntimeError(f"the build failed (exit {proc.returncode})")
+    return json.loads(out.splitlines()[-1]), wall, usage.ru_maxrss / 1024  # ru_maxrss: KiB on Linux
 
 
 def _layer_bytes(project: Path) -> dict[str, str]:

@@ -10,6 +10,7 @@ Scans with unknown units are accepted and flagged (``declaredUnits = unknown``).
 from __future__ import annotations
 
 import csv
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,13 +24,15 @@ from pipeline.errors import InputError, LandmarkError
 from pipeline.geometry.landmarks import REQUIRED_LANDMARKS
 from pipeline.geometry.mesh import ScanData
 from pipeline.io.scans_folder import SUBJECTS_CSV, ScanEntry, find_scans
-from pipeline.project import Project
+from pipeline.project import SCAN_LAYER, Project
 from pipeline.provenance import Provenance, digest, file_sha256, plain, recorded_inputs
 from pipeline.records import Landmarks, ScanRecord, Subject
 from pipeline.stages import Progress, StageReport, Timer, is_up_to_date, tick
 from pipeline.tolerances import LANDMARK_SURFACE_LIMIT_FACE_FRACTION, LANDMARK_SURFACE_LIMIT_MM
 from pipeline.usd.layers import read_layer_data
 from pipeline.usd.scan_layer import write_scan_layer
+
+log = logging.getLogger(__name__)
 
 NAME = "scan"
 Units = Literal["mm", "cm", "dm", "m", "in"]
@@ -160,6 +163,12 @@ def run(project: Project, config: Config = Config(), subjects=None, *, force: bo
             if unknown:
                 raise InputError(f"no scan for subject {unknown[0]!r}", project.scans)
             entries = [e for e in entries if e.subject_id in wanted]
+        else:
+            gone = sorted(set(project.subject_ids(SCAN_LAYER)) - {e.subject_id for e in entries})
+            if gone:
+                log.warning("%s: %d subject(s) of the project have no scan in %s and are kept (delete their "
+                            "folders to drop them from the model): %s", project.subjects_dir, len(gone),
+                            project.scans, ", ".join(gone[:10]) + (", ..." if len(gone) > 10 else ""))
         meta = read_subjects_csv(project.scans)
         project.root.mkdir(parents=True, exist_ok=True)
         project.remove_stale_temps()

@@ -218,3 +218,32 @@ def test_clicks_lie_on_the_surface_the_scan_stage_checks(makehuman):
     names = sorted(scan.landmarks)
     d = distance_to_surface(np.array([scan.landmarks[n] for n in names]), scan.points, tris)
     assert d.max() < 1e-6, names[int(np.argmax(d))]
+
+
+def test_a_changed_texture_reimports_an_obj_scan(tmp_path):
+    """The scan layer records the side files its reader used (.mtl, texture), so a rebuild
+    notices a changed texture although the OBJ itself is unchanged."""
+    from PIL import Image
+
+    from pipeline.project import Project
+    from pipeline.provenance import recorded_inputs
+    from pipeline.stages import scan
+    from pipeline.usd.layers import read_layer_data
+    from tests.io.test_scan_files import make_textured_obj
+
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    obj = make_textured_obj(scans)
+    obj.write_text(obj.read_text().replace("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\n",
+                                           "v -100 -100 0\nv 100 -100 0\nv 100 100 0\nv -100 100 0\n"))
+    (scans / "quad.json").write_text(json.dumps({"landmarks": LANDMARKS, "units": "mm"}))
+    project = Project(tmp_path / "p", scans)
+    config = scan.Config(units="mm")
+    assert scan.run(project, config).written == ["quad"]
+    inputs = recorded_inputs(read_layer_data(project.scan_layer("quad")))
+    assert sorted(k for k in inputs if k.startswith("sidecar:")) == ["sidecar:quad.mtl", "sidecar:tex.png"]
+    assert scan.run(project, config).up_to_date == ["quad"]
+    Image.fromarray(np.full((2, 2, 3), 90, np.uint8)).save(scans / "tex.png")
+    assert scan.run(project, config).written == ["quad"]
+    assert scan.run(project, config).up_to_date == ["quad"]
+    assert scan.run(project, scan.Config(units="cm")).written == ["quad"]  # another option: rebuilt
