@@ -10,7 +10,9 @@ layout, gradually decaying spectrum), so the compactness and leave-one-out figur
 that stand-in, not real faces; the timings hold for any 60 x 90,000 data.
 
 ``rows(argv)`` returns the figures (benchmarks/_table.py); target (issue 3): the PCA maths (shape
-+ texture, the morphable model fit) <= 1 s. ``--detail`` also prints the cumulative variance of
++ texture, the morphable model fit) <= 1 s. With a project's faces it also compares the texture
+model with and without the eye-opening and filled-point mask (issue 7: PC shares, and each
+component's energy inside the eye region, which the mask brings to 0). ``--detail`` also prints the cumulative variance of
 the first 10 components and the leave-one-out RMS at several component counts.
 """
 
@@ -27,7 +29,8 @@ from _table import Row, print_table  # also makes the repository root importable
 
 import pipeline.usd  # noqa: F401  (registers the schema plugin first)
 from pipeline.geometry.layout import GridLayout
-from pipeline.model.pca import TrainingSet, components_for, fit_morphable_model, fit_pca, leave_one_out_rms
+from pipeline.model.pca import (TrainingSet, components_for, fit_morphable_model, fit_pca, leave_one_out_rms,
+                                masked_texels)
 from pipeline.project import RESAMPLE_LAYER, Project
 from pipeline.stages import pca as pca_stage
 from pipeline.usd.model_layer import read_model_layer, write_model_layer
@@ -120,6 +123,25 @@ def rows(argv: list[str] | None = None) -> list[Row]:
         out.append(Row("pca", f"{what} leave-one-out RMS, k={k} (98 %), {m} folds",
                        f"{loo[:, k].mean():.3f} {unit}"))
         out.append(Row("pca", f"{what} leave-one-out time, {m} folds", f"{seconds:.2f} s"))
+
+    # texture without the eye openings and filled points (pca --texture-mask eyes, the default)
+    eyes, masked = masked_texels(training, "eyes")
+    if eyes.any() or masked.any():
+        t = time.perf_counter()
+        kept = fit_morphable_model(training, variance=None, scale="paper", mask="eyes").texture
+        seconds = time.perf_counter() - t
+        out.append(Row("pca", "texture mask: eye region; filled values imputed",
+                       f"{int(eyes.sum()):,} points ({100 * eyes.mean():.1f} %); {int(masked.sum() - m * eyes.sum()):,}"))
+        for label, model in (("none", texture), ("eyes", kept)):
+            ev = 100 * model.explained_variance_ratio
+            energy = [float((c.reshape(-1, 3)[eyes] ** 2).sum()) for c in model.components[:3]]
+            out.append(Row("pca", f"texture PC1 / PC2 / PC3 share, --texture-mask {label}",
+                           f"{ev[0]:.1f} / {ev[1]:.1f} / {ev[2]:.1f} %"))
+            out.append(Row("pca", f"eye-region share of PC1 / PC2 / PC3 energy, --texture-mask {label}",
+                           " / ".join(f"{e:.2g}" for e in energy)))
+        out.append(Row("pca", "masked texture fit (all components, shape included)", f"{seconds:.2f} s"))
+    else:
+        out.append(Row("pca", "texture mask", "no eye corners or filled points in these faces: nothing masked"))
 
     if args.detail:
         width = max(len(name) for name, _ in detail)

@@ -22,6 +22,7 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     "rangefinder": ("bench_rangefinder", [], ["--repeat", "1"]),
     "resample": ("bench_resample", [], ["--n", "2"]),
     "pca": ("bench_pca", [], ["--repeat", "1", "--components", "5"]),
+    "scale": ("bench_scale", [], ["--count", "4"]),
     "build": ("bench_build", [], ["--count", "4"]),
 }
 

@@ -27,3 +27,31 @@ STEP_MM = 10.0
 #: PCA: Gram eigenvalues below this fraction of the largest are numerical zeros (rank deficiency:
 #: centred data of M faces have rank <= M - 1). Singular values below ~1e-6 of the largest.
 RANK_TOLERANCE = 1e-12
+#: PCA, --scale procrustes: generalised Procrustes analysis stops when the unit-centroid-size mean
+#: shape moves by less than this between iterations (root of its summed squared change; unitless,
+#: the shapes have centroid size 1), and fails loudly after PROCRUSTES_MAX_ITERATIONS iterations.
+PROCRUSTES_TOLERANCE = 1e-10
+PROCRUSTES_MAX_ITERATIONS = 100
+#: Unorganised clouds (pipeline.geometry.cloud): neighbours (the point itself included) whose
+#: principal axes give a point's estimated normal.
+CLOUD_NORMAL_NEIGHBOURS = 16
+#: Clouds: the view direction is searched within this angle of the prior (+Z, normalised frame), deg.
+CLOUD_VIEW_SEARCH_DEG = 45.0
+#: Clouds: the view maximises this percentile of n . v over the points (robust to a few bad normals).
+CLOUD_VIEW_PERCENTILE = 1.0
+#: Clouds: visibility cells are this many point spacings wide (x-y, across the view).
+CLOUD_CELL_SPACINGS = 2.0
+#: Clouds: within a cell, a depth gap larger than this many spacings (and at least
+#: CLOUD_LAYER_GAP_MIN_MM, mm) separates a hidden surface from the visible one in front of it.
+#: One sloped surface never leaves a gap of more than ~tan(slope) spacings between neighbours
+#: (3.7 at the range finder's 75 deg dropout).
+CLOUD_LAYER_GAP_SPACINGS = 8.0
+CLOUD_LAYER_GAP_MIN_MM = 3.0
+#: Resampling: an unorganised cloud with fewer points than this over the face region (the
+#: samples' x-y box grown by 15 mm, about 200 x 250 mm) is too sparse to triangulate: ~5 mm
+#: apart or more, too coarse for the 0.7 mm sample grid (a 640 x 480 range scan has ~60,000).
+MIN_CLOUD_POINTS = 2000
+#: Clouds with their own normals: when more than this share of the front points' normals (front
+#: along +Z) face away from +Z, the normals are unoriented (more than 1 - this: pointing inward).
+#: Outward normals of a face seen within +-20 deg put ~1 % there.
+CLOUD_UNORIENTED_NORMALS_FRACTION = 0.25

@@ -153,7 +153,8 @@ def test_layers_record_their_provenance(built):
 
     assert data["config"] == canonical_json(normalize.Config())
     model = read_layer_data(built.model_layer)["faceStim"]
-    assert sorted(model["inputs"]) == [f"s00{i}/resample.usdc" for i in range(1, 5)]
+    assert sorted(model["inputs"]) == sorted(f"s00{i}/{layer}" for i in range(1, 5)
+                                             for layer in ("normalize.usda", "resample.usdc"))
     for layer in (built.scan_layer("s001"), built.normalize_layer("s001"), built.resample_layer("s001"),
                   built.model_layer):
         assert validation_errors(layer) == []
@@ -244,3 +245,14 @@ def test_a_failing_subject_leaves_the_stage_unchanged(built, tmp_path):
         build(project, {"resample": resample.Config(max_filled_fraction=0.0)})
     assert _layers(project) == before
     assert not [p for p in project.root.rglob(".*.tmp*")]
+
+
+def test_a_subjects_resampled_face_projects_into_the_metric_model_at_its_true_size(built, tmp_path):
+    """A subject's resample.usdc is in the paper's frame; projecting it into a metric model uses
+    its normalisation scale, so a training face with all components reconstructs exactly."""
+    from pipeline.stages import face
+
+    project = _copy(built, tmp_path)
+    build(project, {"pca": pca.Config(components=3)})  # 4 faces: all 3 components
+    result = face.project_scan(project, "again", project.resample_layer("s002"))
+    assert result.shape_rms_mm < 1e-3 and result.texture_rms < 1e-4

@@ -23,7 +23,11 @@ same coefficient space:
   ``numpy.random.default_rng(seed)``) times the Mahalanobis radius, drawn separately for shape and
   for texture, so ``||shape|| = ||texture|| = radius``. Training faces lie at a radius of about
   ``sqrt(k)`` for k components.
-* **projection** of a new face (eq. 1) and its reconstruction error.
+* **projection** of a new face (eq. 1) and its reconstruction error: the face is first put in the
+  model's frame (:func:`to_model_frame`: divided by its normalisation scale for a metric model,
+  Procrustes-aligned to the mean for a procrustes one); its hole-filled texels can be replaced by
+  the model mean (they then do not change its coefficients), and the texture error leaves out
+  those texels and the eye region the model's texture PCA excluded.
 
 """
 
@@ -33,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.model.pca import MorphableModel
+from pipeline.model.pca import MorphableModel, centroid_size, rotation_onto
 
 #: Coding of the sex attribute in the regression.
 SEX_CODE = {"female": 0.0, "male": 1.0}
@@ -182,14 +186,22 @@ class AttributeRegression:
 
 
 def attribute_values(model: MorphableModel) -> dict[str, np.ndarray]:
-    """{"sex": (M,) 0/1 or NaN, "age": (M,) years or NaN} of the training subjects."""
+    """{"sex": (M,) 0/1 or NaN, "age": (M,) years or NaN} of the training subjects, plus
+    "size": (M,) centroid size in mm or NaN when the model records it (scales metric and
+    procrustes; :attr:`MorphableModel.subject_centroid_size`), a covariate callers may add
+    (``fit_attributes(model, ("sex", "age", "size"))``: the sex and age directions at equal size)."""
     sex = np.array([SEX_CODE.get(s, np.nan) for s in model.sex])
     age = np.where(np.asarray(model.age_years) >= 0, np.asarray(model.age_years, np.float64), np.nan)
-    return {"sex": sex, "age": age}
+    out = {"sex": sex, "age": age}
+    sizes = np.asarray(model.subject_centroid_size, np.float64)
+    if sizes.shape == (model.n_subjects,):
+        out["size"] = np.where(sizes > 0, sizes, np.nan)
+    return out
 
 
 def fit_attributes(model: MorphableModel, attributes=ATTRIBUTES) -> AttributeRegression:
-    """Regress shape and texture coefficients on ``[1, sex, age]`` by ordinary least squares.
+    """Regress shape and texture coefficients on ``[1, sex, age]`` (``attributes``; "size" may be
+    added where the model records centroid sizes, see :func:`attribute_values`) by ordinary least squares.
 
     Uses the subjects whose included attributes are all known; attributes without variation
     among them are dropped. ValueError when no attribute can be learnt or there are not more
@@ -254,8 +266,10 @@ class Projection:
     """A face projected into the model (eq. 1).
 
     coefficients : its SD-unit coefficients. shape_rms_mm : RMS Euclidean distance between the
-    face's points and the model reconstruction (mm). texture_rms : RMS over all colour values of
-    the reconstruction's difference (linear RGB).
+    face's points and the model reconstruction (mm; for a procrustes model the unitless residual
+    times the face's centroid size, i.e. at the face's own size). texture_rms : RMS over the
+    colour values of the reconstruction's difference (linear RGB), over the texels the model
+    describes (not its excluded eye region, not the face's filled texels when given).
     """
 
     coefficients: Coefficients
@@ -263,13 +277,57 @@ class Projection:
     texture_rms: float
 
 
-def project(model: MorphableModel, points: np.ndarray, colors: np.ndarray) -> Projection:
-    """Project a face (points (n, 3) mm, colors (n, 3) linear, in the model's layout)."""
+def to_model_frame(model: MorphableModel, points: np.ndarray, scale: float | None = None) -> tuple[np.ndarray, float]:
+    """A resampled face's points in the frame and units of the model's shape PCA.
+
+    points : (n, 3) float64, mm, as resampled (the paper's normalised frame); scale : the face's
+    normalisation scale (``faceStim:normalize:scale``; None: the points are already at true size).
+    "paper": the points as given; "metric": points / scale; "procrustes": the true-size points
+    centred, at unit centroid size and rotated onto the model mean (:func:`pipeline.model.pca.rotation_onto`).
+    Returns (points (n, 3) float64, unit) with unit the length of one model unit in the face's mm
+    (1 for paper and metric, its centroid size for procrustes).
+    """
+    points = np.asarray(points, np.float64)
+    if scale is not None and not (np.isfinite(scale) and scale > 0):
+        raise ValueError(f"normalisation scale must be a finite number > 0, got {scale}")
+    if model.scale == "paper":
+        return points, 1.0
+    true = points if scale is None else points / float(scale)
+    if model.scale == "metric":
+        return true, 1.0
+    size = centroid_size(true)
+    unit = (true - true.mean(axis=0)) / size
+    return unit @ rotation_onto(unit, model.shape.mean.reshape(-1, 3)), size
+
+
+def project(model: MorphableModel, points: np.ndarray, colors: np.ndarray, *, scale: float | None = None,
+            filled: np.ndarray | None = None) -> Projection:
+    """Project a face (points (n, 3) mm as resampled, colors (n, 3) linear, in the model's layout).
+
+    scale : the face's normalisation scale for a metric or procrustes model (:func:`to_model_frame`;
+    None: the points are at true size). filled : (n,) bool, the face's hole-filled samples: their
+    colours are replaced by the model mean before eq. 1 (so they do not change the coefficients,
+    as in training) and left out of the texture error.
+    """
     n = model.n_points
     points = np.asarray(points, np.float64)
     colors = np.asarray(colors, np.float64)
     if points.shape != (n, 3) or colors.shape != (n, 3):
         raise ValueError(f"face has {points.shape} points / {colors.shape} colours, the model {n} points")
-    x, t = points.reshape(-1), colors.reshape(-1)
+    framed, unit = to_model_frame(model, points, scale)
+    skip = model.texture_excluded
+    if filled is not None:
+        filled = np.asarray(filled, bool)
+        if filled.shape != (n,):
+            raise ValueError(f"filled must be ({n},), got {filled.shape}")
+        colors = np.where(filled[:, None], model.texture.mean.reshape(-1, 3), colors)
+        skip = skip | filled
+    x, t = framed.reshape(-1), colors.reshape(-1)
     c = Coefficients(model.shape.project(x), model.texture.project(t))
-    return Projection(c, float(model.shape.residual_rms(x, per=3)), float(model.texture.residual_rms(t)))
+    shape_rms = float(model.shape.residual_rms(x, per=3)) * unit
+    if skip.any():
+        residual = (t - model.texture.reconstruct(c.texture)).reshape(-1, 3)[~skip]
+        texture_rms = float(np.sqrt(np.mean(residual**2))) if residual.size else 0.0
+    else:
+        texture_rms = float(model.texture.residual_rms(t))
+    return Projection(c, shape_rms, texture_rms)

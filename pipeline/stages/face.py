@@ -338,7 +338,25 @@ def _projection(model: MorphableModel, path: Path) -> tuple[ResampledFace, synth
                          f"({model.layout.n_points} points)", path)
     if not (np.isfinite(face.points).all() and np.isfinite(face.colors).all()):
         raise InputError("face holds non-finite points or colours", path)
-    return face, synthesis.project(model, face.points, face.colors)
+    return face, synthesis.project(model, face.points, face.colors, scale=_normalisation_scale(model, path),
+                                   filled=face.filled)
+
+
+def _normalisation_scale(model: MorphableModel, path: Path) -> float | None:
+    """The scale that takes a resampled face (a subject's resample.usdc, beside its normalize.usda)
+    to true size for a metric or procrustes model; None for a face already in the model's frame
+    (a synthesised face.usdc) or a paper-frame model."""
+    from pipeline.project import NORMALIZE_LAYER
+    from pipeline.stages.pca import read_normalization
+
+    normalize_path = path.with_name(NORMALIZE_LAYER)
+    if model.scale == "paper" or not normalize_path.is_file():
+        return None
+    record = read_normalization(normalize_path)
+    if not record.metric:
+        raise InputError(f"its scan's units are unknown, so it has no true size to project into this "
+                         f"{model.scale} model (build a --scale paper model)", path)
+    return record.scale
 
 
 def project_scan(project, name: str, scan: str | os.PathLike) -> FaceResult:

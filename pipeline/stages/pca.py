@@ -3,22 +3,32 @@
 Reads every resampled face of the project (subjects in sorted id order), checks that they share
 one layout and topology and hold only finite values, fits independent shape and texture PCA
 (:mod:`pipeline.model.pca`) and writes the morphable model layer (:mod:`pipeline.usd.model_layer`).
+
+``--scale metric`` (the default) and ``procrustes`` also read each subject's normalisation scale,
+``faceStim:normalize:scale`` on /Subject of ``normalize.usda`` (that one small layer, not the
+composed stage), and, unless the method was "rigid" (metric already), the scan's
+``faceStim:scan:declaredUnits`` from ``scan.usdc``; the model's provenance then lists each
+``normalize.usda`` read (it records its scan.usdc's hash, so a changed scan changes it). A face
+without ``normalize.usda`` (a resampled face authored elsewhere) is taken at the size it has
+(scale 1). ``--scale paper`` reads only the resampled faces, as the paper does.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
-from pxr import Sdf
+from pxr import Sdf, Tf
 
 from pipeline.config import option
 from pipeline.errors import InputError
 from pipeline.geometry.layout import GridLayout
-from pipeline.model.pca import DEFAULT_VARIANCE, MorphableModel, TrainingSet, fit_morphable_model
-from pipeline.project import MODEL_LAYER, RESAMPLE_LAYER, Project
+from pipeline.model.pca import (DEFAULT_VARIANCE, SCALES, TEXTURE_MASKS, MorphableModel, TrainingSet,
+                                fit_morphable_model)
+from pipeline.project import MODEL_LAYER, NORMALIZE_LAYER, RESAMPLE_LAYER, SCAN_LAYER, Project
 from pipeline.provenance import Provenance, file_sha256
 from pipeline.stages import Progress, StageReport, Timer, is_up_to_date, tick
 from pipeline.usd import paths
@@ -41,8 +51,20 @@ class Config:
     components: int | None = option(None, "keep this many components instead (capped at the data's rank, M - 1)")
     texture_variance: float | None = option(None, "texture's share, when it should differ from shape's")
     texture_components: int | None = option(None, "texture's component count, when it should differ from shape's")
+    scale: Literal["metric", "paper", "procrustes"] = option(
+        "metric", "size of the faces the shape PCA sees: metric = true size (each face's points divided by its "
+                  "normalisation scale; needs scans of known units); paper = as normalised, mouth width "
+                  "49.32 mm (paper 4.2); procrustes = generalised Procrustes alignment to unit centroid size "
+                  "(size removed, each subject's centroid size recorded)")
+    texture_mask: Literal["eyes", "filled", "none"] = option(
+        "eyes", "texels the texture PCA leaves out (imputed with the other faces' mean there): eyes = the eye "
+                "openings and each face's hole-filled points; filled = only the hole-filled points; none = "
+                "every texel (the paper)")
 
     def __post_init__(self):
+        for name, choices in (("scale", SCALES), ("texture_mask", TEXTURE_MASKS)):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name.replace('_', ' ')} {getattr(self, name)!r} is not one of {', '.join(choices)}")
         for name in ("variance", "texture_variance"):
             value = getattr(self, name)
             if value is not None and not 0 < value <= 1:
@@ -79,7 +101,7 @@ def load_faces(layers: list[Path]) -> TrainingSet:
     if len(layers) < MIN_SUBJECTS:
         raise InputError(f"{len(layers)} resampled face(s) found, the model needs at least {MIN_SUBJECTS}")
     first = None
-    points = colors = None
+    points = colors = filled = None
     subjects, sex, age, lattices = [], [], [], []
     for i, path in enumerate(layers):
         face = read_face_layer(path)
@@ -87,6 +109,7 @@ def load_faces(layers: list[Path]) -> TrainingSet:
             first = face
             n = face.layout.n_points
             points, colors = np.empty((len(layers), n, 3)), np.empty((len(layers), n, 3))
+            filled = np.zeros((len(layers), n), bool)
             expected = face.layout.faces.ravel().astype(np.int32)
         elif face.layout != first.layout:
             raise InputError(f"layout {describe_layout(face.layout)} differs from {describe_layout(first.layout)} of "
@@ -97,7 +120,7 @@ def load_faces(layers: list[Path]) -> TrainingSet:
                              f"({describe_layout(face.layout)})", path)
         _check_finite(face.points, "points", path)
         _check_finite(face.colors, "colours", path)
-        points[i], colors[i] = face.points, face.colors
+        points[i], colors[i], filled[i] = face.points, face.colors, face.filled
         subjects.append(face.subject_id)
         sex.append(face.subject.sex if face.subject else "unknown")
         age.append(face.subject.age_years if face.subject else -1.0)
@@ -105,23 +128,120 @@ def load_faces(layers: list[Path]) -> TrainingSet:
     names = lattices[0][0]
     if all(n == names and p.shape == lattices[0][1].shape for n, p in lattices):
         lattice = np.mean([p for _, p in lattices], axis=0).reshape(-1, 3)
+        per_face = np.stack([p.reshape(-1, 3) for _, p in lattices])
     else:
-        names, lattice = (), np.zeros((0, 3))
-    return TrainingSet(points, colors, first.layout, tuple(subjects), tuple(sex), np.array(age), names, lattice)
+        names, lattice, per_face = (), np.zeros((0, 3)), np.zeros((len(layers), 0, 3))
+    return TrainingSet(points, colors, first.layout, tuple(subjects), tuple(sex), np.array(age), names, lattice,
+                       filled, per_face)
+
+
+@dataclass(frozen=True)
+class NormalizationRecord:
+    """What the pca stage reads of a subject's normalisation (normalize.usda, and scan.usdc's units).
+
+    scale : normalised mm per scan unit (faceStim:normalize:scale); method : "paper" or "rigid";
+    declared_units : the scan's faceStim:scan:declaredUnits ("mm" assumed for "rigid", which
+    refuses scans of unknown units); mouth_width : the scan's mouth width before normalisation
+    (scan units; mm when the units are known).
+    """
+
+    scale: float
+    method: str
+    declared_units: str
+    mouth_width: float
+
+    @property
+    def metric(self) -> bool:
+        """True when the scan's size is known, so points / scale are millimetres."""
+        return self.declared_units != "unknown"
+
+
+def _open_layer(path: Path):
+    """The layer file alone (no sublayers, no composition), or None when it is absent or unreadable."""
+    if not path.is_file():
+        return None
+    try:
+        return Sdf.Layer.OpenAsAnonymous(str(path))
+    except Tf.ErrorException:  # a corrupt file
+        return None
+
+
+def _layer_value(layer, path: Path, prim: Sdf.Path, name: str):
+    spec = layer.GetAttributeAtPath(prim.AppendProperty(name))
+    if spec is None or spec.default is None:
+        raise InputError(f"no {name} on {prim}", path)
+    return spec.default
+
+
+def read_normalization(normalize_path: str | Path, scan_path: str | Path | None = None) -> NormalizationRecord:
+    """The normalisation record of one subject, read from the two layer files alone (no composed
+    stage, no points: milliseconds). ``scan_path`` (default: ``scan.usdc`` beside it) is read only
+    for a "paper" normalisation. InputError naming the file for a missing or bad value."""
+    normalize_path = Path(normalize_path)
+    scan_path = normalize_path.with_name(SCAN_LAYER) if scan_path is None else Path(scan_path)
+    layer = _open_layer(normalize_path)
+    if layer is None:
+        raise InputError("cannot read the normalisation layer", normalize_path)
+    ns = "faceStim:normalize:"
+    scale = float(_layer_value(layer, normalize_path, paths.SUBJECT, ns + "scale"))
+    if not (np.isfinite(scale) and scale > 0):
+        raise InputError(f"{ns}scale is {scale!r}, not a finite number > 0", normalize_path)
+    method = str(_layer_value(layer, normalize_path, paths.SUBJECT, ns + "method"))
+    mouth = float(_layer_value(layer, normalize_path, paths.SUBJECT, ns + "mouthWidthBefore"))
+    if method == "rigid":
+        return NormalizationRecord(scale, method, "mm", mouth)
+    scan = _open_layer(scan_path)
+    if scan is None:
+        raise InputError(f"cannot read the scan layer {normalize_path.name} sublayers (needed for its units)", scan_path)
+    spec = scan.GetAttributeAtPath(paths.SCAN.AppendProperty("faceStim:scan:declaredUnits"))
+    units = "unknown" if spec is None or spec.default is None else str(spec.default)  # the schema's fallback
+    return NormalizationRecord(scale, method, units, mouth)
+
+
+def normalize_inputs(project: Project, ids, scale: str) -> dict[str, str]:
+    """{"<id>/normalize.usda": SHA-256} of the normalisation layers ``scale`` reads (none for paper)."""
+    if scale == "paper":
+        return {}
+    return {f"{s}/{NORMALIZE_LAYER}": file_sha256(project.normalize_layer(s)) for s in ids
+            if project.normalize_layer(s).is_file()}
+
+
+def load_training(project: Project, ids, scale: str = SCALES[0]) -> TrainingSet:
+    """The training faces of ``ids`` (:func:`load_faces`) with what ``scale`` needs: each face's
+    normalisation scale and whether its size is known (:func:`read_normalization`). For "metric",
+    InputError naming the first subject whose scan units are unknown."""
+    training = load_faces([project.resample_layer(s) for s in ids])
+    if scale == "paper":
+        return training
+    scales, known = np.ones(len(ids)), np.ones(len(ids), bool)
+    for i, subject_id in enumerate(ids):
+        path = project.normalize_layer(subject_id)
+        if not path.is_file():
+            continue                           # authored elsewhere: taken at the size it has
+        record = read_normalization(path, project.scan_layer(subject_id))
+        scales[i], known[i] = record.scale, record.metric
+        if scale == "metric" and not record.metric:
+            raise InputError(f"subject {subject_id}: scan units are unknown (faceStim:scan:declaredUnits), so its "
+                             "true size is unknown and the model cannot be metric; use --scale paper (or "
+                             "--scale procrustes)", project.scan_layer(subject_id))
+    return replace(training, normalize_scale=scales, size_known=known)
 
 
 def build_model(project: Project, config: Config = Config(), subjects=None) -> MorphableModel:
     """The morphable model of the project's resampled faces (all, or the given ids); nothing written."""
     ids = _training_ids(project, subjects)
-    training = load_faces([project.resample_layer(s) for s in ids])
+    training = load_training(project, ids, config.scale)
     try:
         model = fit_morphable_model(training, config.variance, config.components, config.texture_variance,
-                                    config.texture_components)
+                                    config.texture_components, config.scale, config.texture_mask)
     except ValueError as exc:
         raise InputError(str(exc), project.subjects_dir) from None
     for what, pca in (("shape", model.shape), ("texture", model.texture)):
         log.info("%s: %d components explain %.1f%% of the variance of %d faces", what, pca.n_components,
                  100 * pca.explained_variance_ratio.sum(), model.n_subjects)
+    if config.texture_mask == "eyes" and not len(model.texture_excluded_points):
+        log.warning("texture mask: no face records its eye-corner lattice points, so no eye region was left out "
+                    "(only hole-filled points)")
     return model
 
 
@@ -142,6 +262,7 @@ def run(project: Project, config: Config = Config(), subjects=None, *, force: bo
     with Timer(report):
         ids = _training_ids(project, subjects)
         inputs = {f"{s}/{RESAMPLE_LAYER}": file_sha256(project.resample_layer(s)) for s in ids}
+        inputs.update(normalize_inputs(project, ids, config.scale))
         provenance = Provenance(NAME, config, inputs)
         if is_up_to_date(project.model_layer, provenance, force):
             report.up_to_date.append(MODEL_LAYER)
@@ -152,7 +273,7 @@ def run(project: Project, config: Config = Config(), subjects=None, *, force: bo
             report.written.append(MODEL_LAYER)
             report.details[MODEL_LAYER] = {
                 "faces": model.n_subjects, "shape_components": model.shape.n_components,
-                "texture_components": model.texture.n_components,
+                "texture_components": model.texture.n_components, "scale": model.scale,
                 "shape_variance": float(model.shape.explained_variance_ratio.sum()),
                 "texture_variance": float(model.texture.explained_variance_ratio.sum())}
         tick(progress, MODEL_LAYER)

@@ -7,14 +7,17 @@ Layout (prim paths are stable; scripts use them)::
                                 SkelBindingAPI: skel:animationSource -> Animation
     /Model/Skeleton/Animation   SkelAnimation: blendShapes = the shape tokens, blendShapeWeights = 0
                                 (the mean face); override the weights to pose a face (SD units)
-    /Model/Face                 Mesh in the shared layout: points = shape mean (mm), displayColor =
+    /Model/Face                 Mesh in the shared layout: points = shape mean (mm; unitless, at
+                                unit centroid size, for faceStim:model:scale "procrustes"), displayColor =
                                 texture mean (linear, vertex); SkelBindingAPI (skel:skeleton,
                                 skel:blendShapes, skel:blendShapeTargets, a rigid constant binding to
                                 "root"); FaceStimMorphableModelAPI (eigenvalues, explained variance,
-                                subjects, sex, age, training coefficients); FaceStimResampleAPI
-                                (the layout, the training faces' mean lattice)
+                                subjects, sex, age, training coefficients, the shapes' sizing
+                                faceStim:model:scale and subjectCentroidSize, the texture mask
+                                faceStim:model:textureMask and textureExcludedPoints);
+                                FaceStimResampleAPI (the layout, the training faces' mean lattice)
     /Model/Face/shapePC001 ...  BlendShape per shape component k, named as its token: offsets =
-                                sigma_k U_k (mm), so a blend weight is the coefficient in SD units
+                                sigma_k U_k (the mean's units), so a blend weight is the coefficient in SD units
                                 (pipeline.model.pca)
     primvars:faceStim:texturePC001 ...
                                 color3f[] vertex primvars on /Model/Face: sigma_k V_k, the linear RGB
@@ -39,7 +42,7 @@ from pxr import Gf, Sdf, UsdGeom, UsdSkel, Vt
 
 from pipeline.errors import InputError
 from pipeline.geometry.layout import GridLayout
-from pipeline.model.pca import PCA, MorphableModel
+from pipeline.model.pca import PCA, SCALES, TEXTURE_MASKS, MorphableModel
 from pipeline.provenance import Provenance
 from pipeline.usd import convert
 from pipeline.usd.layers import new_stage, open_stage, save_stage, set_default_prim
@@ -79,6 +82,14 @@ def _check_model(model: MorphableModel) -> None:
                              f"({model.n_subjects}, {pca.n_components})")
     if len(model.sex) != model.n_subjects or len(model.age_years) != model.n_subjects:
         raise ValueError("subjects, sex and age_years must have one entry per training face")
+    if model.scale not in SCALES or model.texture_mask not in TEXTURE_MASKS:
+        raise ValueError(f"scale {model.scale!r} / texture mask {model.texture_mask!r} is not one of "
+                         f"{', '.join(SCALES)} / {', '.join(TEXTURE_MASKS)}")
+    if len(model.subject_centroid_size) not in (0, model.n_subjects):
+        raise ValueError(f"{len(model.subject_centroid_size)} subject centroid sizes for {model.n_subjects} subjects")
+    excluded = np.asarray(model.texture_excluded_points)
+    if excluded.size and (excluded.min() < 0 or excluded.max() >= n or (np.diff(excluded) <= 0).any()):
+        raise ValueError(f"texture excluded points must be ascending indices below {n}")
 
 
 def build_model_stage(model: MorphableModel, path: str | os.PathLike | None = None):
@@ -145,6 +156,11 @@ def build_model_stage(model: MorphableModel, path: str | os.PathLike | None = No
                  convert.float_array(pca.explained_variance_ratio))
         _uniform(prim, f"{_NS}{what}Coefficients", t.FloatArray, convert.float_array(pca.coefficients.ravel()))
     _uniform(prim, _NS + "varianceKept", t.Float, float(model.variance_kept))
+    _uniform(prim, _NS + "scale", t.Token, model.scale)
+    _uniform(prim, _NS + "subjectCentroidSize", t.FloatArray, convert.float_array(model.subject_centroid_size))
+    _uniform(prim, _NS + "textureMask", t.Token, model.texture_mask)
+    _uniform(prim, _NS + "textureExcludedPoints", t.IntArray,
+             Vt.IntArray.FromNumpy(np.asarray(model.texture_excluded_points, np.int32)))
 
     prim.AddAppliedSchema(RESAMPLE_API)
     layout = model.layout
@@ -225,5 +241,21 @@ def read_model_layer(path: str | os.PathLike) -> MorphableModel:
     names = tuple(str(s) for s in (_get(prim, _RS + "latticeNames") or []))
     lattice = _get(prim, _RS + "latticePoints")
     lattice = convert.to_numpy(lattice).astype(np.float64).reshape(-1, 3) if lattice else np.zeros((0, 3))
+    # properties newer than the layer read as their schema fallbacks ("paper", [], "none", [])
+    scale, mask = str(_get(prim, _NS + "scale") or "paper"), str(_get(prim, _NS + "textureMask") or "none")
+    if scale not in SCALES or mask not in TEXTURE_MASKS:
+        raise InputError(f"{_NS}scale {scale!r} / {_NS}textureMask {mask!r} is not one of {', '.join(SCALES)} / "
+                         f"{', '.join(TEXTURE_MASKS)}", path)
+    sizes = _get(prim, _NS + "subjectCentroidSize")
+    sizes = convert.to_numpy(sizes).astype(np.float64) if sizes else np.zeros(0)
+    excluded = _get(prim, _NS + "textureExcludedPoints")
+    excluded = np.asarray(excluded, np.int64) if excluded else np.zeros(0, np.int64)
+    if len(sizes) not in (0, m):
+        raise InputError(f"{_NS}subjectCentroidSize has {len(sizes)} values for {m} subjects", path)
+    outside = excluded[(excluded < 0) | (excluded >= n)]
+    if outside.size:
+        raise InputError(f"{_NS}textureExcludedPoints holds index {int(outside[0])}, outside the {n} points of the "
+                         "layout", path)
     return MorphableModel(pca("shape", points, shape_offsets), pca("texture", colors, texture_offsets), layout,
-                          subjects, sex, age, float(_get(prim, _NS + "varianceKept")), names, lattice)
+                          subjects, sex, age, float(_get(prim, _NS + "varianceKept")), names, lattice, scale,
+                          sizes, mask, excluded)

@@ -175,3 +175,63 @@ def test_write_is_atomic_and_deterministic(model, tmp_path):
     b = write_model_layer(tmp_path / "b" / "model.usdc", model)
     assert a.read_bytes() == b.read_bytes()
     assert sorted(p.name for p in a.parent.iterdir()) == ["model.usdc"]
+
+
+def _sized_model(scale: str, mask: str = "eyes"):
+    points, colors, subjects, sex, age = synthetic_training_faces(SMALL, 3, 3, seed=2)
+    factors = np.array([1.2, 0.9, 1.1, 0.8, 1.0, 1.3])
+    names = ("eye:eye_outer_r", "eye:eye_inner_r", "eye:eye_inner_l", "eye:eye_outer_l")
+    lattice = np.array([[-45.0, 22, 0], [-19.0, 22, 0], [19.0, 22, 0], [45.0, 22, 0]])
+    training = TrainingSet(points * factors[:, None, None], colors, SMALL, subjects, sex, age, names,
+                           lattice * factors.mean(), normalize_scale=factors,
+                           size_known=[True, True, False, True, True, True] if scale == "procrustes" else None)
+    return fit_morphable_model(training, variance=None, scale=scale, mask=mask)
+
+
+@pytest.mark.parametrize("scale", ["metric", "paper", "procrustes"])
+def test_scale_centroid_sizes_and_texture_mask_are_recorded(scale, tmp_path):
+    model = _sized_model(scale)
+    path = write_model_layer(tmp_path / "model.usdc", model)
+    assert validation_errors(path) == []
+    stage = Usd.Stage.Open(str(path))
+    face = stage.GetPrimAtPath(model_layer.FACE)
+    assert face.GetAttribute("faceStim:model:scale").Get() == scale
+    assert face.GetAttribute("faceStim:model:textureMask").Get() == "eyes"
+    assert face.GetAttribute("faceStim:model:scale").IsAuthored()
+    excluded = np.asarray(face.GetAttribute("faceStim:model:textureExcludedPoints").Get())
+    np.testing.assert_array_equal(excluded, model.texture_excluded_points)
+    assert 0 < excluded.size < 0.2 * SMALL.n_points
+    sizes = np.asarray(face.GetAttribute("faceStim:model:subjectCentroidSize").Get())
+    assert sizes.shape == ((0,) if scale == "paper" else (6,))
+    if scale == "procrustes":
+        assert sizes[2] == -1.0                                  # unknown units: no true size
+    back = read_model_layer(path)
+    assert back.scale == scale and back.texture_mask == "eyes"
+    np.testing.assert_allclose(back.subject_centroid_size, model.subject_centroid_size, rtol=1e-6)
+    np.testing.assert_array_equal(back.texture_excluded, model.texture_excluded)
+
+
+def test_a_layer_without_the_new_properties_reads_as_paper_and_unmasked(tmp_path):
+    """Layers written before issue 7 carry neither property: the schema fallbacks describe them."""
+    model = _sized_model("metric")
+    path = tmp_path / "model.usda"
+    stage = model_layer.build_model_stage(model, path)
+    face = stage.GetPrimAtPath(model_layer.FACE)
+    for name in ("scale", "subjectCentroidSize", "textureMask", "textureExcludedPoints"):
+        assert face.GetAttribute(f"faceStim:model:{name}").IsAuthored()
+        face.RemoveProperty(f"faceStim:model:{name}")
+    stage.GetRootLayer().Export(str(path))
+    assert "faceStim:model:scale" not in path.read_text()
+    back = read_model_layer(path)
+    assert (back.scale, back.texture_mask) == ("paper", "none")
+    assert back.subject_centroid_size.shape == (0,) and back.texture_excluded_points.shape == (0,)
+
+
+def test_rejects_a_bad_scale_token(tmp_path):
+    path = tmp_path / "model.usda"
+    stage = model_layer.build_model_stage(_sized_model("metric"), path)
+    stage.GetPrimAtPath(model_layer.FACE).GetAttribute("faceStim:model:scale").Set("imperial")
+    stage.GetRootLayer().Export(str(path))
+    with pytest.raises(InputError, match=r"model.usda: faceStim:model:scale 'imperial' / faceStim:model:textureMask "
+                                         r"'eyes' is not one of metric, paper, procrustes / eyes, filled, none"):
+        read_model_layer(path)

@@ -81,6 +81,30 @@ def test_properties_types_fallbacks_and_docs(identifier):
             assert list(attr.GetMetadata("allowedTokens")) == ALLOWED[name]
 
 
+#: FaceStimMorphableModelAPI's sizing and texture-mask properties (issue 7): type, fallback, tokens.
+MODEL_SIZING = {
+    "faceStim:model:scale": ("token", "paper", ["metric", "paper", "procrustes"]),
+    "faceStim:model:subjectCentroidSize": ("float[]", [], None),
+    "faceStim:model:textureMask": ("token", "none", ["eyes", "filled", "none"]),
+    "faceStim:model:textureExcludedPoints": ("int[]", [], None),
+}
+
+
+@pytest.mark.parametrize("name", sorted(MODEL_SIZING))
+def test_model_sizing_and_texture_mask_properties(name):
+    from pipeline.model.pca import SCALES, TEXTURE_MASKS
+
+    type_name, fallback, allowed = MODEL_SIZING[name]
+    attr = _definition("FaceStimMorphableModelAPI").GetAttributeDefinition(name)
+    assert str(attr.GetTypeName()) == type_name
+    value = attr.GetFallbackValue()
+    assert (list(value) if type_name.endswith("[]") else value) == fallback
+    assert attr.GetVariability() == Sdf.VariabilityUniform and attr.GetDocumentation()
+    if allowed is not None:
+        assert list(attr.GetMetadata("allowedTokens")) == allowed
+        assert sorted(allowed) == sorted(SCALES if name.endswith("scale") else TEXTURE_MASKS)  # the code's choices
+
+
 def test_apply_api_gives_fallbacks_and_docs_on_a_prim():
     stage = Usd.Stage.CreateInMemory()
     prim = stage.DefinePrim("/Subject/Scan", "Points")
