@@ -21,6 +21,7 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     "cohort": ("bench_cohort", [], ["--count", "2"]),
     "rangefinder": ("bench_rangefinder", [], ["--repeat", "1"]),
     "resample": ("bench_resample", [], ["--n", "2"]),
+    "clouds": ("bench_clouds", [], ["--n", "2", "--poses", "15"]),
     "pca": ("bench_pca", [], ["--repeat", "1", "--components", "5"]),
     "scale": ("bench_scale", [], ["--count", "4"]),
     "build": ("bench_build", [], ["--count", "4"]),

@@ -55,3 +55,9 @@ MIN_CLOUD_POINTS = 2000
 #: along +Z) face away from +Z, the normals are unoriented (more than 1 - this: pointing inward).
 #: Outward normals of a face seen within +-20 deg put ~1 % there.
 CLOUD_UNORIENTED_NORMALS_FRACTION = 0.25
+#: Clouds: a triangle that faces the view within CLOUD_STEEP_FACING_DEG (deg) and whose edges
+#: seen along the view are short (< 4 x their median) is kept up to this many median 3D edges
+#: long (a surface seen at a grazing angle: 80 deg puts pixels 5.7 pitches apart in depth); other
+#: triangles, like a range grid's, up to 4.
+CLOUD_STEEP_EDGE_FACTOR = 12.0
+CLOUD_STEEP_FACING_DEG = 80.0

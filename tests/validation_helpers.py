@@ -156,3 +156,78 @@ def correspondence(faces, ref_vertices, ref_faces, eye_face) -> tuple[dict[str, 
     locs, valid, eyes = zip(*(reference_locations(f, ref_vertices, ref_faces, eye_face) for f in faces))
     errors = correspondence_errors(np.stack(locs), np.stack(valid), np.stack(eyes))
     return summarize(errors), errors
+
+
+# ----------------------------------------------------------------------------- clouds and meshes
+# The same virtual scans as unorganised clouds (issue 7: "clouds as good as grids") and the
+# scanned head itself as a mesh scan (a closed photogrammetry-like mesh with back faces).
+
+
+def as_cloud(face: ScannedFace, seed: int = 0, normals: np.ndarray | None = None) -> ScannedFace:
+    """``face``'s scan as an unorganised cloud: the points in a seeded random order
+    (``np.random.default_rng(seed).permutation``), no sensor grid (``grid_index``/``grid_shape``
+    dropped), optionally with per-point ``normals`` ((n, 3) in the scan's order and frame); the
+    truth is permuted with the points. The resampling is not copied."""
+    s = face.scan
+    order = np.random.default_rng(seed).permutation(len(s.points))
+    scan = ScanData(points=s.points[order], colors=s.colors[order], has_color=s.has_color, source=s.source,
+                    units=s.units, declared_units=s.declared_units, device=s.device,
+                    normals=None if normals is None else np.asarray(normals, np.float64)[order])
+    return ScannedFace(face.subject_id, scan, face.landmarks, face.truth_face[order], face.truth_bary[order])
+
+
+def grid_normals(scan: ScanData) -> np.ndarray:
+    """The normals a range scanner would export with its points: area-weighted normals of the
+    triangulated sensor grid, signed toward the sensor (+Z in the normalised frame, where the
+    median normal then points; grid triangles share one winding). Returns (n, 3) float64 unit,
+    NaN for points in no triangle."""
+    from pipeline.geometry.surface import triangulate_grid
+
+    p = np.asarray(scan.points, np.float64)
+    tri = triangulate_grid(scan.grid_index, scan.grid_shape, p)
+    q = p[tri]
+    fn = np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0])
+    n = np.zeros_like(p)
+    for k in range(3):
+        np.add.at(n, tri[:, k], fn)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.where(length > 0, n / np.where(length > 0, length, 1.0), np.nan)
+    if np.nanmedian(n[:, 2]) < 0:
+        n = -n
+    return n
+
+
+def scan_subject_forms(mesh: TexturedMesh, landmarks: dict[str, np.ndarray], seed: int, subject_id: str,
+                       finder: RangeFinderConfig = RangeFinderConfig()) -> tuple[ScannedFace, ScannedFace]:
+    """(range-grid face, mesh face) of one head scanned as :func:`scan_subject` does. The mesh
+    face is the head mesh itself (all its triangles, back of the head included) posed like the
+    scan and normalised with the scan's annotated landmarks, with per-vertex colours; its truth
+    gives every vertex as itself (the first template triangle using it, one-hot barycentrics)."""
+    scan = scan_mesh(mesh, landmarks, finder, seed)
+    data, lm = normalised_scan(scan)
+    grid = ScannedFace(subject_id, data, lm, scan.truth_face, scan.truth_bary)
+    n = normalization(scan.landmarks)
+    verts = n.apply(np.asarray(mesh.vertices, np.float64) @ scan.pose[:3, :3].T + scan.pose[:3, 3])
+    faces = np.asarray(mesh.faces, np.int64)
+    first = np.zeros(len(verts), np.int64)
+    corner = np.zeros(len(verts), np.int64)
+    used, at = np.unique(faces.ravel(), return_index=True)  # first occurrence: lowest face index
+    first[used], corner[used] = at // 3, at % 3
+    bary = np.zeros((len(verts), 3))
+    bary[np.arange(len(verts)), corner] = 1.0
+    mesh_scan = ScanData(points=verts, colors=np.asarray(mesh.vertex_colors, np.float32), has_color=True,
+                         source=Path(f"{subject_id}.obj"), faces=faces)
+    return grid, ScannedFace(subject_id, mesh_scan, lm, first, bary)
+
+
+def ict_subject_forms(count: int = 12, seed: int = 0, finder: RangeFinderConfig = RangeFinderConfig()):
+    """(range-grid faces, mesh faces, reference vertices, reference faces, eye_face) for the ICT
+    identities of :func:`ict_subjects` (same weights, scan seeds and landmarks)."""
+    kit = load_face_kit(ICT_DIR)
+    grids, meshes = [], []
+    for k in range(count):
+        mesh, lm, _ = identity(kit, seed * 1000 + k, name=f"ict{k:03d}")
+        g, m = scan_subject_forms(mesh, lm, 7000 + seed * 1000 + k, f"ict{k:03d}", finder)
+        grids.append(g)
+        meshes.append(m)
+    return grids, meshes, kit.neutral, kit.faces, kit.eye_face

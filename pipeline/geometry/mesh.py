@@ -116,6 +116,9 @@ class ScanData:
     declared_units : what the file or user declared: 'mm', 'cm', 'm', ... or 'unknown'
     source_files : files read besides ``source`` (an OBJ's .mtl and texture, a range image's
         depth and colour images), so a build notices when one of them changes
+    normals : (n, 3) float64 unit vertex normals in the frame of ``points``, pointing out of the
+        surface (toward the sensor), NaN rows where unknown; or None. Code that moves ``points``
+        must rotate these with them (or set them to None).
     """
 
     points: np.ndarray
@@ -130,3 +133,4 @@ class ScanData:
     device: str = ""
     notes: list[str] = field(default_factory=list)
     source_files: list[Path] = field(default_factory=list)
+    normals: np.ndarray | None = None

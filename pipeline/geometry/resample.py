@@ -19,8 +19,9 @@
 
 2. Each sample's surface point is where a ray from z = (scan's max z + 10 mm) along -Z first hits
    the scan surface: mesh scans as they are, range images triangulated on their sensor grid
-   (:func:`pipeline.geometry.surface.triangulate_grid`), unstructured clouds by a 2.5D Delaunay
-   triangulation in x-y of their front-most points (:func:`cloud_surface`). x and y of a sample
+   (:func:`pipeline.geometry.surface.triangulate_grid`), unstructured clouds by a Delaunay
+   triangulation of their visible points seen along the view that sees them most squarely
+   (:func:`cloud_surface`, :mod:`pipeline.geometry.cloud`). x and y of a sample
    are exactly its position; z comes from the hit. Hits cut off from the main face surface by a
    depth step of more than ``STEP_MM`` between neighbouring samples (a ray passing the unseen
    side of the jaw and hitting the neck) count as holes.
@@ -43,16 +44,17 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import Delaunay, cKDTree
+from scipy.spatial import cKDTree
 
 from pipeline.errors import InputError
+from pipeline.geometry.cloud import CloudError, triangulate_cloud
 from pipeline.geometry.lattice import LATTICE_NAMES, Lattice, LatticeRules, check_order, patch_lattice
 from pipeline.geometry.layout import DEFAULT_LAYOUT, GridLayout
 from pipeline.geometry.mesh import ScanData
 from pipeline.geometry.raycast import RayCaster
 from pipeline.geometry.surface import triangulate_grid
 from pipeline.geometry.warp import CHIN_JAW_POINTS, LandmarkWarp, ReferenceFace, WarpRules, is_warp_control, mean_reference
-from pipeline.tolerances import MAX_FILLED_FRACTION, OFF_SCAN_DISTANCE_MM, OFF_SCAN_SPACINGS, STEP_MM
+from pipeline.tolerances import MAX_FILLED_FRACTION, MIN_CLOUD_POINTS, OFF_SCAN_DISTANCE_MM, OFF_SCAN_SPACINGS, STEP_MM
 
 __all__ = ["ResampleError", "Resampling", "ReferenceFace", "WarpRules", "LandmarkWarp", "mean_reference",
            "is_warp_control", "CHIN_JAW_POINTS", "sample_positions", "scan_triangles", "cloud_surface", "fill_harmonic",
@@ -124,46 +126,39 @@ def _warped(landmarks: dict[str, np.ndarray], reference: ReferenceFace, layout: 
 # ----------------------------------------------------------------------------- surfaces
 
 
-def cloud_surface(points: np.ndarray, max_edge_factor: float = 4.0) -> np.ndarray:
-    """Triangles over an unstructured point cloud seen from +Z (normalised frame).
+def cloud_surface(points: np.ndarray, max_edge_factor: float = 4.0, normals: np.ndarray | None = None,
+                  subject_id: str = "") -> np.ndarray:
+    """Triangles over the visible surface of an unstructured point cloud (normalised frame, the
+    face toward +Z), as good as a range grid's: :func:`pipeline.geometry.cloud.triangulate_cloud`
+    estimates the view that sees the cloud most squarely, keeps the points no other surface hides
+    along it (a depth *gap* marks a hidden layer, a slope does not) and triangulates them by
+    Delaunay in the plane normal to that view; triangles with a 3D edge longer than
+    ``max_edge_factor`` x the median edge are removed, but for surface seen at a grazing angle
+    (short across the view, long in depth; see :mod:`pipeline.geometry.cloud`).
 
-    Points hidden behind others (more than 3 median spacings behind the front-most point of their
-    neighbourhood, a 3 x 3 block of x-y cells 2 spacings wide) are dropped, the rest triangulated by Delaunay in x-y, and triangles with
-    a 3D edge longer than ``max_edge_factor`` x the median edge removed.
-    points : (n, 3) float64, mm. Returns (m, 3) int64 indices into ``points``.
+    points : (n, 3) float64, mm; normals : optional (n, 3) float64 unit normals pointing out of
+    the surface (toward the sensor), NaN rows estimated. Returns (m, 3) int64 indices into
+    ``points``. Raises ResampleError (naming ``subject_id``) when qhull cannot triangulate them.
     """
     p = np.asarray(points, np.float64)
     if len(p) < 3:
         return np.zeros((0, 3), np.int64)
-    spacing = float(np.median(cKDTree(p[:, :2]).query(p[:, :2], k=2)[0][:, 1])) or 1.0
-    # a coarse z-buffer: the front-most z per cell of 2 spacings, then over each 3 x 3 block
-    cell = np.floor((p[:, :2] - p[:, :2].min(axis=0)) / (2.0 * spacing)).astype(np.int64) + 1
-    front = np.full(tuple(cell.max(axis=0) + 2), -np.inf)
-    np.maximum.at(front, (cell[:, 0], cell[:, 1]), p[:, 2])
-    block = front.copy()
-    for di in (-1, 0, 1):
-        for dj in (-1, 0, 1):
-            block[1:-1, 1:-1] = np.maximum(block[1:-1, 1:-1], front[1 + di:front.shape[0] - 1 + di,
-                                                                     1 + dj:front.shape[1] - 1 + dj])
-    keep = np.flatnonzero(p[:, 2] >= block[cell[:, 0], cell[:, 1]] - 3.0 * spacing)
-    if len(keep) < 3:
-        return np.zeros((0, 3), np.int64)
     try:
-        tri = keep[Delaunay(p[keep, :2]).simplices]
-    except Exception as exc:  # qhull: degenerate (collinear) input
-        raise ResampleError(f"cannot triangulate the point cloud: {str(exc).splitlines()[0]}") from None
-    q = p[tri]
-    edges = np.linalg.norm(q - np.roll(q, 1, axis=1), axis=2)
-    return tri[(edges < max_edge_factor * np.median(edges)).all(axis=1)].astype(np.int64)
+        return triangulate_cloud(p, normals, max_edge_factor=max_edge_factor).triangles
+    except CloudError as exc:
+        raise ResampleError((f"{subject_id}: " if subject_id else "") + exc.problem) from None
 
 
 def scan_triangles(scan: ScanData, points: np.ndarray | None = None,
-                   region: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                   region: tuple[np.ndarray, np.ndarray] | None = None, subject_id: str = "") -> np.ndarray:
     """The scan surface as (m, 3) int64 triangles into its points: the mesh, the triangulated
-    range grid, or (unstructured clouds) :func:`cloud_surface` of ``points`` (normalised frame).
+    range grid, or (unstructured clouds) :func:`cloud_surface` of ``points`` (normalised frame;
+    with the scan's ``normals`` where it has them, which must then be in the frame of ``points``).
 
     region : optional (low (2,), high (2,)) x-y box, mm: only the surface over it is built (mesh
     triangles overlapping it; grid and cloud points inside it), which saves time on big scans.
+    A cloud with fewer than ``MIN_CLOUD_POINTS`` points in the region (the face) is too sparse:
+    ResampleError naming ``subject_id``, the count and the limit.
     """
     pts = scan.points if points is None else points
     if scan.faces is not None and len(scan.faces):
@@ -176,7 +171,12 @@ def scan_triangles(scan: ScanData, points: np.ndarray | None = None,
         np.flatnonzero(np.all((pts[:, :2] >= region[0]) & (pts[:, :2] <= region[1]), axis=1))
     if scan.grid_index is not None and scan.grid_shape is not None:
         return keep[triangulate_grid(scan.grid_index[keep], scan.grid_shape, pts[keep])]
-    return keep[cloud_surface(pts[keep])]
+    if len(keep) < MIN_CLOUD_POINTS:
+        where = "over the face region" if region is not None else "in all"
+        raise ResampleError(f"{subject_id + ': ' if subject_id else ''}the point cloud has {len(keep)} points "
+                            f"{where}, too sparse to triangulate (limit {MIN_CLOUD_POINTS})")
+    normals = None if scan.normals is None else np.asarray(scan.normals, np.float64)[keep]
+    return keep[cloud_surface(pts[keep], normals=normals, subject_id=subject_id)]
 
 
 # ----------------------------------------------------------------------------- holes
@@ -307,7 +307,7 @@ def resample_scan(scan: ScanData, landmarks: dict[str, np.ndarray], layout: Grid
     # only the surface over the samples matters to vertical rays (and to the off-scan check)
     inner = np.concatenate([xy, lattice.flat_xy])
     region = (inner.min(axis=0) - CROP_MARGIN_MM, inner.max(axis=0) + CROP_MARGIN_MM)
-    triangles = scan_triangles(scan, points, region)
+    triangles = scan_triangles(scan, points, region, subject_id)
     if len(triangles) == 0:
         raise ResampleError(f"{who}the scan has no surface to resample (no triangles)")
     caster = RayCaster(points, triangles)

@@ -12,6 +12,8 @@ Header conventions understood here (the project's writer emits them):
 ``comment grid_shape ROWS COLS`` with int vertex properties ``row`` and ``col``: a range image
 ``comment device TEXT``         the scanner, copied to ScanData.device
 
+Vertex normals: ``nx ny nz`` (any float or int type) -> ScanData.normals, unit length.
+
 Vertex colours: ``red green blue`` (also ``r g b`` or ``diffuse_red ...``), uchar (0-255),
 ushort (0-65535) or float (0-1; a float file with any value > 1 is read as 0-255), sRGB-encoded.
 """
@@ -397,7 +399,8 @@ def read_ply(path: str | os.PathLike, units: str | None = None) -> ScanData:
     units : the file's units when the header does not declare them (``comment units mm``);
     None and no declaration -> points kept raw, ``units='unknown'``. Polygons are fan-triangulated.
     Returns ScanData: points (n, 3) float64 mm (or raw), colors (n, 3) float32 linear, faces (m, 3)
-    int64 or None, grid_index (n, 2) int32 (row, col) and grid_shape when ``row``/``col`` are present.
+    int64 or None, grid_index (n, 2) int32 (row, col) and grid_shape when ``row``/``col`` are present,
+    normals (n, 3) float64 unit when ``nx ny nz`` are present (zero-length rows NaN: unknown).
     Raises ScanError for empty, malformed, truncated or non-finite files.
     """
     header, elements = read_ply_elements(path)
@@ -414,8 +417,10 @@ def read_ply(path: str | os.PathLike, units: str | None = None) -> ScanData:
     colors = _vertex_colors(header, vertex, path)
     faces = _faces(elements.get("face"), len(points), path)
     grid_index, grid_shape = _grid(vertex, meta.get("grid_shape"), len(points), path, notes)
-    return make_scan(path, points, colors, units_used, notes, faces=faces,
+    scan = make_scan(path, points, colors, units_used, notes, faces=faces,
                      grid_index=grid_index, grid_shape=grid_shape, device=meta.get("device", ""))
+    scan.normals = _normals(vertex, path, notes)
+    return scan
 
 
 def _header_meta(comments: list[str], path) -> dict:
@@ -468,6 +473,24 @@ def _faces(face: ElementData | None, n_points: int, path) -> np.ndarray | None:
                         f"{n_points} vertices", path)
     triangles, _ = triangulate_polygons(counts, flat)
     return triangles if len(triangles) else None
+
+
+def _normals(vertex: ElementData, path, notes: list[str]) -> np.ndarray | None:
+    """(n, 3) float64 unit normals from ``nx ny nz`` vertex properties (file frame; unit
+    conversion leaves directions alone), or None. Zero-length normals (some writers' "unknown")
+    become NaN rows; non-finite ones are an error naming the first vertex."""
+    if not all(c in vertex for c in ("nx", "ny", "nz")):
+        return None
+    n = np.stack([np.asarray(vertex[c], dtype=np.float64) for c in ("nx", "ny", "nz")], axis=1)
+    bad = ~np.isfinite(n).all(axis=1)
+    if bad.any():
+        raise ScanError(f"vertex {int(np.flatnonzero(bad)[0])} has a non-finite normal "
+                        f"({int(bad.sum())} vertices in all)", path)
+    length = np.linalg.norm(n, axis=1)
+    zero = length < 1e-12
+    if zero.any():
+        notes.append(f"{int(zero.sum())} of {len(n)} vertex normals are zero-length (treated as unknown)")
+    return np.where(zero[:, None], np.nan, n / np.where(zero, 1.0, length)[:, None])
 
 
 def _grid(vertex: ElementData, shape: tuple[int, int] | None, n: int, path, notes: list[str]):
