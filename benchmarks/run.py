@@ -22,6 +22,8 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     "rangefinder": ("bench_rangefinder", [], ["--repeat", "1"]),
     "resample": ("bench_resample", [], ["--n", "2"]),
     "clouds": ("bench_clouds", [], ["--n", "2", "--poses", "15"]),
+    "landmarks": ("bench_landmarks", ["--n", "10", "--seeds", "0", "1"],
+                  ["--n", "3", "--seeds", "0", "--p", "0.5", "--noise-rms", "2", "--noise-seeds", "2", "--no-own"]),
     "pca": ("bench_pca", [], ["--repeat", "1", "--components", "5"]),
     "scale": ("bench_scale", [], ["--count", "4"]),
     "build": ("bench_build", [], ["--count", "4"]),

@@ -5,8 +5,8 @@ Every point is derived from landmarks in the *normalised* frame (mm; face down +
 subject's right to left, y up, mouth width 49.32 mm; :mod:`pipeline.geometry.normalize`). Only
 x and y are used; the resampling takes z from the scan surface under each point. The lattice
 can be built from the iBUG 68 points alone (``ibug:N``, stored under their canonical names where
-one exists), from the canonical vocabulary, or from as few as the four normalisation points
-(:data:`REQUIRED`): a documented fallback derives every other input.
+one exists), from the canonical vocabulary, or from any subset of either that holds the four
+normalisation points (:data:`REQUIRED`): a documented fallback derives every other input.
 
 Widths are measured in ``h``, the outer eye corner's distance from the eye midpoint (per side).
 The side columns are *not* the silhouette: a frontal scan sees the face contour at grazing
@@ -49,25 +49,61 @@ nose_base     midline: subnasale. Inner: alar_r / alar_l. Outer: 0.9 h; side: 1.
 mouth         midline: stomion. Inner: the mouth corners. Side: 0.8 h (at least 0.2 h beyond the
               corner); outer: half way from the corner to the side; all at the corner's height
 chin          midline: chin. Others: 0.85 x the mouth row's x (from the chin), rising from the
-              chin's height 0.2 (inner), 0.45 (outer), 0.75 (side) of the way to the mouth row
+              chin's height 0.2 (inner), 0.45 (outer), 0.75 (side) of the way to the mouth row;
+              the side point then moves outward where needed to lie at least 0.05 h outside the
+              line from the mouth row's side point to the chin row's outer point (without it the
+              lowest side patches were concave at that corner on nearly every face, and their
+              bilinear samples folded over: ~100 cells per patch)
 ============  ======================================================================================
 
-Derived inputs (the first rule whose landmarks are present wins):
+Derived inputs (the first rule whose landmarks are present wins). A bilateral input missing on
+one side but annotated on the other (eye_inner_*, alar_*, each brow point) is first taken as the
+other side's point mirrored across the facial midline, the line through the midpoints of the
+outer eye corners and of the mouth corners: faces are far more symmetric than they are alike, and
+a fallback that disagrees with the annotation it stands in for puts the same anatomy at different
+lattice places on the faces that have the point and those that lack it (which costs more
+correspondence than the missing point itself). Then:
 
-* eye_inner_*: annotated; else 32 % of the way from that side's outer corner to the other one;
-* stomion: midpoint of ibug:62 / ibug:66 (inner lips); else of lip_upper_mid / lip_lower_mid;
-  else of the mouth corners;
-* subnasale: annotated; else midpoint of the alar bases; else 65 % of the way from the eye
-  midpoint down to the stomion;
+* eye_inner_*: annotated (or mirrored, from a partner that lies between the outer corners); else
+  ``eye_inner_fraction`` (32 %) of the way from that side's outer corner to the other one, 0.08 w
+  below that line (w = half the outer corners' distance);
+* stomion: midpoint of ibug:62 / ibug:66 (inner lips); else the one of them present (the inner
+  lips of a closed mouth meet); else the midpoint of lip_upper_mid / lip_lower_mid; else of the
+  mouth corners;
+* subnasale: annotated; else midpoint of the alar bases; else ``subnasale_fraction`` (65 %) of
+  the way from the eye midpoint down to the stomion;
 * alar_*: annotated; else (x of eye_inner, y of subnasale);
 * nasion: annotated; else the eye midpoint (of the inner corners);
-* chin: annotated; else stomion + 2 (stomion - subnasale) (lower-face proportions 1 : 2);
+* chin: annotated; else, with an annotated subnasale (or both alar bases), stomion + 2 (stomion -
+  subnasale) (lower-face proportions 1 : 2); else stomion + 0.54 (M - E), M and E the midpoints
+  of the mouth corners and of the outer eye corners (0.57 ICT / 0.50 cohort from an annotated
+  stomion, 0.58 / 0.53 from the corners' midpoint, on the tuning faces; the 1 : 2 rule on the
+  subnasale fallback put the chin 10-16 mm below the cohort's chins, under the scanned jaw, where
+  the resampling failed with a lattice point off the scan);
 * forehead_top: annotated; else nasion + (nasion - subnasale) (the facial thirds);
-* brows: annotated points; with none on a side, that side's brow row lies 30 % of the way
-  from the eye row to forehead_top (the midline point too when an inner brow end is missing).
+* brows: annotated (or mirrored) points; with none on a side, that side's brow row lies 0.43 w
+  above the eye row (the midline point too when an inner brow end is missing).
+
+The proportions of the eye_inner, subnasale and brow fallbacks were measured on *tuning* faces
+(20 ICT-FaceKit identities and 20 default-cohort subjects, seed 1; not the seed-0 faces the tests
+and the README measure): inner corners 0.29 (ICT) / 0.26 (cohort) of the way and 0.06 / 0.09 w
+below the line, subnasale 0.70 / 0.72 of the way, the brow row 0.50-0.54 w (ICT's iBUG brows) /
+0.32-0.33 w (the cohort's brows) above the eye row. The brow constant is a compromise between two
+annotation conventions and is off by ~0.1 w (~4.5 mm) for each (the former rule, 30 % of the way
+up to forehead_top, by 8-9 mm). The ``eye_inner_fraction`` and ``subnasale_fraction`` defaults
+keep the former 32 % and 65 % (off by 2-6 mm in x and 2-6 mm in y on these faces; the lattice
+tests pin the lattice they give); ``LatticeRules(eye_inner_fraction=0.27,
+subnasale_fraction=0.71)`` follows the tuning faces, which matters where faces of one group
+differ in which landmarks they carry and are resampled on their own lattices: on the default
+cohort (20 subjects, own lattices) it takes p = 0.5 subsets from 2.44-2.56 / 6.21-6.35 mm to
+2.03-2.12 / 5.23-5.33 mm (mean / p95, seeds 0-2), on ICT-FaceKit from 2.07-2.14 / 4.61-4.79 to
+2.07-2.15 / 4.59-4.79; full sets are unchanged (benchmarks/bench_landmarks.py
+``--tuned-fallbacks``). The group warp does not depend on them much: its reference lattice is
+built from the group's mean of every landmark some face carries.
 
 The lattice is checked: x strictly increasing along each row, y strictly decreasing down each
-column; a violation names both points.
+column (a violation names both points), and every patch convex (:func:`check_convex`; a concave
+patch names its corner).
 """
 
 from __future__ import annotations
@@ -81,7 +117,7 @@ from pipeline.geometry.landmarks import REQUIRED_LANDMARKS
 
 __all__ = [
     "ROW_LINES", "COLUMN_LINES", "LATTICE_NAMES", "REQUIRED", "LatticeRules", "Lattice",
-    "LatticeError", "patch_lattice", "lattice_name",
+    "LatticeError", "patch_lattice", "lattice_name", "check_order", "check_convex", "concave_corners", "MIRROR_PAIRS",
 ]
 
 ROW_LINES: tuple[str, ...] = ("forehead_top", "brow", "eye", "nose_base", "mouth", "chin")
@@ -103,12 +139,19 @@ LATTICE_NAMES: tuple[str, ...] = tuple(lattice_name(r, c) for r in range(len(ROW
 _BROWS = {"r": ("brow_outer_r", "ibug:18", "brow_mid_r", "ibug:20", "brow_inner_r"),
           "l": ("brow_inner_l", "ibug:23", "brow_mid_l", "ibug:25", "brow_outer_l")}
 
-# proportions of the fallbacks (module docstring)
-_EYE_INNER_FRACTION = 0.32
-_SUBNASALE_FRACTION = 0.65
+#: Bilateral lattice inputs (right, left): a missing one is the other side's point, mirrored.
+MIRROR_PAIRS: tuple[tuple[str, str], ...] = (
+    ("eye_inner_r", "eye_inner_l"), ("alar_r", "alar_l"), ("brow_outer_r", "brow_outer_l"),
+    ("ibug:18", "ibug:25"), ("brow_mid_r", "brow_mid_l"), ("ibug:20", "ibug:23"),
+    ("brow_inner_r", "brow_inner_l"))
+
+# proportions of the fallbacks (module docstring; w = half the outer eye corners' distance)
+_EYE_INNER_DROP_W = 0.08
 _CHIN_FACTOR = 2.0
-_BROW_FRACTION = 0.30
+_CHIN_FROM_EYES = 0.54
+_BROW_HEIGHT_W = 0.43
 _MOUTH_SIDE_MARGIN = 0.2
+_CHIN_SIDE_MARGIN = 0.05  # h: the chin row's side point lies at least this far outside its patch's diagonal
 
 
 class LatticeError(InputError):
@@ -130,6 +173,10 @@ class LatticeRules:
     chin_narrowing : the chin row's x = this x the mouth row's x (from the chin)
     chin_rise : (inner, outer, side) columns: the chin row point lies this fraction of the way
         from the chin's height up to the mouth row
+    eye_inner_fraction : a missing inner eye corner (both missing) lies this fraction of the way
+        from its side's outer corner to the other one
+    subnasale_fraction : a missing subnasale (and alar bases) lies this fraction of the way from
+        the eye midpoint down to the stomion
     """
 
     side_width: tuple[float, float, float, float] = (1.1, 1.15, 1.05, 0.8)
@@ -138,11 +185,17 @@ class LatticeRules:
     forehead_narrowing: float = 0.65
     chin_narrowing: float = 0.85
     chin_rise: tuple[float, float, float] = (0.2, 0.45, 0.75)
+    eye_inner_fraction: float = 0.32
+    subnasale_fraction: float = 0.65
 
     def __post_init__(self):
         for name in ("mouth_outer", "forehead_narrowing", "chin_narrowing"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"LatticeRules.{name} is {getattr(self, name)}; it must be in (0, 1]")
+        if not 0.0 < self.eye_inner_fraction < 0.5:
+            raise ValueError(f"LatticeRules.eye_inner_fraction is {self.eye_inner_fraction}; it must be in (0, 0.5)")
+        if not 0.0 < self.subnasale_fraction < 1.0:
+            raise ValueError(f"LatticeRules.subnasale_fraction is {self.subnasale_fraction}; it must be in (0, 1)")
         if len(self.side_width) != 4 or not all(w > 0.0 for w in self.side_width):
             raise ValueError(f"LatticeRules.side_width is {self.side_width}; need 4 positive widths")
         if not 0.0 < self.nose_outer < self.side_width[2]:
@@ -199,7 +252,9 @@ def patch_lattice(landmarks: dict[str, np.ndarray], rules: LatticeRules = Lattic
     missing = [n for n in REQUIRED if n not in m]
     if missing:
         raise LatticeError(f"missing landmark {missing[0]!r} needed for the patch lattice")
-    has = lambda *names: all(n in m for n in names)  # noqa: E731
+    mirrored = _mirror_missing(m)
+    has = lambda *names: all(n in m for n in names)
+    label = lambda n: f"{n} (mirrored from {mirrored[n]})" if n in mirrored else n
     xy = np.full((len(ROW_LINES), len(COLUMN_LINES), 2), np.nan)
     how = [["" for _ in COLUMN_LINES] for _ in ROW_LINES]
 
@@ -216,13 +271,15 @@ def patch_lattice(landmarks: dict[str, np.ndarray], rules: LatticeRules = Lattic
     sign = {"r": -1.0, "l": 1.0}
     eo = {s: m[f"eye_outer_{s}"] for s in sides}
     mc = {s: m[f"mouth_corner_{s}"] for s in sides}
+    w = 0.5 * float(np.linalg.norm(eo["l"] - eo["r"]))
     ei, ei_note = {}, {}
     for s in sides:
         if has(f"eye_inner_{s}"):
-            ei[s], ei_note[s] = m[f"eye_inner_{s}"], f"eye_inner_{s}"
+            ei[s], ei_note[s] = m[f"eye_inner_{s}"], label(f"eye_inner_{s}")
         else:
-            ei[s] = eo[s] + _EYE_INNER_FRACTION * (eo[other[s]] - eo[s])
-            ei_note[s] = f"{_EYE_INNER_FRACTION:.0%} of the way from eye_outer_{s} to eye_outer_{other[s]}"
+            ei[s] = eo[s] + rules.eye_inner_fraction * (eo[other[s]] - eo[s]) - np.array([0.0, _EYE_INNER_DROP_W * w])
+            ei_note[s] = (f"{rules.eye_inner_fraction:.0%} of the way from eye_outer_{s} to eye_outer_{other[s]}, "
+                          f"{_EYE_INNER_DROP_W:g} w below")
     eye_mid = 0.5 * (ei["r"] + ei["l"])
     h = {s: abs(eo[s][0] - eye_mid[0]) for s in sides}
 
@@ -231,6 +288,9 @@ def patch_lattice(landmarks: dict[str, np.ndarray], rules: LatticeRules = Lattic
 
     if has("ibug:62", "ibug:66"):
         stomion, st_note = 0.5 * (m["ibug:62"] + m["ibug:66"]), "midpoint of ibug:62 / ibug:66"
+    elif has("ibug:62") or has("ibug:66"):
+        inner = "ibug:62" if has("ibug:62") else "ibug:66"
+        stomion, st_note = m[inner].copy(), f"{inner} (the inner lips of a closed mouth meet)"
     elif has("lip_upper_mid", "lip_lower_mid"):
         stomion, st_note = 0.5 * (m["lip_upper_mid"] + m["lip_lower_mid"]), "midpoint of lip_upper_mid / lip_lower_mid"
     else:
@@ -238,22 +298,26 @@ def patch_lattice(landmarks: dict[str, np.ndarray], rules: LatticeRules = Lattic
     if has("subnasale"):
         subnasale, sn_note = m["subnasale"], "subnasale"
     elif has("alar_r", "alar_l"):
-        subnasale, sn_note = 0.5 * (m["alar_r"] + m["alar_l"]), "midpoint of the alar bases"
+        subnasale, sn_note = 0.5 * (m["alar_r"] + m["alar_l"]), f"midpoint of {label('alar_r')} / {label('alar_l')}"
     else:
-        subnasale = eye_mid + _SUBNASALE_FRACTION * (stomion - eye_mid)
-        sn_note = f"{_SUBNASALE_FRACTION:.0%} of the way from the eye midpoint to the stomion"
+        subnasale = eye_mid + rules.subnasale_fraction * (stomion - eye_mid)
+        sn_note = f"{rules.subnasale_fraction:.0%} of the way from the eye midpoint to the stomion"
     nasion, nasion_note = (m["nasion"], "nasion") if has("nasion") else (eye_mid, "the eye midpoint")
     if has("chin"):
         chin, chin_note = m["chin"], "chin"
-    else:
+    elif has("subnasale") or has("alar_r", "alar_l"):
         chin = stomion + _CHIN_FACTOR * (stomion - subnasale)
         chin_note = f"stomion + {_CHIN_FACTOR:g} (stomion - subnasale)"
+    else:
+        mouth_mid, eye_outer_mid = 0.5 * (mc["r"] + mc["l"]), 0.5 * (eo["r"] + eo["l"])
+        chin = stomion + _CHIN_FROM_EYES * (mouth_mid - eye_outer_mid)
+        chin_note = f"stomion + {_CHIN_FROM_EYES:g} (mouth corners' midpoint - outer eye corners' midpoint)"
     if has("forehead_top"):
         forehead, fh_note = m["forehead_top"], "forehead_top"
     else:
         forehead = nasion + (nasion - subnasale)
         fh_note = f"{nasion_note} + ({nasion_note} - subnasale) (facial thirds)"
-    rise = _BROW_FRACTION * (forehead[1] - eye_mid[1])
+    rise = _BROW_HEIGHT_W * w
     w_brow, w_eye, w_nose, w_mouth = rules.side_width
 
     # --- eye row
@@ -268,20 +332,23 @@ def patch_lattice(landmarks: dict[str, np.ndarray], rules: LatticeRules = Lattic
 
     # --- brow row
     if has("brow_inner_r", "brow_inner_l"):
-        put("brow", "midline", 0.5 * (m["brow_inner_r"] + m["brow_inner_l"]), "midpoint of the inner brow ends")
+        note = "midpoint of the inner brow ends"
+        if "brow_inner_r" in mirrored or "brow_inner_l" in mirrored:
+            note += f" ({', '.join(label(n) for n in ('brow_inner_r', 'brow_inner_l') if n in mirrored)})"
+        put("brow", "midline", 0.5 * (m["brow_inner_r"] + m["brow_inner_l"]), note)
     else:
-        put("brow", "midline", [eye_mid[0], eye_mid[1] + rise],
-            f"{_BROW_FRACTION:.0%} of the way from the eye midpoint up to forehead_top")
+        put("brow", "midline", [eye_mid[0], eye_mid[1] + rise], f"{_BROW_HEIGHT_W:g} w above the eye midpoint")
     for s in sides:
-        pts = [m[n] for n in _BROWS[s] if n in m]
-        line = np.array(sorted(pts, key=lambda p: p[0])) if pts else None
+        names = [n for n in _BROWS[s] if n in m]
+        line = np.array(sorted((m[n] for n in names), key=lambda p: p[0])) if names else None
+        flipped = sum(n in mirrored for n in names)
         for col, corner in ((f"eye_outer_{s}", eo[s]), (f"eye_inner_{s}", ei[s])):
             if line is not None:
                 put("brow", col, [corner[0], np.interp(corner[0], line[:, 0], line[:, 1])],
-                    f"brow line ({s}) above {col}")
+                    f"brow line ({s}) above {col}"
+                    + (f" ({flipped} of its {len(names)} points mirrored)" if flipped else ""))
             else:
-                put("brow", col, [corner[0], corner[1] + rise],
-                    f"{_BROW_FRACTION:.0%} of the way from {col} up to forehead_top's height")
+                put("brow", col, [corner[0], corner[1] + rise], f"{_BROW_HEIGHT_W:g} w above {col}")
         put("brow", f"contour_{s}", [side_x(s, w_brow), at("brow", f"eye_outer_{s}")[1]],
             f"{w_brow:g} h from the midline, y of the brow above eye_outer_{s}")
 
@@ -298,7 +365,7 @@ def patch_lattice(landmarks: dict[str, np.ndarray], rules: LatticeRules = Lattic
     put("nose_base", "midline", subnasale, sn_note)
     for s in sides:
         if has(f"alar_{s}"):
-            alar, note = m[f"alar_{s}"], f"alar_{s}"
+            alar, note = m[f"alar_{s}"], label(f"alar_{s}")
         else:
             alar, note = np.array([ei[s][0], subnasale[1]]), f"x of eye_inner_{s}, y of subnasale"
         put("nose_base", f"eye_inner_{s}", alar, note)
@@ -328,9 +395,80 @@ def patch_lattice(landmarks: dict[str, np.ndarray], rules: LatticeRules = Lattic
                               chin[1] + rise_c * (top[1] - chin[1])],
                 f"{rules.chin_narrowing:g} x the mouth row's x from the chin, {rise_c:g} of the way "
                 "from the chin's height up to the mouth row")
+        # keep the side patch of the lowest row convex (else its bilinear samples fold over)
+        top, low, p = at("mouth", f"contour_{s}"), at("chin", f"eye_outer_{s}"), at("chin", f"contour_{s}")
+        if low[1] < p[1] < top[1]:
+            x_line = top[0] + (p[1] - top[1]) / (low[1] - top[1]) * (low[0] - top[0])
+            x_min = x_line + sign[s] * _CHIN_SIDE_MARGIN * h[s]
+            if sign[s] * (p[0] - x_min) < 0.0:
+                r, c = ROW_LINES.index("chin"), COLUMN_LINES.index(f"contour_{s}")
+                put("chin", f"contour_{s}", [x_min, p[1]],
+                    how[r][c] + f", moved out to {_CHIN_SIDE_MARGIN:g} h beyond the line from mouth:contour_{s} "
+                    f"to chin:eye_outer_{s} (keeps the patch convex)")
 
     check_order(xy)
+    check_convex(xy)
     return Lattice(xy, tuple(tuple(r) for r in how))
+
+
+def _mirrorable(m: dict[str, np.ndarray], name: str) -> bool:
+    """Whether ``name`` may stand in for its missing partner: an inner eye corner only when it lies
+    between the outer corners (in x); one outside them is misplaced, and the order check names it."""
+    if name.startswith("eye_inner_"):
+        lo, hi = sorted((m["eye_outer_r"][0], m["eye_outer_l"][0]))
+        return bool(lo < m[name][0] < hi)
+    return True
+
+
+def _mirror_missing(m: dict[str, np.ndarray]) -> dict[str, str]:
+    """Add, in place, each :data:`MIRROR_PAIRS` point missing from ``m`` whose partner is present,
+    as the partner reflected across the facial midline (the line through the outer eye corners'
+    midpoint and the mouth corners' midpoint). m : name -> (2,) float64, mm. Returns added name ->
+    the partner it was mirrored from."""
+    top = 0.5 * (m["eye_outer_r"] + m["eye_outer_l"])
+    axis = top - 0.5 * (m["mouth_corner_r"] + m["mouth_corner_l"])
+    norm = float(np.linalg.norm(axis))
+    u = axis / norm if norm > 0 else np.array([0.0, 1.0])
+    added = {}
+    for right, left in MIRROR_PAIRS:
+        for have, want in ((right, left), (left, right)):
+            if have in m and want not in m and have not in added and _mirrorable(m, have):
+                d = m[have] - top
+                m[want] = top + 2.0 * (d @ u) * u - d
+                added[want] = have
+    return added
+
+
+#: Corners of a patch in the order its outline runs, as (row, column) offsets from its top-left.
+_CORNERS = ((0, 0), (0, 1), (1, 1), (1, 0))
+
+
+def concave_corners(xy: np.ndarray) -> list[tuple[int, int, int]]:
+    """The patches that are not strictly convex, as (patch row, patch column, flat lattice index
+    of the offending corner). A bilinear patch samples without folding over when its quadrilateral
+    is convex; at a concave corner the samples near it fold. xy : (6, 7, 2) float64, mm."""
+    out = []
+    for r in range(xy.shape[0] - 1):
+        for c in range(xy.shape[1] - 1):
+            q = [xy[r + dr, c + dc] for dr, dc in _CORNERS]  # clockwise in a y-up frame
+            for k in range(4):
+                e1, e2 = q[k] - q[k - 1], q[(k + 1) % 4] - q[k]
+                if e1[0] * e2[1] - e1[1] * e2[0] >= 0.0:
+                    dr, dc = _CORNERS[k]
+                    out.append((r, c, (r + dr) * xy.shape[1] + c + dc))
+    return out
+
+
+def check_convex(xy: np.ndarray) -> None:
+    """Raise LatticeError naming the patch and lattice point of a concave patch (its samples would
+    fold over). xy : (6, 7, 2) float64, mm."""
+    bad = concave_corners(xy)
+    if bad:
+        r, c, k = bad[0]
+        name = lattice_name(*divmod(k, xy.shape[1]))
+        raise LatticeError(f"the patch between {lattice_name(r, c)!r} and {lattice_name(r + 1, c + 1)!r} is concave "
+                           f"at {name!r} (x={xy.reshape(-1, 2)[k, 0]:.1f}, y={xy.reshape(-1, 2)[k, 1]:.1f} mm), so "
+                           "its samples would fold over: check the landmarks near it")
 
 
 def check_order(xy: np.ndarray) -> None:

@@ -56,12 +56,14 @@ class Config:
             raise ValueError(f"max filled share is {100 * self.max_filled_fraction:g} %; it must be in [0, 100] %")
 
 
-def group_reference(project: Project, subject_ids) -> ReferenceFace:
-    """The mean normalised landmark configuration of the subjects (names all of them have)."""
+def group_reference(project: Project, subject_ids, warp: WarpRules | None = None) -> ReferenceFace:
+    """The group's mean normalised landmark configuration (every name any subject carries; see
+    :func:`pipeline.geometry.warp.mean_reference` for faces that lack some)."""
+    subject_ids = list(subject_ids)
     sets = [read_normalized_landmarks(project.normalize_layer(s)).points for s in subject_ids]
     if not sets:
         raise InputError("no subjects to build a reference face from", project.subjects_dir)
-    return mean_reference(sets)
+    return mean_reference(sets, subject_ids, warp)
 
 
 def compute(normalize_layer: Path, config: Config = Config(), reference: ReferenceFace | None = None) -> ResampledFace:
@@ -112,7 +114,7 @@ def run(project: Project, config: Config = Config(), subjects=None, *, force: bo
             notes = {"referenceInputs": digest({s: upstream[s] for s in everyone})}
             reference_hash = _recorded_reference(project, everyone, notes["referenceInputs"])
             if reference_hash is None:
-                reference = group_reference(project, everyone)
+                reference = group_reference(project, everyone, config.warp)
                 reference_hash = digest(reference)
         project.remove_stale_temps()
         with Staging() as batch:
@@ -123,7 +125,7 @@ def run(project: Project, config: Config = Config(), subjects=None, *, force: bo
                     report.up_to_date.append(subject_id)
                 else:
                     if config.group_warp and reference is None:
-                        reference = group_reference(project, everyone)
+                        reference = group_reference(project, everyone, config.warp)
                     face = compute(project.normalize_layer(subject_id), config, reference)
                     write_face_layer(target, face, provenance, batch)
                     report.written.append(subject_id)
