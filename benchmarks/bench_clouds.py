@@ -114,8 +114,6 @@ def rows(argv: list[str] | None = None) -> list[Row]:
                             "grid's +- 0.1 mm")]
             else:
                 out.append(Row(stage, "correspondence mean / p95", f"{r['mean']:.2f} / {r['p95']:.2f} mm"))
-    if args.detail:
-        print()
     return out
 
 

@@ -230,7 +230,8 @@ class Lattice:
         return self.derivation[r][c]
 
 
-def _xy_of(landmarks: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+def xy_of(landmarks: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """name -> (2,) float64 x-y of each landmark; LatticeError for a non-finite position."""
     out = {}
     for name, value in landmarks.items():
         v = np.asarray(value, np.float64).ravel()
@@ -248,7 +249,7 @@ def patch_lattice(landmarks: dict[str, np.ndarray], rules: LatticeRules = Lattic
     Returns a :class:`Lattice`. Raises :class:`LatticeError` naming a missing required landmark,
     a non-finite one, or the two points of a mis-ordered lattice.
     """
-    m = _xy_of(landmarks)
+    m = xy_of(landmarks)
     missing = [n for n in REQUIRED if n not in m]
     if missing:
         raise LatticeError(f"missing landmark {missing[0]!r} needed for the patch lattice")

@@ -39,6 +39,7 @@ import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.geometry.landmarks import REQUIRED_LANDMARKS
+from pipeline.geometry.lattice import LatticeError, xy_of
 
 #: Fixed-point iteration of :func:`mean_reference`: stop when no reference point moves more than
 #: this (mm, normalised frame) in one step, or after MAX_REFERENCE_ITERATIONS steps. A name that c
@@ -85,12 +86,10 @@ class ReferenceFace:
 
 def _checked_xy(landmarks: dict[str, np.ndarray], who: str) -> dict[str, np.ndarray]:
     """name -> (2,) float64 x-y of a set, checked: finite, with the four normalisation points."""
-    out = {}
-    for name, value in landmarks.items():
-        v = np.asarray(value, np.float64).ravel()
-        if v.shape[0] < 2 or not np.all(np.isfinite(v[:2])):
-            raise GroupReferenceError(f"{who}: landmark {name!r} is not a finite position: {v.tolist()!r}")
-        out[name] = v[:2].copy()
+    try:
+        out = xy_of(landmarks)
+    except LatticeError as exc:
+        raise GroupReferenceError(f"{who}: {exc.problem}") from None
     missing = [n for n in REQUIRED_LANDMARKS if n not in out]
     if missing:
         raise GroupReferenceError(f"{who}: missing landmark {missing[0]!r} needed for the group reference")
