@@ -26,6 +26,7 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
                   ["--n", "3", "--seeds", "0", "--p", "0.5", "--noise-rms", "2", "--noise-seeds", "2", "--no-own"]),
     "pca": ("bench_pca", [], ["--repeat", "1", "--components", "5"]),
     "scale": ("bench_scale", [], ["--count", "4"]),
+    "real_head": ("bench_real_head", [], ["--count", "4"]),
     "build": ("bench_build", [], ["--count", "4"]),
 }
 
