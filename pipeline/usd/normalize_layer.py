@@ -65,6 +65,9 @@ def read_normalized_scan(path: str | os.PathLike) -> tuple[ScanRecord, dict]:
     apply = lambda p: np.asarray(p, np.float64) @ world[:3, :3] + world[3, :3]  # noqa: E731
     record.scan.points = apply(record.scan.points)
     record.scan.units = "mm"
+    if record.scan.normals is not None:  # directions: the rotation only (the scale is uniform)
+        turned = record.scan.normals @ world[:3, :3]
+        record.scan.normals = turned / np.linalg.norm(turned, axis=1, keepdims=True)
     record.landmarks = record.landmarks.mapped(apply)
     subject = stage.GetPrimAtPath(paths.SUBJECT)
     return record, {n: subject.GetAttribute(_NS + n).Get() for n in ("method", "scale", "mouthWidthBefore")}

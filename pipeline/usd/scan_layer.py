@@ -7,6 +7,7 @@ Contents (paths from :mod:`pipeline.usd.paths`)::
                     UsdGeom.Points (constant widths POINT_WIDTH_MM); points point3f[];
                     primvars:displayColor color3f[] vertex (linear Rec.709);
                     primvars:faceStim:gridIndex int2[] vertex (range images only); extent;
+                    normals normal3f[] vertex when the file had them (zero vectors: unknown);
                     FaceStimScanAPI + FaceStimLandmarksAPI
 
 Points are stored as float32, so a round trip is exact up to float32 rounding. The file is
@@ -61,6 +62,8 @@ def _check_scan(scan: ScanData) -> int:
             raise ValueError(f"scan faces must have shape (m, 3), got {faces.shape}")
         if faces.size and (faces.min() < 0 or faces.max() >= n):
             raise ValueError(f"scan faces index vertices {faces.min()}..{faces.max()}, but there are {n}")
+    if scan.normals is not None and np.asarray(scan.normals).shape != (n, 3):
+        raise ValueError(f"scan normals must have shape ({n}, 3), got {np.asarray(scan.normals).shape}")
     if scan.grid_index is not None and np.asarray(scan.grid_index).shape != (n, 2):
         raise ValueError(f"scan grid_index must have shape ({n}, 2), got {np.asarray(scan.grid_index).shape}")
     if scan.declared_units not in DECLARED_UNITS:
@@ -99,6 +102,11 @@ def _define_geometry(stage: Usd.Stage, scan: ScanData) -> UsdGeom.PointBased:
         lo, hi = lo - POINT_WIDTH_MM / 2, hi + POINT_WIDTH_MM / 2
     geom.CreatePointsAttr(convert.vec3f_array(points))
     geom.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*lo), Gf.Vec3f(*hi)]))
+    if scan.normals is not None:
+        # unknown (NaN) normals are stored as zero vectors, which USD readers ignore
+        normals = np.nan_to_num(np.asarray(scan.normals, np.float64), nan=0.0)
+        geom.CreateNormalsAttr(convert.vec3f_array(normals))
+        geom.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
     return geom
 
 
@@ -205,6 +213,11 @@ def read_scan_layer(path: str | os.PathLike) -> ScanRecord:
     colors = convert.to_numpy(UsdGeom.Gprim(prim).GetDisplayColorAttr().Get()).astype(np.float32)
     grid_pv = primvars.GetPrimvar(paths.GRID_INDEX_PRIMVAR)
     grid_index = convert.to_numpy(grid_pv.Get()).astype(np.int32) if grid_pv and grid_pv.HasValue() else None
+    normals_attr = UsdGeom.PointBased(prim).GetNormalsAttr()
+    normals = None
+    if normals_attr.HasAuthoredValue():
+        normals = convert.to_numpy(normals_attr.Get()).astype(np.float64).reshape(-1, 3)
+        normals[~(np.abs(normals) > 0).any(axis=1)] = np.nan  # zero vectors: unknown
     rows, cols = _get(prim, _SCAN + "gridSize")
     declared = str(_get(prim, _SCAN + "declaredUnits"))
     source_file = str(_get(prim, _SCAN + "sourceFile"))
@@ -220,6 +233,7 @@ def read_scan_layer(path: str | os.PathLike) -> ScanRecord:
         declared_units=declared,
         device=str(_get(prim, _SCAN + "device")),
         notes=[str(n) for n in _get(prim, _SCAN + "notes")],
+        normals=normals,
     )
     names = [str(n) for n in _get(prim, _LM + "names")]
     positions = convert.to_numpy(_get(prim, _LM + "positions")).astype(np.float64).reshape(-1, 3)

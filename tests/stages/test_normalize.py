@@ -81,3 +81,33 @@ def test_rigid_needs_metric_units_and_missing_subject(tmp_path, capsys):
     assert run_cli("scan", tmp_path / "scans", "--project", tmp_path / "p") == 0
     assert run_cli("normalize", "--project", tmp_path / "p", "--method", "rigid") == 2
     assert "scan.usdc: rigid normalisation needs a metric scan, but its units are unknown" in capsys.readouterr().err
+
+
+def test_cloud_normals_travel_to_the_normalised_frame(tmp_path):
+    """Vertex normals of a PLY cloud are stored in scan.usdc (zero vectors for unknown ones) and
+    turned with the face into the normalised frame."""
+    from pipeline.io.ply import read_ply_elements
+    from pipeline.project import Project
+    from pipeline.stages import normalize, scan
+    from pipeline.usd.normalize_layer import read_normalized_scan
+    from pipeline.usd.scan_layer import read_scan_layer
+
+    scans = tmp_path / "scans"
+    path = plane_scan(scans)  # the plane z = 0 faces +Z
+    header, elements = read_ply_elements(path)
+    points = np.column_stack([elements["vertex"][k] for k in ("x", "y", "z")]).astype(np.float64)
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    normals[5] = 0.0  # unknown
+    lines = ["ply", "format ascii 1.0", f"element vertex {len(points)}", "property float x", "property float y",
+             "property float z", "property float nx", "property float ny", "property float nz", "end_header"]
+    lines += [" ".join(f"{v:g}" for v in (*p, *n)) for p, n in zip(points, normals)]
+    (scans / "s01.ply").write_text("\n".join(lines) + "\n")
+    project = Project(tmp_path / "p", scans)
+    scan.run(project, scan.Config(units="mm"))
+    stored = read_scan_layer(project.scan_layer("s01")).scan.normals
+    assert np.isnan(stored[5]).all() and np.allclose(np.delete(stored, 5, axis=0), [0, 0, 1])
+    normalize.run(project)
+    record, _ = read_normalized_scan(project.normalize_layer("s01"))
+    turned = np.delete(record.scan.normals, 5, axis=0)
+    np.testing.assert_allclose(np.linalg.norm(turned, axis=1), 1.0, atol=1e-6)
+    np.testing.assert_allclose(turned, np.tile([0.0, 0.0, 1.0], (len(turned), 1)), atol=1e-6)  # faces +Z
