@@ -23,9 +23,8 @@ from pathlib import Path
 
 from _table import Row, print_table
 
-from pipeline.cohort.rangefinder import RangeFinderConfig
-from pipeline.cohort.subjects import CohortConfig
-from pipeline.cohort.writer import COHORT_POSE_DEG, write_cohort
+from pipeline.cohort.config import COHORT_POSE_DEG, CohortConfig, RangeFinderConfig
+from pipeline.cohort.writer import write_cohort
 
 #: The build in a child process; prints each stage's report as JSON.
 _CHILD = """

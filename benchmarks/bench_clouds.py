@@ -38,7 +38,7 @@ import time
 from _table import Row, print_table  # also makes the repository root importable (tests/)
 
 import pipeline.usd  # noqa: F401  (registers the schema plugin)
-from pipeline.cohort.rangefinder import RangeFinderConfig
+from pipeline.cohort.config import RangeFinderConfig
 from pipeline.geometry.resample import mean_reference, resample_scan
 from tests import validation_helpers as vh
 

@@ -17,8 +17,9 @@ from _table import Row, print_table
 
 from pipeline.assets.anny import default_data
 from pipeline.assets.makehuman import MakeHumanAssets
-from pipeline.cohort.rangefinder import RangeFinderConfig, scan_mesh
-from pipeline.cohort.subjects import CohortConfig, generate_subject
+from pipeline.cohort.config import CohortConfig, RangeFinderConfig
+from pipeline.cohort.rangefinder import scan_mesh
+from pipeline.cohort.subjects import generate_subject
 from pipeline.cohort.writer import GENERATOR, scan_seed, write_virtual_scan
 from pipeline.project import Project
 from pipeline.stages import scan as scan_stage

@@ -59,14 +59,14 @@ import numpy as np
 from _table import Row, print_table  # also makes the repository root importable (tests/)
 
 import pipeline.usd  # noqa: F401  (registers the schema plugin)
-from pipeline.cohort.rangefinder import RangeFinderConfig, scan_mesh
+from pipeline.cohort.config import RangeFinderConfig
+from pipeline.cohort.rangefinder import scan_mesh
 from pipeline.errors import InputError
 from pipeline.geometry.lattice import LatticeRules
 from pipeline.geometry.resample import resample_scan
 from pipeline.geometry.warp import ReferenceFace, is_warp_control, mean_reference
 from tests import validation_helpers as vh
-from tests.geometry.test_partial_landmarks import (SUBSET_KINDS, fold_count, kind_subset, mixed_subsets,
-                                                   visible_subset)
+from tests.geometry.test_partial_landmarks import SUBSET_KINDS, fold_count, kind_subset, mixed_subsets, visible_subset
 
 TITLE = "bench_landmarks: partial landmark sets and landmark noise (correspondence, mm)"
 METHODS = ("group warp", "own lattice")
@@ -154,8 +154,9 @@ def load_set(name: str, n: int, seed: int, finder: RangeFinderConfig = RangeFind
                   for k in scan.landmarks if is_warp_control(k))
 
     if name == "cohort":
+        from pipeline.cohort.config import CohortConfig
         from pipeline.cohort.hm08_head import PART_SKIN, head_template
-        from pipeline.cohort.subjects import CohortConfig, generate_subject
+        from pipeline.cohort.subjects import generate_subject
         from pipeline.cohort.writer import scan_seed
 
         config = CohortConfig(groups=(("female", n - n // 2), ("male", n // 2)), texture_size=256, seed=seed)

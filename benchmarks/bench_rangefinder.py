@@ -23,7 +23,8 @@ import numpy as np
 import trimesh
 from _table import Row, print_table
 
-from pipeline.cohort.rangefinder import RangeFinderConfig, save_truth, scan_mesh
+from pipeline.cohort.config import RangeFinderConfig
+from pipeline.cohort.rangefinder import save_truth, scan_mesh
 from pipeline.geometry.mesh import TexturedMesh, triangulate_polygons
 from pipeline.geometry.raycast import RayCaster
 

@@ -91,7 +91,7 @@ def print_breakdown(name: str, result: dict) -> None:
 
 
 def stage_seconds(count: int = 3) -> float:
-    from pipeline.cohort.subjects import CohortConfig
+    from pipeline.cohort.config import CohortConfig
     from pipeline.cohort.writer import write_cohort
     from pipeline.project import Project
     from pipeline.stages import normalize, resample, scan

@@ -31,6 +31,7 @@ import pipeline.usd  # noqa: F401  (registers the schema plugin first)
 from pipeline.model.pca import SCALES, components_for, fit_pca, sized_shapes
 from pipeline.project import RESAMPLE_LAYER, Project
 from pipeline.stages import pca as pca_stage
+from pipeline.usd.normalize_layer import read_normalization
 
 TITLE = "bench_scale: shape PC1 and compactness by --scale (metric, paper, procrustes)"
 
@@ -39,9 +40,8 @@ def build_cohort(root: Path, count: int) -> Project:
     """Generate ``count`` default-cohort subjects (half women) with the demo's range finder and
     build them into ``root/project``; returns the project."""
     from pipeline.build import build
-    from pipeline.cohort.rangefinder import RangeFinderConfig
-    from pipeline.cohort.subjects import CohortConfig
-    from pipeline.cohort.writer import COHORT_POSE_DEG, write_cohort
+    from pipeline.cohort.config import COHORT_POSE_DEG, CohortConfig, RangeFinderConfig
+    from pipeline.cohort.writer import write_cohort
 
     half = count // 2
     write_cohort(root / "scans", CohortConfig(groups=(("female", count - half), ("male", half))),
@@ -87,7 +87,7 @@ def rows(argv: list[str] | None = None) -> list[Row]:
         ids = project.subject_ids(RESAMPLE_LAYER)
         t = time.perf_counter()
         training = pca_stage.load_training(project, ids, "procrustes")   # reads the scales, refuses nothing
-        records = [pca_stage.read_normalization(project.normalize_layer(s), project.scan_layer(s))
+        records = [read_normalization(project.normalize_layer(s), project.scan_layer(s))
                    if project.normalize_layer(s).is_file() else None for s in ids]
         seconds = time.perf_counter() - t
     m = len(ids)

@@ -30,7 +30,7 @@ STAGE_NAMES = ["scan", "normalize", "resample", "pca"]
 @pytest.fixture(scope="module")
 def cohort_scans(tmp_path_factory):
     """Four virtual scans (2 women, 2 men) with small textures."""
-    from pipeline.cohort.subjects import CohortConfig
+    from pipeline.cohort.config import CohortConfig
     from pipeline.cohort.writer import write_cohort
 
     scans = tmp_path_factory.mktemp("build") / "scans"

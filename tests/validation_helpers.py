@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.assets.ict import KIT_FILE, identity, load_face_kit
-from pipeline.cohort.rangefinder import RangeFinderConfig, RangeScan, scan_mesh
+from pipeline.cohort.config import RangeFinderConfig
+from pipeline.cohort.rangefinder import RangeScan, scan_mesh
 from pipeline.geometry.lattice import LatticeRules
 from pipeline.geometry.layout import DEFAULT_LAYOUT, GridLayout
 from pipeline.geometry.mesh import ScanData, TexturedMesh
@@ -124,8 +125,9 @@ def cohort_subjects(makehuman, count: int = 20, seed: int = 0, texture_size: int
     """(scanned faces, reference vertices, reference faces, eye_face) for ``count`` default-cohort
     subjects (half women, half men), each scanned at its cohort scan seed. The reference geometry
     is the subjects' mean head (they share the hm08 template topology)."""
+    from pipeline.cohort.config import CohortConfig
     from pipeline.cohort.hm08_head import PART_SKIN, head_template
-    from pipeline.cohort.subjects import CohortConfig, generate_subject
+    from pipeline.cohort.subjects import generate_subject
     from pipeline.cohort.writer import scan_seed
 
     config = CohortConfig(groups=(("female", count - count // 2), ("male", count // 2)),

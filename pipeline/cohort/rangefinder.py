@@ -49,7 +49,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pipeline.atomic import atomic_write
-from pipeline.cohort.config import RangeFinderConfig, _is_int  # noqa: F401  (RangeFinderConfig re-exported)
+from pipeline.cohort.config import RangeFinderConfig, _is_int
 from pipeline.errors import InputError, LandmarkError
 from pipeline.geometry.mesh import ScanData, TexturedMesh, luminance
 from pipeline.geometry.raycast import RayCaster

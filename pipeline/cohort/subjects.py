@@ -33,7 +33,7 @@ from scipy.interpolate import griddata
 from scipy.ndimage import gaussian_filter, zoom
 
 from pipeline.assets.makehuman import MakeHumanAssets
-from pipeline.cohort.config import ETHNICITIES, GENERATED_SEXES, CohortConfig  # noqa: F401  (re-exported)
+from pipeline.cohort.config import CohortConfig
 from pipeline.cohort.hm08_head import PART_EYE_L, PART_EYE_R, PART_SKIN, HeadTemplate, head_template
 from pipeline.errors import InputError
 from pipeline.geometry.mesh import TexturedMesh

@@ -27,12 +27,12 @@ from typing import Callable
 import numpy as np
 
 from pipeline import __version__
-from pipeline.atomic import atomic_write_bytes
 from pipeline.assets.anny import ANNY_VERSION, default_data
 from pipeline.assets.makehuman import MakeHumanAssets
-from pipeline.cohort.config import COHORT_POSE_DEG  # noqa: F401  (re-exported)
-from pipeline.cohort.rangefinder import RangeFinderConfig, RangeScan, save_truth, scan_mesh
-from pipeline.cohort.subjects import CohortConfig, generate_subject
+from pipeline.atomic import atomic_write_bytes
+from pipeline.cohort.config import CohortConfig, RangeFinderConfig
+from pipeline.cohort.rangefinder import RangeScan, save_truth, scan_mesh
+from pipeline.cohort.subjects import generate_subject
 from pipeline.geometry.mesh import TexturedMesh
 from pipeline.io.landmark_files import write_landmarks_json
 from pipeline.io.ply import write_ply

@@ -53,15 +53,14 @@ from pipeline.geometry.layout import DEFAULT_LAYOUT, GridLayout
 from pipeline.geometry.mesh import ScanData
 from pipeline.geometry.raycast import RayCaster
 from pipeline.geometry.surface import triangulate_grid
-from pipeline.geometry.warp import CHIN_JAW_POINTS, LandmarkWarp, ReferenceFace, WarpRules, is_warp_control, mean_reference
+from pipeline.geometry.warp import (CHIN_JAW_POINTS, LandmarkWarp, ReferenceFace, WarpRules, is_warp_control,
+                                    mean_reference)
 from pipeline.tolerances import MAX_FILLED_FRACTION, MIN_CLOUD_POINTS, OFF_SCAN_DISTANCE_MM, OFF_SCAN_SPACINGS, STEP_MM
 
 __all__ = ["ResampleError", "Resampling", "ReferenceFace", "WarpRules", "LandmarkWarp", "mean_reference",
            "is_warp_control", "CHIN_JAW_POINTS", "sample_positions", "scan_triangles", "cloud_surface", "fill_harmonic",
-           "patch_label", "resample_scan", "DEFAULT_MAX_FILLED_FRACTION", "STEP_MM", "OFF_SCAN_DISTANCE_MM"]
+           "patch_label", "resample_scan", "STEP_MM", "OFF_SCAN_DISTANCE_MM"]
 
-#: Limits of a resampling, defined in pipeline.tolerances.
-DEFAULT_MAX_FILLED_FRACTION = MAX_FILLED_FRACTION
 #: The scan surface is built only over the samples' x-y bounding box grown by this (mm).
 CROP_MARGIN_MM = 15.0
 #: Rays start this far (mm) above the highest scan point.
@@ -273,7 +272,7 @@ class Resampling:
 
 
 def resample_scan(scan: ScanData, landmarks: dict[str, np.ndarray], layout: GridLayout = DEFAULT_LAYOUT,
-                  max_filled_fraction: float = DEFAULT_MAX_FILLED_FRACTION, subject_id: str = "",
+                  max_filled_fraction: float = MAX_FILLED_FRACTION, subject_id: str = "",
                   rules: LatticeRules = LatticeRules(), reference: ReferenceFace | None = None,
                   warp: WarpRules = WarpRules()) -> Resampling:
     """Resample a scan that is already in the normalised frame.

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.atomic import atomic_write_bytes  # noqa: F401  (re-exported for the writers of pipeline.io)
 from pipeline.errors import InputError, ScanError
 from pipeline.geometry.mesh import UNITS_TO_MM, ScanData, srgb_to_linear
 from pipeline.tolerances import DEFAULT_GREY_ALBEDO

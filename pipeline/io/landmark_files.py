@@ -32,9 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.atomic import atomic_write_bytes
 from pipeline.errors import LandmarkError
 from pipeline.geometry.landmarks import CANONICAL_LANDMARKS, LANDMARK_SOURCES, REQUIRED_LANDMARKS, canonical_name
-from pipeline.io._common import atomic_write_bytes, check_nonempty_file, check_units, resolve_units, to_mm
+from pipeline.io._common import check_nonempty_file, check_units, resolve_units, to_mm
 from pipeline.tolerances import LANDMARK_DUPLICATE_TOLERANCE
 
 log = logging.getLogger(__name__)

@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.atomic import atomic_write_bytes
 from pipeline.errors import InputError, ScanError
 from pipeline.geometry.mesh import ScanData, linear_to_srgb, triangulate_polygons
 from pipeline.io._common import (
-    atomic_write_bytes,
     check_nonempty_file,
     check_units,
     colors_from_encoded,

@@ -65,11 +65,14 @@ class Timer:
         self.report.seconds += time.perf_counter() - self.start
 
 
-def is_up_to_date(path: Path, provenance: Provenance, force: bool = False) -> bool:
-    """True when ``path`` exists and records exactly this provenance's key."""
+def is_up_to_date(path: Path, provenance: Provenance, force: bool = False, layer_data: dict | None = None) -> bool:
+    """True when ``path`` exists and records exactly this provenance's key (``layer_data``: its
+    customLayerData when the caller has read it already)."""
     from pipeline.usd.layers import read_layer_data
 
-    return not force and path.is_file() and recorded_key(read_layer_data(path)) == provenance.key
+    if force or not path.is_file():
+        return False
+    return recorded_key(layer_data if layer_data is not None else read_layer_data(path)) == provenance.key
 
 
 def tick(progress: Progress, item: str) -> None:

@@ -347,7 +347,7 @@ def _normalisation_scale(model: MorphableModel, path: Path) -> float | None:
     to true size for a metric or procrustes model; None for a face already in the model's frame
     (a synthesised face.usdc) or a paper-frame model."""
     from pipeline.project import NORMALIZE_LAYER
-    from pipeline.stages.pca import read_normalization
+    from pipeline.usd.normalize_layer import read_normalization
 
     normalize_path = path.with_name(NORMALIZE_LAYER)
     if model.scale == "paper" or not normalize_path.is_file():

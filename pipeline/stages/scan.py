@@ -178,10 +178,10 @@ def run(project: Project, config: Config = Config(), subjects=None, *, force: bo
                 target = project.scan_layer(entry.subject_id)
                 # side files (an OBJ's texture, ...) are known once the scan was read: take the
                 # ones the layer recorded, so checking an unchanged scan reads no scan file
-                recorded = recorded_inputs(read_layer_data(target)) if not force else {}
-                sidecars = [k.split(":", 1)[1] for k in recorded if k.startswith("sidecar:")]
+                data = read_layer_data(target) if not force else None
+                sidecars = [k.split(":", 1)[1] for k in recorded_inputs(data) if k.startswith("sidecar:")]
                 inputs = _inputs(entry, subject, sidecars, project.scans)
-                if inputs is not None and is_up_to_date(target, Provenance(NAME, config, inputs), force):
+                if inputs is not None and is_up_to_date(target, Provenance(NAME, config, inputs), force, data):
                     report.up_to_date.append(entry.subject_id)
                 else:
                     record = import_scan(entry, config, subject)

@@ -8,14 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.cohort.rangefinder import (
-    RangeFinderConfig,
-    load_truth,
-    pixel_directions,
-    pose_matrix,
-    save_truth,
-    scan_mesh,
-)
+from pipeline.cohort.config import RangeFinderConfig
+from pipeline.cohort.rangefinder import load_truth, pixel_directions, pose_matrix, save_truth, scan_mesh
 from pipeline.errors import InputError, LandmarkError
 from pipeline.geometry.mesh import TexturedMesh, luminance
 from pipeline.geometry.raycast import RayCaster, first_hits

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
+from pipeline.cohort.config import CohortConfig
 from pipeline.cohort.hm08_head import head_template
-from pipeline.cohort.subjects import CohortConfig, age_weights, generate_subject
+from pipeline.cohort.subjects import age_weights, generate_subject
 from pipeline.errors import InputError
 
 SMALL = CohortConfig(groups=(("female", 2), ("male", 2)), texture_size=256)

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.cohort.rangefinder import RangeFinderConfig, rotation_matrix
+from pipeline.cohort.config import RangeFinderConfig
+from pipeline.cohort.rangefinder import rotation_matrix
 from pipeline.errors import ScanError
 from pipeline.geometry.cloud import estimate_normals, front_layer, triangulate_cloud, view_direction
 from pipeline.geometry.mesh import ScanData

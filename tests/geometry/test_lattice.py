@@ -35,7 +35,8 @@ def test_names_are_row_major_from_the_subjects_right():
 
 
 def test_from_canonical_cohort_landmarks(makehuman):
-    from pipeline.cohort.subjects import CohortConfig, generate_subject
+    from pipeline.cohort.config import CohortConfig
+    from pipeline.cohort.subjects import generate_subject
 
     subject = generate_subject(makehuman, CohortConfig(texture_size=64), 0)
     lm = normalised(subject.landmarks)

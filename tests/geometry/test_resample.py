@@ -220,7 +220,7 @@ def test_a_lattice_off_the_scan_fails_naming_the_lattice_point():
 
 @pytest.fixture(scope="module")
 def cohort_project(tmp_path_factory):
-    from pipeline.cohort.subjects import CohortConfig
+    from pipeline.cohort.config import CohortConfig
     from pipeline.cohort.writer import write_cohort
     from pipeline.project import Project
     from pipeline.stages import normalize, scan

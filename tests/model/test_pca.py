@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from pxr import Sdf
 
 import pipeline.usd  # noqa: F401  (registers the schema plugin first)
 from pipeline.errors import InputError
@@ -22,8 +23,8 @@ from pipeline.records import Subject
 from pipeline.stages import pca as pca_stage
 from pipeline.usd.layers import read_layer_data
 from pipeline.usd.model_layer import read_model_layer, write_model_layer
+from pipeline.usd.normalize_layer import read_normalization
 from pipeline.usd.resample_layer import write_face_layer
-from pxr import Sdf
 from tests.synthetic_faces import synthetic_training_faces
 
 SMALL = GridLayout(2, 3, 6, 5)
@@ -474,7 +475,7 @@ def test_rigid_normalisation_is_metric_already_and_faces_without_a_normalize_lay
                          ResampledFace(true[i], colors[i].astype(np.float32), filled[i], GRID, subject_id, [],
                                        np.zeros((0, 3)), Subject(sex=sex[i])))
     _write_normalization(project, "s001", 1.0, units=None, method="rigid")     # no scan.usdc needed
-    record = pca_stage.read_normalization(project.normalize_layer("s001"))
+    record = read_normalization(project.normalize_layer("s001"))
     assert (record.scale, record.method, record.metric) == (1.0, "rigid", True)
     model = pca_stage.build_model(project, pca_stage.Config(components=99))
     np.testing.assert_allclose(model.shape.mean.reshape(-1, 3), true.mean(0), atol=1e-4)   # float32 layers
@@ -489,13 +490,13 @@ def test_normalization_record_messages(tmp_path):
     path = folder / "normalize.usda"
     path.write_text('#usda 1.0\nover "Subject"\n{\n    uniform double faceStim:normalize:scale = -2\n}\n')
     with pytest.raises(InputError, match=r"normalize.usda: faceStim:normalize:scale is -2.0, not a finite number > 0"):
-        pca_stage.read_normalization(path)
+        read_normalization(path)
     path.write_text('#usda 1.0\nover "Subject"\n{\n}\n')
     with pytest.raises(InputError, match=r"normalize.usda: no faceStim:normalize:scale on /Subject"):
-        pca_stage.read_normalization(path)
+        read_normalization(path)
     _write_normalization(project, "s001", 1.2, units=None)
     with pytest.raises(InputError, match=r"s001/scan.usdc: cannot read the scan layer normalize.usda sublayers"):
-        pca_stage.read_normalization(path)
+        read_normalization(path)
 
 
 def test_scale_and_texture_mask_options_and_cli():

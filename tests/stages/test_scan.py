@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
-from pipeline.cohort.rangefinder import RangeFinderConfig, scan_mesh
+from pipeline.cohort.config import RangeFinderConfig
+from pipeline.cohort.rangefinder import scan_mesh
 from pipeline.geometry.surface import distance_to_surface, triangulate_grid
 from pipeline.io.ply import write_ply
 from pipeline.usd.scan_layer import read_scan_layer
@@ -209,7 +210,8 @@ def test_clicks_lie_on_the_surface_the_scan_stage_checks(makehuman):
     mouth contour in a grazing dropout; its click must land on the full-grid triangulation
     (a triangulation of only the points near the landmark once kept a bridging triangle 44 mm
     off the surface)."""
-    from pipeline.cohort.subjects import CohortConfig, generate_subject
+    from pipeline.cohort.config import CohortConfig
+    from pipeline.cohort.subjects import generate_subject
     from pipeline.cohort.writer import scan_seed
 
     subject = generate_subject(makehuman, CohortConfig(), 25)
