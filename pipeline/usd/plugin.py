@@ -32,8 +32,9 @@ MODEL_API = "FaceStimMorphableModelAPI"
 EXPRESSION_API = "FaceStimExpressionModelAPI"
 RIG_API = "FaceStimRigAPI"
 FIT_API = "FaceStimFitAPI"
+RENDER_SETTINGS_API = "FaceStimRenderSettingsAPI"
 SCHEMA_IDENTIFIERS: tuple[str, ...] = (SCAN_API, LANDMARKS_API, SUBJECT_API, NORMALIZE_API, RESAMPLE_API, MODEL_API,
-                                       EXPRESSION_API, RIG_API, FIT_API)
+                                       EXPRESSION_API, RIG_API, FIT_API, RENDER_SETTINGS_API)
 
 _lock = threading.Lock()
 _registered = False
