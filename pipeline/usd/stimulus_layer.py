@@ -1,0 +1,314 @@
+"""stimulus.usda: a design's scene -- the identities' rigs, the expressions, gaze directions, head
+poses, viewpoints and lightings as variantSets -- that any USD tool opens and shows as facestim
+renders it (``<project>/stimuli/<design>/stimulus.usda``; the design: :mod:`pipeline.render.design`).
+
+Layout (prim paths are stable; the batch and scripts use them)::
+
+    /Stimulus                   Xform, the defaultPrim; variantSets expression, gaze, pose, view,
+                                lighting, identity (strongest first: identity is last so that the
+                                rig it references is weaker than the overrides of the others), one
+                                variant per level, named as the level
+    /Stimulus/Face              Xform; variant identity=<name> adds a reference to
+                                @../../faces/<name>/rig.usdc@ (its defaultPrim /Rig, so the rig's
+                                /Rig/Head is /Stimulus/Face/Head); variant pose=<name> authors
+                                xformOp:transform (the head rotated about the head centre)
+    /Stimulus/Face/Skeleton/Animation   variant expression=<name>: blendShapeWeights (the default
+                                and one time sample at 0, held at every time code: USD resolves
+                                time samples before defaults, so a default alone would lose to the
+                                rig's samples),
+                                the level's AU weights resolved onto the rigs' tokens
+                                (pipeline.model.facs.resolve: a bilateral AU goes to the bilateral
+                                token when the rig has it, else to both sides)
+    /Stimulus/Face/Eyes/Eye_L, Eye_R    variant gaze=<name> (rigs with eyes only): the eyes' orient
+                                and FaceStimGazeAPI target, authored by pipeline.usd.gaze_layer
+    /Stimulus/Camera            Camera: focalLength, vertical/horizontalAperture (only their ratio
+                                matters: a pinhole), clippingRange (mm); variant view=<name>
+                                authors xformOp:transform (orbit about the head centre, looking at it)
+    /Stimulus/Lights            Xform; variant lighting=<name> defines its lights below it
+                                (UsdLux RectLight, SphereLight, DistantLight, DomeLight with
+                                inputs:texture:file), placed by xformOp:transform
+    /Render/Settings            UsdRender.Settings: resolution, camera -> /Stimulus/Camera;
+                                FaceStimRenderSettingsAPI: spp, seed, quality
+
+The head centre (orbit and pose pivot, default camera and light target) is the design's
+``camera.target`` or the mean of the identities' neutral-head bounding-box centres. Gaze targets
+are in the head frame (they turn with the head). The layer is small (.usda) and references the
+rigs by relative paths, so a project folder can be moved whole. :func:`select` picks one row's
+variants in the session layer (the file is never changed by rendering).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdSkel, Vt
+
+from pipeline.errors import ExpressionError, InputError
+from pipeline.geometry.viewpoint import aim, look_at, orbit_position, pose_about
+from pipeline.model.facs import resolve
+from pipeline.usd import convert
+from pipeline.atomic import temp_path
+from pipeline.usd.layers import METERS_PER_UNIT, UP_AXIS, open_stage, relative_asset_path, save_stage, set_default_prim, set_uniform
+from pipeline.usd.plugin import RENDER_SETTINGS_API
+
+log = logging.getLogger(__name__)
+
+ROOT = Sdf.Path("/Stimulus")
+FACE = ROOT.AppendChild("Face")
+ANIMATION = FACE.AppendPath("Skeleton/Animation")
+HEAD = FACE.AppendChild("Head")
+EYES = FACE.AppendChild("Eyes")
+CAMERA = ROOT.AppendChild("Camera")
+LIGHTS = ROOT.AppendChild("Lights")
+RENDER = Sdf.Path("/Render")
+SETTINGS = RENDER.AppendChild("Settings")
+#: variantSet names (row keys of pipeline.render.design.FACTORS).
+VARIANT_SETS = ("identity", "expression", "gaze", "pose", "view", "lighting")
+#: The order they are authored in, which is their strength: identity last, because the rig it
+#: references comes in under that variant and would otherwise be stronger than the expression and
+#: gaze overrides of its own prims (a reference inside a variant is as strong as the variant).
+STRENGTH_ORDER = ("expression", "gaze", "pose", "view", "lighting", "identity")
+
+_NS = "faceStim:render:"
+SPP = _NS + "spp"
+SEED = _NS + "seed"
+QUALITY = _NS + "quality"
+
+RIG_ROOT = Sdf.Path("/Rig")
+RIG_ANIMATION = Sdf.Path("/Rig/Skeleton/Animation")
+RIG_HEAD = Sdf.Path("/Rig/Head")
+RIG_EYES = ("/Rig/Eyes/Eye_L", "/Rig/Eyes/Eye_R")
+
+
+class StimulusError(InputError):
+    """A design cannot be composed from the project's rigs (names the file and the problem)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Rigs:
+    """The identities' rig files as the stimulus stage needs them.
+
+    paths : identity -> rig.usdc; tokens : the AU tokens (skel:blendShapes order, the same in
+    every rig); centre : (3,) float64 mm, the head centre; eyes : whether every rig has eyes."""
+
+    paths: dict[str, Path]
+    tokens: tuple[str, ...]
+    centre: np.ndarray
+    eyes: bool
+    fps: float = 30.0
+
+
+def inspect_rigs(paths: dict[str, Path], design_path: Path | None = None) -> Rigs:
+    """Read what the stage needs from each rig (tokens, bounding box, eyes); StimulusError naming
+    the design (or rig) for a missing rig or rigs whose AU tokens differ."""
+    tokens = None
+    centres, eyes, fps = [], True, 30.0
+    first = None
+    for identity, path in paths.items():
+        if not Path(path).is_file():
+            raise StimulusError(f"unknown identity {identity!r}: no {path} (make it with `facestim rig --face "
+                                f"{identity}`)", design_path)
+        stage = open_stage(path)
+        anim = UsdSkel.Animation(stage.GetPrimAtPath(RIG_ANIMATION))
+        head = UsdGeom.Mesh(stage.GetPrimAtPath(RIG_HEAD))
+        if not anim or not head:
+            raise StimulusError(f"not a facestim rig (no {RIG_ANIMATION} SkelAnimation or {RIG_HEAD} Mesh)", path)
+        names = tuple(str(t) for t in anim.GetBlendShapesAttr().Get() or ())
+        if tokens is None:
+            tokens, first, fps = names, identity, float(stage.GetTimeCodesPerSecond())
+        elif names != tokens:
+            raise StimulusError(f"identity {identity!r} has other AU blend shapes than {first!r} (one stimulus "
+                                "stage needs rigs of one generic model)", path)
+        points = np.asarray(head.GetPointsAttr().Get(Usd.TimeCode.EarliestTime()), np.float64)
+        centres.append(0.5 * (points.min(axis=0) + points.max(axis=0)))
+        eyes = eyes and all(stage.GetPrimAtPath(p).IsValid() for p in RIG_EYES)
+    return Rigs({k: Path(v) for k, v in paths.items()}, tokens or (), np.mean(centres, axis=0), eyes, fps)
+
+
+def head_centre(design, rigs: Rigs) -> np.ndarray:
+    """(3,) float64 mm: the design's camera.target, else the rigs' head centre."""
+    return np.asarray(design.camera.target if design.camera.target is not None else rigs.centre, np.float64)
+
+
+def camera_matrix(design, view, rigs: Rigs) -> np.ndarray:
+    """(4, 4) row-vector transform of the camera for a view level (orbit, looking at the centre)."""
+    centre = head_centre(design, rigs)
+    distance = view.distance if view.distance is not None else design.camera.distance
+    return look_at(orbit_position(centre, view.azimuth, view.elevation, distance), centre)
+
+
+def expression_weights(design, level, rigs: Rigs) -> np.ndarray:
+    """(n_tokens,) float32 blendShapeWeights of an expression level on the rigs' tokens;
+    StimulusError naming the design when the rigs cannot show one of its AUs."""
+    try:
+        resolved = resolve(dict(level.weights), rigs.tokens)
+    except ExpressionError as exc:
+        rig = next(iter(rigs.paths.values()))
+        raise StimulusError(f"expressions.{level.name}: {exc.problem} ({rig})", design.path) from None
+    return np.array([resolved.get(t, 0.0) for t in rigs.tokens], np.float32)
+
+
+def _matrix(m: np.ndarray) -> Gf.Matrix4d:
+    return Gf.Matrix4d(*(float(v) for v in np.asarray(m, np.float64).ravel()))
+
+
+def _set_transform(prim: Usd.Prim, m: np.ndarray) -> None:
+    """Author ``xformOp:transform`` and the op order as plain attributes (the Face prim is typeless
+    in this layer: its type, SkelRoot, comes from the referenced rig)."""
+    prim.CreateAttribute("xformOp:transform", Sdf.ValueTypeNames.Matrix4d).Set(_matrix(m))
+    prim.CreateAttribute("xformOpOrder", Sdf.ValueTypeNames.TokenArray, variability=Sdf.VariabilityUniform).Set(
+        Vt.TokenArray(["xformOp:transform"]))
+
+
+def _define_light(stage: Usd.Stage, path: Sdf.Path, light, centre: np.ndarray, layer_path: Path) -> None:
+    kinds = {"RectLight": UsdLux.RectLight, "SphereLight": UsdLux.SphereLight,
+             "DistantLight": UsdLux.DistantLight, "DomeLight": UsdLux.DomeLight}
+    lux = kinds[light.type].Define(stage, path)
+    lux.CreateIntensityAttr(float(light.intensity))
+    lux.CreateExposureAttr(float(light.exposure))
+    lux.CreateColorAttr(Gf.Vec3f(*light.color))
+    target = centre if light.target is None else np.asarray(light.target, np.float64)
+    if light.type == "RectLight":
+        lux.CreateWidthAttr(float(light.size[0]))
+        lux.CreateHeightAttr(float(light.size[1]))
+        _set_transform(lux.GetPrim(), look_at(light.position, target))
+    elif light.type == "SphereLight":
+        lux.CreateRadiusAttr(float(light.radius))
+        m = np.eye(4)
+        m[3, :3] = light.position
+        _set_transform(lux.GetPrim(), m)
+    elif light.type == "DistantLight":
+        lux.CreateAngleAttr(float(light.angle))
+        _set_transform(lux.GetPrim(), aim(light.direction))
+    elif light.texture is not None:
+        lux.CreateTextureFileAttr(Sdf.AssetPath(relative_asset_path(light.texture, layer_path)))
+        lux.CreateTextureFormatAttr(UsdLux.Tokens.latlong)
+
+
+def _stage_beside(path: Path) -> Usd.Stage:
+    """An unsaved stage whose root layer is named as a hidden file beside ``path``, so the rigs'
+    relative references resolve (and compose) while it is built; nothing is written."""
+    layer = Sdf.Layer.New(Sdf.FileFormat.FindByExtension("usda"), str(temp_path(path)))
+    stage = Usd.Stage.Open(layer)
+    UsdGeom.SetStageMetersPerUnit(stage, METERS_PER_UNIT)
+    UsdGeom.SetStageUpAxis(stage, UP_AXIS)
+    return stage
+
+
+def build_stimulus_stage(design, rigs: Rigs, path: str | os.PathLike) -> Usd.Stage:
+    """The stimulus stage of ``design`` (layout: module docstring), unsaved; ``path`` is the file
+    it will be saved to (the rigs' references are relative to it). StimulusError for an
+    expression the rigs cannot show, or a gaze factor on rigs without eyes."""
+    path = Path(path)
+    if design.has_gaze and not rigs.eyes:
+        raise StimulusError(f"the design has a gaze factor ({', '.join(design.gaze)}) but this rig has no eyes "
+                            f"({next(iter(rigs.paths.values()))} has no {RIG_EYES[0]}); drop [gaze] or rebuild "
+                            "the rigs with eyes", design.path)
+    weights = {name: expression_weights(design, level, rigs) for name, level in design.expressions.items()}
+    centre = head_centre(design, rigs)
+
+    stage = _stage_beside(path)
+    stage.SetTimeCodesPerSecond(rigs.fps)  # the rigs' rate: their time codes map 1:1
+    stage.SetFramesPerSecond(rigs.fps)
+    root = UsdGeom.Xform.Define(stage, ROOT)
+    set_default_prim(stage, root.GetPrim())
+    # Face stays typeless here: the rig's SkelRoot type must come through the reference (a type
+    # authored here would be stronger and hide the rig's UsdSkel binding from its root).
+    face = stage.DefinePrim(FACE)
+    camera = UsdGeom.Camera.Define(stage, CAMERA)
+    UsdGeom.Xform.Define(stage, LIGHTS)
+    width, height = design.render.width, design.render.height
+    camera.CreateProjectionAttr(UsdGeom.Tokens.perspective)
+    camera.CreateFocalLengthAttr(float(design.camera.focal_length))
+    camera.CreateVerticalApertureAttr(float(design.camera.vertical_aperture))
+    camera.CreateHorizontalApertureAttr(float(design.camera.vertical_aperture * width / height))
+    camera.CreateClippingRangeAttr(Gf.Vec2f(*design.camera.clipping))
+
+    sets = root.GetPrim().GetVariantSets()
+    for set_name in STRENGTH_ORDER:
+        sets.AddVariantSet(set_name)
+
+    def each(set_name: str, levels):
+        vset = sets.GetVariantSet(set_name)
+        for name in levels:
+            vset.AddVariant(name)
+            vset.SetVariantSelection(name)
+            with vset.GetVariantEditContext():
+                yield name
+
+    for identity in each("identity", design.identities):
+        face.GetReferences().AddReference(relative_asset_path(rigs.paths[identity], path))
+    for name in each("expression", design.expressions):
+        attr = stage.OverridePrim(ANIMATION).CreateAttribute("blendShapeWeights", Sdf.ValueTypeNames.FloatArray)
+        # a default alone loses to the rig's time samples at every time code (USD resolves time
+        # samples of any layer before defaults), so the weights are also one held time sample
+        attr.Set(convert.float_array(weights[name]))
+        attr.Set(convert.float_array(weights[name]), Usd.TimeCode(0))
+    for name in each("gaze", design.gaze):
+        if design.has_gaze:
+            _author_gaze(stage, design.gaze[name], design, rigs)
+    for name in each("pose", design.poses):
+        pose = design.poses[name]
+        _set_transform(face, pose_about(centre, pose.yaw, pose.pitch, pose.roll))
+    for name in each("view", design.views):
+        _set_transform(camera.GetPrim(), camera_matrix(design, design.views[name], rigs))
+    for name in each("lighting", design.lighting):
+        for light in design.lighting[name].lights:
+            _define_light(stage, LIGHTS.AppendChild(light.name), light, centre, path)
+    first = design.rows()[0]
+    for set_name, level in first.levels().items():
+        sets.GetVariantSet(set_name).SetVariantSelection(level)
+    stage.GetRootLayer().GetPrimAtPath(ROOT).variantSetNameList.prependedItems = list(STRENGTH_ORDER)
+
+    render_scope = stage.DefinePrim(RENDER, "Scope")
+    del render_scope
+    settings = UsdRender.Settings.Define(stage, SETTINGS)
+    settings.CreateResolutionAttr(Gf.Vec2i(width, height))
+    settings.CreatePixelAspectRatioAttr(1.0)
+    settings.CreateCameraRel().SetTargets([CAMERA])
+    prim = settings.GetPrim()
+    prim.ApplyAPI(RENDER_SETTINGS_API)
+    t = Sdf.ValueTypeNames
+    set_uniform(prim, SPP, t.Int, int(design.render.spp))
+    set_uniform(prim, SEED, t.Int, int(design.render.seed))
+    set_uniform(prim, QUALITY, t.Token, design.render.quality)
+    return stage
+
+
+def _author_gaze(stage: Usd.Stage, gaze, design, rigs: Rigs) -> None:
+    """The eyes' orient for a gaze level (pipeline.usd.gaze_layer, the eye rig's API)."""
+    from pipeline.usd import gaze_layer  # the eye rig (issue 9); absent rigs are refused above
+
+    gaze_layer.author_stimulus_gaze(stage, EYES, gaze, default_distance=design.camera.distance)
+
+
+def write_stimulus_layer(path: str | os.PathLike, design, rigs: Rigs, staging=None) -> Path:
+    """Build, validate and save (atomically) the stimulus stage of ``design``; returns ``path``."""
+    stage = build_stimulus_stage(design, rigs, path)
+    return save_stage(stage, path, validate=True, staging=staging)
+
+
+def select(stage: Usd.Stage, row) -> None:
+    """Select one row's variants (:class:`pipeline.render.design.Row`) in the stage's session
+    layer, so the stimulus file is never modified by rendering."""
+    sets = stage.GetPrimAtPath(ROOT).GetVariantSets()
+    with Usd.EditContext(stage, stage.GetSessionLayer()):
+        for set_name, level in row.levels().items():
+            sets.GetVariantSet(set_name).SetVariantSelection(level)
+
+
+def render_settings(stage: Usd.Stage) -> dict:
+    """resolution (width, height), camera path, spp, seed and quality of /Render/Settings."""
+    prim = stage.GetPrimAtPath(SETTINGS)
+    settings = UsdRender.Settings(prim)
+    if not settings:
+        raise InputError(f"no {SETTINGS} UsdRender.Settings prim", stage.GetRootLayer().realPath or None)
+    res = settings.GetResolutionAttr().Get()
+    cameras = settings.GetCameraRel().GetTargets()
+    return {"width": int(res[0]), "height": int(res[1]), "camera": str(cameras[0]) if cameras else None,
+            "spp": int(prim.GetAttribute(SPP).Get()), "seed": int(prim.GetAttribute(SEED).Get()),
+            "quality": str(prim.GetAttribute(QUALITY).Get())}
