@@ -46,3 +46,9 @@ class ExpressionError(InputError, ValueError):
     """An expression (FACS action units, intensities, presets, time curves) cannot be used.
 
     Also a ValueError, so code that calls :mod:`pipeline.model.facs` directly may catch either."""
+
+
+class RenderError(InputError):
+    """A stage or render request cannot be rendered: bad options (resolution, spp), no camera, an
+    unsupported light type or material input, an unreadable texture or environment map, or no
+    usable Mitsuba variant."""

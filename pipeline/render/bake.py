@@ -35,17 +35,14 @@ farther is an error. PNG files are sRGB encoded (IEC 61966-2-1) and carry an ``s
 
 from __future__ import annotations
 
-import io
 import os
-import struct
-import tempfile
-import zlib
 from dataclasses import dataclass
 
 import numpy as np
 
 from pipeline.geometry.layout import DEFAULT_LAYOUT, GridLayout
-from pipeline.render.raster import View, linear_to_srgb, rasterize
+from pipeline.render.colour import encode_png, exr_bytes
+from pipeline.render.raster import View, rasterize
 
 #: Default texture edge (texels).
 DEFAULT_SIZE = 1024
@@ -57,11 +54,6 @@ BAND_DIVISOR = 32
 GUTTER_DIVISOR = 128
 #: A texel is inside when its bilinear weights on usable face samples sum to at least this.
 _INSIDE_WEIGHT = 1.0 - 1e-9
-#: sRGB chunk rendering intent 0 (perceptual); gAMA 1/2.2 x 1e5 and the sRGB cHRM (white, r, g, b
-#: x y, x 1e5) as PNG 1.2 recommends beside the sRGB chunk for decoders that ignore it.
-_SRGB_CHUNK = b"\x00"
-_GAMA_CHUNK = struct.pack(">I", 45455)
-_CHRM_CHUNK = struct.pack(">8I", 31270, 32900, 64000, 33000, 30000, 60000, 15000, 6000)
 
 
 @dataclass(frozen=True)
@@ -185,52 +177,27 @@ def seam_step(baked: BakedTexture) -> float:
     return float(steps.mean() / baked.skin.mean())
 
 
-def _encode(linear: np.ndarray) -> np.ndarray:
-    x = np.clip(np.asarray(linear, np.float64), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
-
 def to_png(baked: BakedTexture | np.ndarray, bits: int = 8) -> bytes:
-    """The texture as PNG bytes: sRGB encoded (IEC 61966-2-1 transfer, values clipped to [0, 1]),
-    ``bits`` 8 or 16 per channel, with an sRGB chunk (intent perceptual) and the gAMA / cHRM chunks
-    PNG recommends beside it. Deterministic: the same texture gives the same bytes."""
+    """The texture as PNG bytes: values clipped to [0, 1] (a texture is reflectance), then
+    :func:`pipeline.render.colour.encode_png` (IEC 61966-2-1 transfer, ``bits`` 8 or 16 per channel,
+    sRGB chunk with intent perceptual and the gAMA / cHRM chunks PNG recommends beside it).
+    Deterministic: the same texture gives the same bytes."""
     linear = baked.linear if isinstance(baked, BakedTexture) else np.asarray(baked)
     if linear.ndim != 3 or linear.shape[2] != 3:
         raise ValueError(f"to_png: texture must be (h, w, 3), got {linear.shape}")
-    if bits == 8:
-        from PIL import Image, PngImagePlugin
-
-        info = PngImagePlugin.PngInfo()
-        info.add(b"sRGB", _SRGB_CHUNK)
-        info.add(b"gAMA", _GAMA_CHUNK)
-        info.add(b"cHRM", _CHRM_CHUNK)
-        buffer = io.BytesIO()
-        Image.fromarray(linear_to_srgb(linear), "RGB").save(
-            buffer, "PNG", pnginfo=info, compress_level=6)
-        return buffer.getvalue()
-    if bits == 16:
-        return _png16(np.round(_encode(linear) * 65535).astype(">u2"))
-    raise ValueError(f"to_png: bits must be 8 or 16, got {bits!r}")
+    if bits not in (8, 16):
+        raise ValueError(f"to_png: bits must be 8 or 16, got {bits!r}")
+    return encode_png(np.clip(np.asarray(linear, np.float64), 0.0, 1.0), bits)
 
 
 def to_exr(baked: BakedTexture | np.ndarray, path: str | os.PathLike | None = None) -> bytes:
-    """The linear texture as an OpenEXR file (float32 R, G, B, ZIP compression): returns its bytes,
-    and writes them to ``path`` when given. Needs the ``OpenEXR`` package."""
-    try:
-        import OpenEXR
-    except ImportError as exc:  # habit 11
-        raise ImportError("to_exr needs the OpenEXR package: pip install OpenEXR") from exc
-    linear = np.ascontiguousarray(baked.linear if isinstance(baked, BakedTexture) else baked, np.float32)
+    """The linear texture as an OpenEXR file (:func:`pipeline.render.colour.exr_bytes`: float32 R,
+    G, B, ZIP compression, Rec.709 / D65 chromaticities): returns its bytes, and writes them to
+    ``path`` when given. Needs the ``OpenEXR`` package."""
+    linear = np.asarray(baked.linear if isinstance(baked, BakedTexture) else baked)
     if linear.ndim != 3 or linear.shape[2] != 3:
         raise ValueError(f"to_exr: texture must be (h, w, 3), got {linear.shape}")
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    channels = {c: np.ascontiguousarray(linear[:, :, i]) for i, c in enumerate("RGB")}
-    with tempfile.TemporaryDirectory() as folder:
-        file = os.path.join(folder, "texture.exr")
-        with OpenEXR.File(header, channels) as exr:
-            exr.write(file)
-        with open(file, "rb") as f:
-            data = f.read()
+    data = exr_bytes(linear)
     if path is not None:
         from pipeline.atomic import atomic_write_bytes
 
@@ -417,16 +384,3 @@ def _dilate_colours(linear: np.ndarray, known: np.ndarray, rings: int) -> np.nda
         flat[ring] = sums / counts[:, None]
         kflat[ring] = True
     return known
-
-
-def _png16(data: np.ndarray) -> bytes:
-    """(h, w, 3) big-endian uint16 -> 16-bit RGB PNG bytes with sRGB, gAMA, cHRM chunks."""
-    h, w, _ = data.shape
-
-    def chunk(kind: bytes, body: bytes) -> bytes:
-        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
-
-    raw = np.concatenate([np.zeros((h, 1), np.uint8), data.reshape(h, -1).view(np.uint8)], 1).tobytes()
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, 2, 0, 0, 0))
-            + chunk(b"sRGB", _SRGB_CHUNK) + chunk(b"gAMA", _GAMA_CHUNK) + chunk(b"cHRM", _CHRM_CHUNK)
-            + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))

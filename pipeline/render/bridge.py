@@ -1,0 +1,939 @@
+"""USD -> Mitsuba 3 bridge: render a composed ``Usd.Stage`` (issue 10 items 2-4, 9).
+
+Mitsuba has no USD loader, so :class:`StageRenderer` reads the stage at a time code and builds
+the Mitsuba scene in memory, once; :meth:`StageRenderer.update` then moves only what changed
+(vertex positions and normals, the camera) through ``mi.traverse``, so a batch of expressions of
+one identity reuses the scene (textures, BVH set-up, JIT kernels).
+
+What is read, and how (stage units are kept: the scene is in mm when metersPerUnit is 0.001):
+
+* **Meshes**: every ``UsdGeom.Mesh`` that is imageable (``ComputeVisibility`` not invisible,
+  purpose default or render). Polygons are fan-triangulated; ``orientation = leftHanded`` and
+  world transforms with negative determinant flip the winding. The world transform
+  (``UsdGeom.XformCache``) is applied to the points in numpy, so rigid parts (the eyes) and
+  skinned parts update the same way. Normals are smooth area-weighted vertex normals of the
+  posed, world-space points (:func:`pipeline.geometry.mesh.vertex_normals`, on the original
+  topology, so UV seams do not show as creases). UVs from ``primvars:st`` (vertex or faceVarying,
+  indexed or not); vertices are split where one point has several UVs (Mitsuba stores one UV per
+  vertex). USD's ``st`` has v up; Mitsuba's bitmap has v = 0 at the image's first row, so
+  ``v_mitsuba = 1 - v_usd``.
+* **Blend shapes**: for a skel-bound mesh, the ``skel:blendShapeTargets`` offsets (and
+  ``pointIndices``) form one sparse (3n, k) matrix; the weights are the bound SkelAnimation's
+  ``blendShapeWeights`` at the time code, remapped onto the mesh's ``skel:blendShapes`` order by
+  UsdSkel's own mapper; posed points = points + matrix @ weights (float64; checked against
+  ``UsdSkel.BlendShapeQuery.ComputeDeformedPoints`` in tests/render/test_bridge.py). Joint
+  skinning is not applied (the rigs bind every point rigidly to an identity root joint);
+  inbetween shapes are refused.
+* **Camera**: ``UsdGeom.Camera`` (``options.camera``, else the camera of the first
+  ``UsdRender.Settings``, else the first Camera prim). USD cameras look down -Z with +Y up in
+  their local frame; Mitsuba's perspective sensor looks down +Z with +X to the image's left, so
+  Mitsuba's ``to_world`` = camera world transform (scale removed) times diag(-1, 1, -1).
+  Field of view from ``focalLength`` and the apertures (the same unit, so their ratio is unit
+  free): the aperture is fitted to the image aspect by UsdRender's default
+  ``aspectRatioConformPolicy = expandAperture`` (the aperture grows in the one direction needed
+  to match the image aspect, the other stays); ``horizontal/verticalApertureOffset`` shift the
+  principal point; ``clippingRange`` gives near and far clip. :func:`camera_projection` is the same
+  model in numpy (the camera test checks it against a render to < 0.5 px).
+* **Lights** (UsdLux, read through ``UsdLux.LightAPI``): the emitted radiance is
+  ``L = intensity * 2**exposure * color`` (times ``UsdLux.BlackbodyTemperatureAsRgb`` when
+  ``enableColorTemperature``), in the renderer's linear units (a white surface of albedo 1 lit
+  by a uniform dome of L = 1 renders as 1). ``normalize`` divides the radiance of Rect, Disk
+  and Sphere lights by their world-space surface area (the spec: total power stays as the size
+  changes). RectLight (width x height in local XY, emits toward -Z, one-sided) -> an area-emitting
+  ``rectangle``; DiskLight -> ``disk``; SphereLight -> ``sphere`` (``treatAsPoint``: a point
+  light of intensity ``L * pi r**2``); DistantLight (emits along its local -Z) -> ``directional``
+  of irradiance ``E = L * 2 pi (1 - cos(angle / 2))`` (the disc's solid angle), or ``E = L``
+  when ``normalize`` (the spec: the illuminance of a surface facing the light); DomeLight ->
+  ``envmap`` (texture file EXR/HDR/PNG in latlong, the OpenEXR convention USD names: u = 0.5
+  looks down +Z, +Y up -- Mitsuba's envmap uses the same mapping, so only the dome's own
+  rotation is applied) or ``constant`` without a texture. Other light types are refused
+  (RenderError), as is an unreadable environment map. The ``diffuse`` / ``specular`` multipliers
+  and light filters are not supported (ignored, logged).
+* **Materials** (UsdPreviewSurface through ``UsdShade.MaterialBindingAPI``): ``diffuseColor``
+  from a ``UsdUVTexture`` (file read with Pillow, decoded with IEC 61966-2-1 unless
+  ``sourceColorSpace = raw``, 16-bit PNGs keep their precision) or a constant; ``roughness``,
+  ``metallic``; ``ior`` gives the principled ``specular`` (F0 = ((n - 1) / (n + 1))**2, Mitsuba's
+  specular = F0 / 0.08). ``opacity < 1`` -> ``dielectric`` (``roughdielectric`` when roughness >
+  0.01) with ``int_ior = ior`` (the cornea). ``emissiveColor`` > 0 adds an area emitter of that
+  radiance. A material named ``Skin`` is skin: ``preview`` = principled with the albedo texture;
+  ``photoreal`` = :mod:`pipeline.render.skin` (rough dielectric boundary, homogeneous interior
+  medium, volpath). Opaque materials are two-sided.
+
+Determinism: ``mi.render(scene, seed=options.seed, spp=options.spp)`` with the film's box filter
+and ``allow_thread_reordering`` off gives bit-identical images for the same stage, options and
+seed (test).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import os
+import subprocess
+import sys
+import warnings
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+from pxr import Gf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, UsdSkel
+
+from pipeline.errors import RenderError
+from pipeline.geometry.mesh import triangulate_polygons, vertex_normals
+
+logger = logging.getLogger(__name__)
+
+#: Variants tried by :func:`choose_variant`, best first (scalar_rgb is the fallback).
+VARIANTS = ("cuda_ad_rgb", "llvm_ad_rgb")
+FALLBACK_VARIANT = "scalar_rgb"
+#: Environment variable naming a variant to use without probing (batch workers inherit it).
+VARIANT_ENV = "FACESTIM_MITSUBA_VARIANT"
+QUALITIES = ("preview", "photoreal")
+#: Path-tracing depth (bounces) for preview (cornea in and out, iris, light) and photoreal.
+PREVIEW_MAX_DEPTH = 12
+#: Below this UsdPreviewSurface roughness a dielectric is smooth (``dielectric``).
+SMOOTH_ROUGHNESS = 0.01
+#: The material name that marks skin (contracts: the material bound to /Rig/Head).
+SKIN_MATERIAL = "Skin"
+#: UsdPreviewSurface fallbacks (UsdPreviewSurface specification).
+PREVIEW_SURFACE_DEFAULTS = {"diffuseColor": (0.18, 0.18, 0.18), "roughness": 0.5, "metallic": 0.0,
+                            "opacity": 1.0, "ior": 1.5, "emissiveColor": (0.0, 0.0, 0.0),
+                            "useSpecularWorkflow": 0, "specularColor": (0.0, 0.0, 0.0)}
+
+
+# --------------------------------------------------------------------------- variant
+
+
+@functools.lru_cache(maxsize=None)
+def variant_usable(name: str) -> bool:
+    """True when Mitsuba variant ``name`` loads and renders here. Probed in a subprocess: with an
+    unusable LLVM (Debian 12's LLVM 15) the llvm variants abort the process (SIGABRT), which no
+    exception handler catches. Cached per process."""
+    import mitsuba as mi
+
+    if name not in mi.variants():
+        return False
+    if name.startswith("cuda") and not _has_cuda_driver():
+        return False
+    code = ("import mitsuba as mi; mi.set_variant(%r); s = mi.load_dict({'type': 'scene', 'integrator': {'type': "
+            "'path'}, 'sensor': {'type': 'perspective', 'film': {'type': 'hdrfilm', 'width': 4, 'height': 4}}, "
+            "'e': {'type': 'constant'}}); mi.render(s, spp=1); print('ok')" % name)
+    try:
+        done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0 and done.stdout.strip().endswith("ok")
+
+
+def _has_cuda_driver() -> bool:
+    import ctypes.util
+
+    return ctypes.util.find_library("cuda") is not None or Path("/usr/lib/x86_64-linux-gnu/libcuda.so.1").exists()
+
+
+def choose_variant(prefer: str | None = None) -> str:
+    """The Mitsuba variant to render with: ``prefer`` (or ``$FACESTIM_MITSUBA_VARIANT``) when given
+    (RenderError when it is not built or not usable here), else ``cuda_ad_rgb`` when a GPU works,
+    ``llvm_ad_rgb`` when a usable LLVM (libLLVM >= 16; drjit finds it, or ``DRJIT_LIBLLVM_PATH``
+    names it) is present, else ``scalar_rgb`` with a warning (about 2.5x slower)."""
+    import mitsuba as mi
+
+    wanted = prefer or os.environ.get(VARIANT_ENV) or None
+    if wanted:
+        if wanted not in mi.variants():
+            raise RenderError(f"Mitsuba variant {wanted!r} is not built in this mitsuba (built: "
+                              f"{', '.join(mi.variants())})")
+        if wanted != FALLBACK_VARIANT and not variant_usable(wanted):
+            raise RenderError(f"Mitsuba variant {wanted!r} does not run here (no GPU driver for cuda; for llvm "
+                              "install libLLVM >= 16, e.g. apt-get install libllvm19, or set DRJIT_LIBLLVM_PATH)")
+        return wanted
+    for name in VARIANTS:
+        if variant_usable(name):
+            return name
+    message = ("no GPU and no usable LLVM (libLLVM >= 16) for Mitsuba: rendering with scalar_rgb, about 2.5x "
+               "slower (apt-get install libllvm19 enables llvm_ad_rgb)")
+    logger.warning(message)
+    warnings.warn(message, RuntimeWarning, stacklevel=2)
+    return FALLBACK_VARIANT
+
+
+def _mitsuba(variant: str):
+    import mitsuba as mi
+
+    if mi.variant() != variant:
+        mi.set_variant(variant)
+    return mi
+
+
+# --------------------------------------------------------------------------- options
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """How to render a stage.
+
+    width, height : pixels (> 0); spp : samples per pixel (> 0); seed : the sampler seed (images
+    are bit-identical for the same stage, options and seed)
+    quality : 'preview' (path tracer, principled skin) or 'photoreal' (volpath, subsurface skin)
+    camera : prim path of the UsdGeom.Camera (None: the UsdRender.Settings camera, else the first)
+    variant : Mitsuba variant (None: :func:`choose_variant`)
+    max_depth : path depth (None: PREVIEW_MAX_DEPTH for preview, the skin module's for photoreal)
+    skin : photoreal skin parameters, a name in :data:`pipeline.render.skin.SKIN_MEDIA`
+    """
+
+    width: int = 512
+    height: int = 512
+    spp: int = 64
+    seed: int = 0
+    quality: str = "preview"
+    camera: str | None = None
+    variant: str | None = None
+    max_depth: int | None = None
+    skin: str = "jensen_skin1"
+
+    def __post_init__(self):
+        for name in ("width", "height", "spp"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+                raise RenderError(f"render {name} must be a positive integer, got {value!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**32:
+            raise RenderError(f"render seed must be an integer in [0, 2**32), got {self.seed!r}")
+        if self.quality not in QUALITIES:
+            raise RenderError(f"render quality must be one of {', '.join(QUALITIES)}, got {self.quality!r}")
+        if self.max_depth is not None and (not isinstance(self.max_depth, (int, np.integer)) or self.max_depth < 1):
+            raise RenderError(f"render max_depth must be a positive integer or None, got {self.max_depth!r}")
+        from pipeline.render.skin import SKIN_MEDIA
+
+        if self.skin not in SKIN_MEDIA:
+            raise RenderError(f"unknown skin medium {self.skin!r} (known: {', '.join(SKIN_MEDIA)})")
+
+
+def options_from_settings(stage: Usd.Stage, settings: str | None = None, **overrides) -> RenderOptions:
+    """RenderOptions from a ``UsdRender.Settings`` prim (``settings`` path, else the first one):
+    ``resolution`` and the ``camera`` relationship; ``overrides`` (spp, seed, quality, ...) win."""
+    values = {}
+    prim = _settings_prim(stage, settings)
+    if prim is not None:
+        s = UsdRender.Settings(prim)
+        resolution = s.GetResolutionAttr().Get()
+        if resolution is not None:
+            values["width"], values["height"] = int(resolution[0]), int(resolution[1])
+        targets = s.GetCameraRel().GetTargets()
+        if targets:
+            values["camera"] = str(targets[0])
+    values.update(overrides)
+    return RenderOptions(**values)
+
+
+def _settings_prim(stage: Usd.Stage, path: str | None):
+    if path:
+        prim = stage.GetPrimAtPath(path)
+        if not prim or not prim.IsA(UsdRender.Settings):
+            raise RenderError(f"{path} is not a UsdRender.Settings prim", _where(stage))
+        return prim
+    for prim in stage.Traverse():
+        if prim.IsA(UsdRender.Settings):
+            return prim
+    return None
+
+
+def _where(stage: Usd.Stage) -> str:
+    layer = stage.GetRootLayer()
+    return layer.realPath or layer.identifier
+
+
+# --------------------------------------------------------------------------- camera
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """A USD camera fitted to an image (module docstring).
+
+    camera_to_world : (4, 4) float64, column-vector convention (p_world = M @ p), scale removed
+    tan_half_x, tan_half_y : tangents of the half fields of view after the aperture fit
+    offset_x, offset_y : principal point shift as a fraction of the fitted aperture width/height
+    near, far : clipping range (stage units)
+    """
+
+    camera_to_world: np.ndarray
+    tan_half_x: float
+    tan_half_y: float
+    offset_x: float
+    offset_y: float
+    near: float
+    far: float
+    width: int
+    height: int
+
+    @property
+    def fov_x_deg(self) -> float:
+        return math.degrees(2.0 * math.atan(self.tan_half_x))
+
+    def project(self, points) -> np.ndarray:
+        """(n, 3) world points -> (n, 2) float64 pixel coordinates (x right, y down, pixel (0, 0)'s
+        top-left corner at (0, 0), so pixel centres are at i + 0.5). Points behind the camera give
+        NaN."""
+        p = np.asarray(points, np.float64).reshape(-1, 3)
+        world_to_camera = np.linalg.inv(self.camera_to_world)
+        c = p @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
+        depth = -c[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = c[:, 0] / depth / self.tan_half_x - 2.0 * self.offset_x
+            y = c[:, 1] / depth / self.tan_half_y - 2.0 * self.offset_y
+        out = np.column_stack([(x + 1.0) * 0.5 * self.width, (1.0 - y) * 0.5 * self.height])
+        out[depth <= 0] = np.nan
+        return out
+
+
+def _matrix(gf: Gf.Matrix4d) -> np.ndarray:
+    """Gf (row-vector convention) -> (4, 4) float64 column-vector matrix."""
+    return np.array(gf, np.float64).T
+
+
+def _camera_prim(stage: Usd.Stage, path: str | None) -> Usd.Prim:
+    where = _where(stage)
+    if path:
+        prim = stage.GetPrimAtPath(path)
+        if not prim or not prim.IsA(UsdGeom.Camera):
+            raise RenderError(f"camera {path} is not a UsdGeom.Camera on the stage", where)
+        return prim
+    settings = _settings_prim(stage, None)
+    if settings is not None:
+        targets = UsdRender.Settings(settings).GetCameraRel().GetTargets()
+        if targets:
+            return _camera_prim(stage, str(targets[0]))
+    for prim in stage.Traverse():
+        if prim.IsA(UsdGeom.Camera):
+            return prim
+    raise RenderError("the stage has no UsdGeom.Camera to render from", where)
+
+
+def camera_model(stage: Usd.Stage, camera: str | None, width: int, height: int,
+                 time=Usd.TimeCode.Default(), xform_cache: UsdGeom.XformCache | None = None) -> CameraModel:
+    """The :class:`CameraModel` of the camera ``camera`` (None: default, see RenderOptions) at
+    ``time`` for a ``width`` x ``height`` image."""
+    prim = _camera_prim(stage, camera)
+    cam = UsdGeom.Camera(prim)
+    where = _where(stage)
+    if cam.GetProjectionAttr().Get(time) not in (None, UsdGeom.Tokens.perspective):
+        raise RenderError(f"camera {prim.GetPath()} is orthographic (only perspective cameras are supported)", where)
+    focal = float(cam.GetFocalLengthAttr().Get(time))
+    h_ap = float(cam.GetHorizontalApertureAttr().Get(time))
+    v_ap = float(cam.GetVerticalApertureAttr().Get(time))
+    h_off = float(cam.GetHorizontalApertureOffsetAttr().Get(time) or 0.0)
+    v_off = float(cam.GetVerticalApertureOffsetAttr().Get(time) or 0.0)
+    if not (focal > 0 and h_ap > 0 and v_ap > 0):
+        raise RenderError(f"camera {prim.GetPath()}: focalLength {focal}, apertures {h_ap} x {v_ap} must be > 0", where)
+    near, far = cam.GetClippingRangeAttr().Get(time)
+    if not 0 < near < far:
+        raise RenderError(f"camera {prim.GetPath()}: clippingRange ({near}, {far}) must satisfy 0 < near < far", where)
+    image_aspect = width / height
+    if image_aspect >= h_ap / v_ap:          # expandAperture: widen the horizontal aperture
+        h_fit, v_fit = v_ap * image_aspect, v_ap
+    else:                                    # ... or heighten the vertical one
+        h_fit, v_fit = h_ap, h_ap / image_aspect
+    cache = xform_cache or UsdGeom.XformCache(time)
+    m = _matrix(cache.GetLocalToWorldTransform(prim))
+    rotation = m[:3, :3]
+    u, _, vt = np.linalg.svd(rotation)     # remove scale (and shear): the nearest rotation
+    r = u @ vt
+    if np.linalg.det(r) < 0:
+        raise RenderError(f"camera {prim.GetPath()} has a mirroring world transform", where)
+    camera_to_world = np.eye(4)
+    camera_to_world[:3, :3] = r
+    camera_to_world[:3, 3] = m[:3, 3]
+    return CameraModel(camera_to_world, h_fit / (2 * focal), v_fit / (2 * focal), h_off / h_fit, v_off / v_fit,
+                       float(near), float(far), int(width), int(height))
+
+
+def camera_projection(stage: Usd.Stage, camera_path: str | None, width: int, height: int,
+                      time=Usd.TimeCode.Default()):
+    """A function (n, 3) world points (stage units) -> (n, 2) pixel coordinates of the camera
+    ``camera_path`` in a ``width`` x ``height`` render (:meth:`CameraModel.project`)."""
+    return camera_model(stage, camera_path, width, height, time).project
+
+
+#: Mitsuba's camera frame from USD's: x and z flipped (USD looks down -Z, Mitsuba down +Z with +X left).
+_USD_TO_MITSUBA_CAMERA = np.diag([-1.0, 1.0, -1.0, 1.0])
+
+
+def _sensor_dict(mi, model: CameraModel, spp: int) -> dict:
+    return {"type": "perspective", "fov": model.fov_x_deg, "fov_axis": "x",
+            "principal_point_offset_x": model.offset_x, "principal_point_offset_y": -model.offset_y,
+            "near_clip": model.near, "far_clip": model.far,
+            "to_world": mi.ScalarTransform4f(model.camera_to_world @ _USD_TO_MITSUBA_CAMERA),
+            "sampler": {"type": "independent", "sample_count": spp},
+            "film": {"type": "hdrfilm", "width": model.width, "height": model.height, "pixel_format": "rgb",
+                     "rfilter": {"type": "box"}}}
+
+
+# --------------------------------------------------------------------------- materials
+
+
+@dataclass(frozen=True)
+class TextureRef:
+    """A UsdUVTexture input: resolved file, colour space ('sRGB' | 'raw' | 'auto'), channel."""
+
+    file: str
+    colour_space: str = "auto"
+    channel: str = "rgb"
+
+
+@dataclass(frozen=True)
+class MaterialSpec:
+    """The UsdPreviewSurface inputs the bridge uses (constants or :class:`TextureRef`)."""
+
+    name: str
+    diffuse: tuple | TextureRef = (0.18, 0.18, 0.18)
+    roughness: float = 0.5
+    metallic: float = 0.0
+    opacity: float = 1.0
+    ior: float = 1.5
+    emissive: tuple = (0.0, 0.0, 0.0)
+
+    @property
+    def is_skin(self) -> bool:
+        return self.name == SKIN_MATERIAL
+
+    @property
+    def is_dielectric(self) -> bool:
+        return self.opacity < 1.0
+
+
+def _input_value(shader: UsdShade.Shader, name: str, time, where: str):
+    """The value of input ``name``: a constant, a TextureRef (connected UsdUVTexture), or the
+    UsdPreviewSurface fallback."""
+    inp = shader.GetInput(name)
+    if inp:
+        source = inp.GetConnectedSource() if inp.HasConnectedSource() else None
+        if source:
+            api, output, _ = source
+            upstream = UsdShade.Shader(api.GetPrim())
+            if upstream and upstream.GetShaderId() == "UsdUVTexture":
+                file = upstream.GetInput("file")
+                asset = file.Get(time) if file else None
+                if asset is None or not asset.path:
+                    raise RenderError(f"{upstream.GetPath()} has no inputs:file", where)
+                if not asset.resolvedPath:
+                    raise RenderError(f"texture {asset.path!r} of {upstream.GetPath()} does not resolve (missing file)",
+                                      where)
+                space = upstream.GetInput("sourceColorSpace")
+                space = str(space.Get(time)) if space and space.Get(time) else "auto"
+                return TextureRef(asset.resolvedPath, space, str(output))
+            raise RenderError(f"{shader.GetPath()}.inputs:{name} is connected to {upstream.GetPath()} "
+                              f"({upstream.GetShaderId() if upstream else 'not a shader'}); only UsdUVTexture "
+                              "sources are supported", where)
+        value = inp.Get(time)
+        if value is not None:
+            return tuple(float(v) for v in value) if hasattr(value, "__len__") else float(value)
+    return PREVIEW_SURFACE_DEFAULTS[name]
+
+
+def material_spec(prim: Usd.Prim, time, where: str) -> MaterialSpec:
+    """The bound UsdPreviewSurface of mesh ``prim`` as a :class:`MaterialSpec` (defaults when no
+    material is bound); RenderError for a surface shader that is not a UsdPreviewSurface."""
+    material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+    if not material:
+        return MaterialSpec(name="")
+    shader = material.ComputeSurfaceSource()[0]
+    if not shader or shader.GetShaderId() != "UsdPreviewSurface":
+        raise RenderError(f"material {material.GetPath()} (bound to {prim.GetPath()}) has no UsdPreviewSurface "
+                          "surface shader", where)
+    get = functools.partial(_input_value, shader, time=time, where=where)
+    values = {k: get(k) for k in ("diffuseColor", "roughness", "metallic", "opacity", "ior", "emissiveColor")}
+    for key in ("roughness", "metallic", "opacity", "ior"):
+        if isinstance(values[key], TextureRef):
+            logger.info("%s: textured %s is not supported; using its fallback", shader.GetPath(), key)
+            values[key] = PREVIEW_SURFACE_DEFAULTS[key]
+    if isinstance(values["emissiveColor"], TextureRef):
+        values["emissiveColor"] = PREVIEW_SURFACE_DEFAULTS["emissiveColor"]
+    return MaterialSpec(name=material.GetPrim().GetName(), diffuse=values["diffuseColor"],
+                        roughness=float(values["roughness"]), metallic=float(values["metallic"]),
+                        opacity=float(values["opacity"]), ior=float(values["ior"]),
+                        emissive=tuple(values["emissiveColor"]))
+
+
+@functools.lru_cache(maxsize=32)
+def load_texture(file: str, colour_space: str = "auto") -> np.ndarray:
+    """(h, w, 3) float32 linear texture of an image file (row 0 = the image's top row). 8/16-bit
+    PNG/JPEG via Pillow, decoded with IEC 61966-2-1 unless ``colour_space`` is 'raw'; EXR/HDR
+    through Mitsuba (already linear). RenderError naming the file when it cannot be read."""
+    path = Path(file)
+    suffix = path.suffix.lower()
+    try:
+        if suffix in (".exr", ".hdr", ".pfm"):
+            import mitsuba as mi
+
+            array = np.array(mi.Bitmap(str(path)).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32,
+                                                          srgb_gamma=False), np.float32)
+            return np.ascontiguousarray(array[..., :3])
+        from PIL import Image
+
+        with Image.open(path) as image:
+            mode = image.mode
+            if mode in ("I;16", "I;16B", "I"):
+                data = np.asarray(image, np.float64) / 65535.0
+                data = np.repeat(data[..., None], 3, -1)
+            else:
+                raw = np.asarray(image.convert("RGB") if mode not in ("RGB",) else image)
+                data = raw.astype(np.float64) / (65535.0 if raw.dtype == np.uint16 else 255.0)
+    except Exception as exc:  # Pillow / Mitsuba raise many types for a bad file
+        raise RenderError(f"cannot read the texture: {exc}", path) from None
+    if colour_space != "raw":
+        from pipeline.render.colour import srgb_decode
+
+        data = srgb_decode(np.clip(data, 0.0, 1.0))
+    return np.ascontiguousarray(data, np.float32)
+
+
+def _colour_texture(mi, value, scale: float = 1.0):
+    if isinstance(value, TextureRef):
+        data = load_texture(value.file, value.colour_space)
+        if value.channel in ("r", "g", "b"):
+            data = np.repeat(data[..., "rgb".index(value.channel)][..., None], 3, -1)
+        return {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(data * scale, np.float32)), "raw": True,
+                "filter_type": "bilinear", "wrap_mode": "clamp"}
+    return {"type": "rgb", "value": [float(v) * scale for v in value]}
+
+
+def _specular_of_ior(ior: float) -> float:
+    f0 = ((ior - 1.0) / (ior + 1.0)) ** 2
+    return float(min(1.0, f0 / 0.08))
+
+
+def preview_bsdf(mi, spec: MaterialSpec) -> dict:
+    """The Mitsuba BSDF dict of a material in preview quality (module docstring)."""
+    if spec.is_dielectric:
+        if spec.roughness > SMOOTH_ROUGHNESS:
+            return {"type": "roughdielectric", "int_ior": spec.ior, "ext_ior": 1.0, "distribution": "ggx",
+                    "alpha": spec.roughness ** 2}
+        return {"type": "dielectric", "int_ior": spec.ior, "ext_ior": 1.0}
+    principled = {"type": "principled", "base_color": _colour_texture(mi, spec.diffuse),
+                  "roughness": float(np.clip(spec.roughness, 0.0, 1.0)),
+                  "metallic": float(np.clip(spec.metallic, 0.0, 1.0)), "specular": _specular_of_ior(spec.ior)}
+    return {"type": "twosided", "bsdf": principled}
+
+
+# --------------------------------------------------------------------------- meshes
+
+
+@dataclass(eq=False)
+class MeshSource:
+    """One mesh of the stage, read once (topology, UV split, blend-shape matrix, material).
+
+    triangles : (m, 3) int64 into the stage points; split : (k,) int64 stage point of each Mitsuba
+    vertex; mitsuba_faces : (m, 3) uint32 into the split vertices; uv : (k, 2) float32 Mitsuba uv
+    or None; shapes : (3n, s) float64 sparse blend-shape offsets (columns in the mesh's
+    skel:blendShapes order) or None; skinning : the UsdSkel.SkinningQuery or None
+    """
+
+    path: str
+    key: str
+    triangles: np.ndarray
+    split: np.ndarray
+    mitsuba_faces: np.ndarray
+    uv: np.ndarray | None
+    material: MaterialSpec
+    shapes: sp.csr_matrix | None = None
+    skinning: object = None
+    skeleton_query: object = None
+
+
+def _visible_meshes(stage: Usd.Stage, time) -> list[Usd.Prim]:
+    out = []
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdGeom.Mesh):
+            continue
+        imageable = UsdGeom.Imageable(prim)
+        if imageable.ComputeVisibility(time) == UsdGeom.Tokens.invisible:
+            continue
+        if imageable.ComputePurpose() not in (UsdGeom.Tokens.default_, UsdGeom.Tokens.render):
+            continue
+        out.append(prim)
+    return out
+
+
+def _read_topology(prim: Usd.Prim, time, where: str):
+    mesh = UsdGeom.Mesh(prim)
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(time) or [], np.int64)
+    indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(time) or [], np.int64)
+    points = mesh.GetPointsAttr().Get(time)
+    n = 0 if points is None else len(points)
+    if n == 0 or len(counts) == 0:
+        raise RenderError(f"mesh {prim.GetPath()} has no points or no faces", where)
+    if counts.min() < 3 or counts.sum() != len(indices) or indices.min() < 0 or indices.max() >= n:
+        raise RenderError(f"mesh {prim.GetPath()}: faceVertexCounts / faceVertexIndices do not fit its {n} points",
+                          where)
+    triangles, _ = triangulate_polygons(counts, indices)
+    corners, _ = triangulate_polygons(counts, np.arange(len(indices)))
+    if mesh.GetOrientationAttr().Get(time) == UsdGeom.Tokens.leftHanded:
+        triangles, corners = triangles[:, ::-1].copy(), corners[:, ::-1].copy()
+    return n, triangles, corners
+
+
+def _read_uv(prim: Usd.Prim, n: int, triangles, corners, time, where: str):
+    """(m, 3) uv index per triangle corner and (u, 2) float32 uv values, or (None, None)."""
+    st = UsdGeom.PrimvarsAPI(prim).GetPrimvar("st")
+    if not st or not st.HasAuthoredValue():
+        return None, None
+    values = np.asarray(st.Get(time), np.float32).reshape(-1, 2)
+    indices = np.asarray(st.GetIndices(time), np.int64) if st.IsIndexed() else np.arange(len(values))
+    interpolation = st.GetInterpolation()
+    if interpolation == UsdGeom.Tokens.faceVarying:
+        if len(indices) != int(corners.max()) + 1:
+            raise RenderError(f"{prim.GetPath()} primvars:st has {len(indices)} faceVarying values for "
+                              f"{int(corners.max()) + 1} face corners", where)
+        uv_faces = indices[corners]
+    elif interpolation in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
+        if len(indices) != n:
+            raise RenderError(f"{prim.GetPath()} primvars:st has {len(indices)} vertex values for {n} points", where)
+        uv_faces = indices[triangles]
+    else:
+        logger.info("%s: primvars:st interpolation %s ignored (no UVs)", prim.GetPath(), interpolation)
+        return None, None
+    if uv_faces.min() < 0 or uv_faces.max() >= len(values):
+        raise RenderError(f"{prim.GetPath()} primvars:st indices point outside its {len(values)} values", where)
+    return uv_faces, values
+
+
+def _split_vertices(triangles: np.ndarray, uv_faces, uv_values):
+    """Mitsuba vertices: one per distinct (point, uv) pair. Returns (split (k,), faces (m, 3), uv (k, 2))."""
+    if uv_faces is None:
+        n = int(triangles.max()) + 1
+        return np.arange(n), triangles.astype(np.uint32), None
+    pairs = np.stack([triangles.ravel(), uv_faces.ravel()], 1)
+    unique, inverse = np.unique(pairs, axis=0, return_inverse=True)
+    uv = uv_values[unique[:, 1]].astype(np.float32)
+    uv = np.column_stack([uv[:, 0], 1.0 - uv[:, 1]]).astype(np.float32)   # USD v up -> Mitsuba v down
+    return unique[:, 0], inverse.reshape(-1, 3).astype(np.uint32), uv
+
+
+def _blend_shapes(stage: Usd.Stage, prim: Usd.Prim, n: int, skel_cache: UsdSkel.Cache, where: str):
+    """(sparse (3n, s) offsets, SkinningQuery, SkelQuery) of a skel-bound mesh with blend shapes, else Nones."""
+    binding = UsdSkel.BindingAPI(prim)
+    tokens = binding.GetBlendShapesAttr().Get() if binding.GetBlendShapesAttr() else None
+    if not tokens:
+        return None, None, None
+    targets = binding.GetBlendShapeTargetsRel().GetTargets()
+    if len(targets) != len(tokens):
+        raise RenderError(f"{prim.GetPath()}: {len(tokens)} skel:blendShapes but {len(targets)} targets", where)
+    rows, cols, vals = [], [], []
+    for j, target in enumerate(targets):
+        shape = UsdSkel.BlendShape(stage.GetPrimAtPath(target))
+        if not shape:
+            raise RenderError(f"{prim.GetPath()}: blend shape target {target} is not a BlendShape", where)
+        if shape.GetInbetweens():
+            raise RenderError(f"blend shape {target} has inbetween shapes (not supported)", where)
+        offsets = np.asarray(shape.GetOffsetsAttr().Get() or [], np.float64).reshape(-1, 3)
+        ids = shape.GetPointIndicesAttr()
+        ids = np.asarray(ids.Get(), np.int64) if ids.HasAuthoredValue() else np.arange(len(offsets))
+        if len(ids) != len(offsets) or (ids.size and (ids.min() < 0 or ids.max() >= n)):
+            raise RenderError(f"blend shape {target}: {len(offsets)} offsets do not fit its pointIndices / the "
+                              f"{n} points", where)
+        rows.append((3 * ids[:, None] + np.arange(3)).ravel())
+        cols.append(np.full(3 * len(ids), j))
+        vals.append(offsets.ravel())
+    matrix = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(3 * n, len(targets)))
+    skinning = skel_cache.GetSkinningQuery(prim)
+    skeleton = binding.GetInheritedSkeleton()
+    skel_query = skel_cache.GetSkelQuery(skeleton) if skeleton else None
+    if not skinning or not skel_query:
+        return matrix, None, None
+    return matrix, skinning, skel_query
+
+
+def blend_shape_weights(source: MeshSource, time) -> np.ndarray | None:
+    """(s,) float64 weights of the mesh's blend shapes (skel:blendShapes order) at ``time`` from its
+    SkelAnimation (zeros when the skeleton has no animation), or None for a mesh without shapes."""
+    if source.shapes is None:
+        return None
+    s = source.shapes.shape[1]
+    if source.skeleton_query is None:
+        return np.zeros(s)
+    anim = source.skeleton_query.GetAnimQuery()
+    if not anim:
+        return np.zeros(s)
+    weights = anim.ComputeBlendShapeWeights(time)
+    mapper = source.skinning.GetBlendShapeMapper()
+    if mapper and not mapper.IsNull():
+        weights = mapper.Remap(weights)
+    out = np.asarray(weights, np.float64)
+    return out if out.shape == (s,) else np.zeros(s)
+
+
+def posed_points(stage: Usd.Stage, source: MeshSource, time, xform_cache: UsdGeom.XformCache) -> np.ndarray:
+    """(n, 3) float64 world-space points of the mesh at ``time``: points + blend shapes, then its
+    world transform."""
+    prim = stage.GetPrimAtPath(source.path)
+    points = np.asarray(UsdGeom.Mesh(prim).GetPointsAttr().Get(time), np.float64).reshape(-1, 3)
+    weights = blend_shape_weights(source, time)
+    if weights is not None and weights.any():
+        points = points + (source.shapes @ weights).reshape(-1, 3)
+    m = _matrix(xform_cache.GetLocalToWorldTransform(prim))
+    return points @ m[:3, :3].T + m[:3, 3]
+
+
+# --------------------------------------------------------------------------- lights
+
+
+def _light_radiance(light: UsdLux.LightAPI, time) -> np.ndarray:
+    intensity = float(light.GetIntensityAttr().Get(time))
+    exposure = float(light.GetExposureAttr().Get(time) or 0.0)
+    colour = np.asarray(light.GetColorAttr().Get(time), np.float64)
+    if light.GetEnableColorTemperatureAttr().Get(time):
+        colour = colour * np.asarray(UsdLux.BlackbodyTemperatureAsRgb(float(light.GetColorTemperatureAttr().Get(time))))
+    return intensity * 2.0 ** exposure * colour
+
+
+def _light_dicts(mi, stage: Usd.Stage, time, cache: UsdGeom.XformCache) -> dict[str, dict]:
+    """Mitsuba emitter / emitting-shape dicts of every visible UsdLux light (module docstring)."""
+    where = _where(stage)
+    out = {}
+    supported = (UsdLux.RectLight, UsdLux.SphereLight, UsdLux.DistantLight, UsdLux.DomeLight, UsdLux.DiskLight)
+    for prim in stage.Traverse():
+        if not prim.HasAPI(UsdLux.LightAPI):
+            continue
+        if UsdGeom.Imageable(prim) and UsdGeom.Imageable(prim).ComputeVisibility(time) == UsdGeom.Tokens.invisible:
+            continue
+        if not any(prim.IsA(kind) for kind in supported):
+            raise RenderError(f"light {prim.GetPath()} is a {prim.GetTypeName() or 'light API'} (supported: RectLight, "
+                              "DiskLight, SphereLight, DistantLight, DomeLight)", where)
+        light = UsdLux.LightAPI(prim)
+        radiance = _light_radiance(light, time)
+        normalize = bool(light.GetNormalizeAttr().Get(time))
+        m = _matrix(cache.GetLocalToWorldTransform(prim))
+        key = f"light_{len(out)}"
+        if prim.IsA(UsdLux.RectLight):
+            rect = UsdLux.RectLight(prim)
+            w, h = float(rect.GetWidthAttr().Get(time)), float(rect.GetHeightAttr().Get(time))
+            to_world = m @ np.diag([w / 2, h / 2, 1.0, 1.0])
+            area = np.linalg.norm(np.cross(to_world[:3, 0], to_world[:3, 1])) * 4.0
+            L = radiance / area if normalize else radiance
+            if rect.GetTextureFileAttr().Get(time):
+                logger.info("%s: RectLight texture:file is not supported (uniform emission)", prim.GetPath())
+            out[key] = {"type": "rectangle", "to_world": mi.ScalarTransform4f(to_world), "flip_normals": True,
+                        "bsdf": {"type": "diffuse", "reflectance": 0.0},
+                        "emitter": {"type": "area", "radiance": {"type": "rgb", "value": L.tolist()}}}
+        elif prim.IsA(UsdLux.DiskLight):
+            r = float(UsdLux.DiskLight(prim).GetRadiusAttr().Get(time))
+            to_world = m @ np.diag([r, r, 1.0, 1.0])
+            area = np.linalg.norm(np.cross(to_world[:3, 0], to_world[:3, 1])) * math.pi
+            L = radiance / area if normalize else radiance
+            out[key] = {"type": "disk", "to_world": mi.ScalarTransform4f(to_world), "flip_normals": True,
+                        "bsdf": {"type": "diffuse", "reflectance": 0.0},
+                        "emitter": {"type": "area", "radiance": {"type": "rgb", "value": L.tolist()}}}
+        elif prim.IsA(UsdLux.SphereLight):
+            sphere = UsdLux.SphereLight(prim)
+            r = float(sphere.GetRadiusAttr().Get(time)) * float(np.cbrt(abs(np.linalg.det(m[:3, :3]))))
+            area = 4.0 * math.pi * r * r
+            L = radiance / area if normalize else radiance
+            if sphere.GetTreatAsPointAttr().Get(time) or r <= 0:
+                out[key] = {"type": "point", "position": m[:3, 3].tolist(),
+                            "intensity": {"type": "rgb", "value": (L * math.pi * r * r).tolist()}}
+            else:
+                out[key] = {"type": "sphere", "center": m[:3, 3].tolist(), "radius": r,
+                            "bsdf": {"type": "diffuse", "reflectance": 0.0},
+                            "emitter": {"type": "area", "radiance": {"type": "rgb", "value": L.tolist()}}}
+        elif prim.IsA(UsdLux.DistantLight):
+            angle = math.radians(float(UsdLux.DistantLight(prim).GetAngleAttr().Get(time)))
+            direction = m[:3, :3] @ np.array([0.0, 0.0, -1.0])
+            direction /= np.linalg.norm(direction)
+            E = radiance if normalize else radiance * 2.0 * math.pi * (1.0 - math.cos(angle / 2.0))
+            out[key] = {"type": "directional", "direction": direction.tolist(),
+                        "irradiance": {"type": "rgb", "value": E.tolist()}}
+        else:  # DomeLight
+            dome = UsdLux.DomeLight(prim)
+            asset = dome.GetTextureFileAttr().Get(time)
+            rotation = np.eye(4)
+            u, _, vt = np.linalg.svd(m[:3, :3])
+            rotation[:3, :3] = u @ vt
+            if asset is not None and asset.path:
+                if not asset.resolvedPath:
+                    raise RenderError(f"DomeLight {prim.GetPath()}: environment map {asset.path!r} does not resolve "
+                                      "(missing file)", where)
+                try:
+                    data = load_texture(asset.resolvedPath, "auto")
+                except RenderError as exc:
+                    raise RenderError(f"DomeLight {prim.GetPath()}: unreadable environment map ({exc.problem})",
+                                      asset.resolvedPath) from None
+                data = np.ascontiguousarray(data * radiance.astype(np.float32), np.float32)
+                out[key] = {"type": "envmap", "bitmap": mi.Bitmap(data), "to_world": mi.ScalarTransform4f(rotation)}
+            else:
+                out[key] = {"type": "constant", "radiance": {"type": "rgb", "value": radiance.tolist()}}
+    return out
+
+
+# --------------------------------------------------------------------------- renderer
+
+
+class StageRenderer:
+    """Render a composed stage with Mitsuba; build once, :meth:`update` per image (module docstring).
+
+    >>> renderer = StageRenderer(stage, RenderOptions(width=256, height=256, spp=16))  # doctest: +SKIP
+    >>> image = renderer.render()                       # (256, 256, 3) float32 linear Rec.709
+    >>> renderer.update(stage, Usd.TimeCode(12)); image2 = renderer.render()
+    """
+
+    def __init__(self, stage: Usd.Stage, options: RenderOptions | None = None, time=Usd.TimeCode.Default()):
+        self.options = options or RenderOptions()
+        self.variant = choose_variant(self.options.variant)
+        self.mi = _mitsuba(self.variant)
+        self._build(stage, time)
+
+    # -- building
+
+    def _signature(self, stage: Usd.Stage, time):
+        """What forces a rebuild: the visible meshes with their topology and material, and the lights."""
+        where = _where(stage)
+        meshes = []
+        for prim in _visible_meshes(stage, time):
+            mesh = UsdGeom.Mesh(prim)
+            meshes.append((str(prim.GetPath()), len(mesh.GetFaceVertexIndicesAttr().Get(time) or []),
+                           material_spec(prim, time, where)))
+        return tuple(meshes)
+
+    def _build(self, stage: Usd.Stage, time) -> None:
+        mi = self.mi
+        where = _where(stage)
+        options = self.options
+        self.stage = stage
+        cache = UsdGeom.XformCache(time)
+        skel_cache = UsdSkel.Cache()
+        for root in stage.Traverse():
+            if root.IsA(UsdSkel.Root):
+                skel_cache.Populate(UsdSkel.Root(root), Usd.PrimDefaultPredicate)
+        self.sources: list[MeshSource] = []
+        scene: dict = {"type": "scene"}
+        photoreal = options.quality == "photoreal"
+        if photoreal:
+            from pipeline.render.skin import PHOTOREAL_MAX_DEPTH
+
+            depth = options.max_depth or PHOTOREAL_MAX_DEPTH
+            scene["integrator"] = {"type": "volpath", "max_depth": depth, "rr_depth": min(depth, 16)}
+        else:
+            scene["integrator"] = {"type": "path", "max_depth": options.max_depth or PREVIEW_MAX_DEPTH}
+        self.camera = camera_model(stage, options.camera, options.width, options.height, time, cache)
+        scene["sensor"] = _sensor_dict(mi, self.camera, options.spp)
+        lights = _light_dicts(mi, stage, time, cache)
+        if not lights:
+            logger.warning("%s: the stage has no UsdLux lights; the image will be black", where)
+        scene.update(lights)
+        self._lights_signature = repr(sorted((k, repr(v)) for k, v in lights.items()))
+        for i, prim in enumerate(_visible_meshes(stage, time)):
+            n, triangles, corners = _read_topology(prim, time, where)
+            uv_faces, uv_values = _read_uv(prim, n, triangles, corners, time, where)
+            split, faces, uv = _split_vertices(triangles, uv_faces, uv_values)
+            material = material_spec(prim, time, where)
+            shapes, skinning, skel_query = _blend_shapes(stage, prim, n, skel_cache, where)
+            source = MeshSource(str(prim.GetPath()), f"mesh_{i}", triangles, split, faces, uv, material, shapes,
+                                skinning, skel_query)
+            scene[source.key] = self._mitsuba_mesh(stage, source, time, cache)
+            self.sources.append(source)
+        self._signature_value = self._signature(stage, time)
+        self.scene = mi.load_dict(scene)
+        self.params = mi.traverse(self.scene)
+        if "allow_thread_reordering" in self.params:
+            self.params["allow_thread_reordering"] = False
+            self.params.update()
+
+    def _bsdf_and_medium(self, source: MeshSource):
+        mi = self.mi
+        spec = source.material
+        if spec.is_skin and self.options.quality == "photoreal":
+            from pipeline.render.skin import photoreal_skin
+
+            texture = load_texture(spec.diffuse.file, spec.diffuse.colour_space) \
+                if isinstance(spec.diffuse, TextureRef) else np.asarray(spec.diffuse, np.float32).reshape(1, 1, 3)
+            return photoreal_skin(mi, texture, spec, self.options.skin, self.mm_per_unit)
+        return mi.load_dict(preview_bsdf(mi, spec)), None
+
+    @property
+    def mm_per_unit(self) -> float:
+        return float(UsdGeom.GetStageMetersPerUnit(self.stage)) * 1000.0
+
+    def _mitsuba_mesh(self, stage: Usd.Stage, source: MeshSource, time, cache):
+        mi = self.mi
+        props = mi.Properties()
+        bsdf, medium = self._bsdf_and_medium(source)
+        props["bsdf"] = bsdf
+        if medium is not None:
+            props["interior"] = medium
+        if any(c > 0 for c in source.material.emissive):
+            props["emitter"] = mi.load_dict({"type": "area", "radiance": {"type": "rgb",
+                                                                          "value": list(source.material.emissive)}})
+        k, m = len(source.split), len(source.mitsuba_faces)
+        mesh = mi.Mesh(source.key, k, m, has_vertex_normals=True, has_vertex_texcoords=source.uv is not None,
+                       props=props)
+        params = mi.traverse(mesh)
+        positions, normals = self._geometry(stage, source, time, cache)
+        for name, value in (("vertex_positions", positions), ("vertex_normals", normals),
+                            ("faces", source.mitsuba_faces), ("vertex_texcoords", source.uv)):
+            if value is not None:
+                params[name] = _buffer(params[name], value)
+        params.update()
+        return mesh
+
+    def _geometry(self, stage, source: MeshSource, time, cache):
+        """(k, 3) float32 positions and normals of the Mitsuba vertices at ``time``."""
+        points = posed_points(stage, source, time, cache)
+        prim = stage.GetPrimAtPath(source.path)
+        triangles = source.triangles
+        if np.linalg.det(_matrix(cache.GetLocalToWorldTransform(prim))[:3, :3]) < 0:
+            triangles = triangles[:, ::-1]
+        normals = vertex_normals(points, triangles)
+        return (np.ascontiguousarray(points[source.split], np.float32),
+                np.ascontiguousarray(normals[source.split], np.float32))
+
+    # -- per image
+
+    def update(self, stage: Usd.Stage, time=Usd.TimeCode.Default()) -> None:
+        """Pose the scene for ``stage`` at ``time``: vertex positions / normals of every mesh
+        (blend shapes and world transforms) and the camera through ``mi.traverse``. When the
+        meshes, their materials or the lights differ from the built scene (another identity,
+        another light set-up), the scene is rebuilt instead (logged)."""
+        cache = UsdGeom.XformCache(time)
+        lights = repr(sorted((k, repr(v)) for k, v in _light_dicts(self.mi, stage, time, cache).items()))
+        if self._signature(stage, time) != self._signature_value or lights != self._lights_signature:
+            logger.info("the stage's meshes, materials or lights changed: rebuilding the Mitsuba scene")
+            self._build(stage, time)
+            return
+        self.stage = stage
+        params = self.params
+        for source in self.sources:
+            positions, normals = self._geometry(stage, source, time, cache)
+            for name, value in (("vertex_positions", positions), ("vertex_normals", normals)):
+                key = f"{source.key}.{name}"
+                params[key] = _buffer(params[key], value)
+        camera = camera_model(stage, self.options.camera, self.options.width, self.options.height, time, cache)
+        if camera != self.camera:
+            params["sensor.to_world"] = self.mi.ScalarTransform4f(camera.camera_to_world @ _USD_TO_MITSUBA_CAMERA)
+            params["sensor.x_fov"] = camera.fov_x_deg
+            params["sensor.near_clip"] = camera.near
+            params["sensor.far_clip"] = camera.far
+            params["sensor.principal_point_offset_x"] = camera.offset_x
+            params["sensor.principal_point_offset_y"] = -camera.offset_y
+            self.camera = camera
+        params.update()
+
+    def render(self, seed: int | None = None, spp: int | None = None) -> np.ndarray:
+        """(h, w, 3) float32 linear Rec.709 radiance; ``seed`` / ``spp`` default to the options'."""
+        image = self.mi.render(self.scene, seed=self.options.seed if seed is None else int(seed),
+                               spp=self.options.spp if spp is None else int(spp))
+        return np.array(image, np.float32)[..., :3]
+
+    def with_options(self, **changes) -> RenderOptions:
+        return replace(self.options, **changes)
+
+
+def _buffer(current, values: np.ndarray):
+    """A flat Mitsuba buffer of the type of ``current`` (Float / UInt32, JIT or scalar) from ``values``."""
+    return type(current)(np.ascontiguousarray(np.asarray(values).ravel(), np.asarray(values).dtype))
+
+
+def render_stage(stage: Usd.Stage, options: RenderOptions | None = None, time=Usd.TimeCode.Default()) -> np.ndarray:
+    """One image of ``stage`` at ``time``: (h, w, 3) float32 linear Rec.709 (builds a scene; use
+    :class:`StageRenderer` to render many images of one scene)."""
+    return StageRenderer(stage, options, time).render()
