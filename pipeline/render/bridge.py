@@ -645,6 +645,23 @@ def _blend_shapes(stage: Usd.Stage, prim: Usd.Prim, n: int, skel_cache: UsdSkel.
     return matrix, skinning, skel_query
 
 
+def _refresh_skel_queries(stage: Usd.Stage, sources: list[MeshSource]) -> None:
+    """New UsdSkel queries for the sources: the queries of the build cache the animation's value
+    resolution, so after a recomposition (another expression variant selected) they would keep
+    returning the old blendShapeWeights."""
+    skel_cache = UsdSkel.Cache()
+    for root in stage.Traverse():
+        if root.IsA(UsdSkel.Root):
+            skel_cache.Populate(UsdSkel.Root(root), Usd.PrimDefaultPredicate)
+    for source in sources:
+        if source.shapes is None:
+            continue
+        prim = stage.GetPrimAtPath(source.path)
+        skeleton = UsdSkel.BindingAPI(prim).GetInheritedSkeleton()
+        source.skinning = skel_cache.GetSkinningQuery(prim)
+        source.skeleton_query = skel_cache.GetSkelQuery(skeleton) if skeleton else None
+
+
 def blend_shape_weights(source: MeshSource, time) -> np.ndarray | None:
     """(s,) float64 weights of the mesh's blend shapes (skel:blendShapes order) at ``time`` from its
     SkelAnimation (zeros when the skeleton has no animation), or None for a mesh without shapes."""
@@ -902,13 +919,15 @@ class StageRenderer:
             return
         self.stage = stage
         params = self.params
+        _refresh_skel_queries(stage, self.sources)
         for source in self.sources:
             positions, normals = self._geometry(stage, source, time, cache)
             for name, value in (("vertex_positions", positions), ("vertex_normals", normals)):
                 key = f"{source.key}.{name}"
                 params[key] = _buffer(params[key], value)
         camera = camera_model(stage, self.options.camera, self.options.width, self.options.height, time, cache)
-        if camera != self.camera:
+        if not (np.array_equal(camera.camera_to_world, self.camera.camera_to_world)
+                and replace(camera, camera_to_world=None) == replace(self.camera, camera_to_world=None)):
             params["sensor.to_world"] = self.mi.ScalarTransform4f(camera.camera_to_world @ _USD_TO_MITSUBA_CAMERA)
             params["sensor.x_fov"] = camera.fov_x_deg
             params["sensor.near_clip"] = camera.near
