@@ -1,0 +1,547 @@
+"""Render a design: every image an independent task, run by a local process pool or Dask, written
+to ``<project>/renders/<design>/`` with ``manifest.csv`` and a contact sheet.
+
+Steps of :func:`render_design` (the design: :mod:`pipeline.render.design`):
+
+1. **Plan** (:func:`plan`): read the rigs, compose the stimulus stage in memory (every bad input
+   -- unknown identity, an AU the rigs lack, a gaze factor on rigs without eyes, labels the
+   renderer cannot give -- is an InputError here, before anything is written), and give each
+   row its seed, recipe and recipe hash.
+2. Write ``stimuli/<design>/stimulus.usda`` (validated, atomic).
+3. **Render** the rows whose files are missing or whose recipe hash differs from the manifest's
+   (all with ``force``): each task (:func:`render_task`) opens the stimulus stage, selects the
+   row's variants in the session layer and renders with the row's own seed
+   (:func:`image_seed`), so an image is the same whichever executor, worker or order renders it.
+   A worker keeps its stage and its :class:`~pipeline.render.bridge.StageRenderer` between tasks
+   (the scene is updated, not rebuilt, between expressions of one identity). Tasks return the
+   pixels; this process writes the files (atomically), so workers need to read the project but
+   never write to it.
+4. Write ``manifest.csv`` (:data:`MANIFEST_COLUMNS`) and ``contact_sheet.png``, also when a render
+   fails half way (then with the images finished so far, so a re-run renders only the rest).
+
+Executors: ``jobs = 1`` renders in this process; ``jobs = N`` a process pool of N (spawned
+processes: Mitsuba's JIT state must not be forked); ``scheduler`` a Dask distributed scheduler
+address (``tcp://host:port``), a ``dask.distributed`` cluster (``LocalCluster``, a job-queue
+cluster) or ``Client`` (``pip install 'facestim[dask]'``); the workers must see the project folder
+at the same path.
+
+Seed of an image: the first 4 bytes (little endian) of SHA-256 of ``"<design seed>/<row key>"``
+-- a function of the design's seed and the row's level names only, so a changed level definition
+keeps the seed and adding rows does not reseed the others. Recipe: the row's level definitions
+(expression weights on the rig tokens, gaze, pose, camera matrix, lights, environment map
+hashes), render settings, the seed, the rig and albedo file hashes and the software versions;
+its SHA-256 is the ``recipe_hash`` column and part of the EXR header (``faceStimRecipe``).
+
+``manifest.csv`` is plain CSV (UTF-8, comma, header row, no index column, one row per image, in
+design order); the column names are valid Python identifiers, as PsychoPy's
+``data.importConditions`` requires, and ``file`` is the PNG (or EXR when no PNG is written)
+relative to the manifest.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field, replace
+from importlib import metadata
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from pipeline import __version__
+from pipeline.atomic import atomic_write_bytes
+from pipeline.errors import InputError
+from pipeline.project import Project
+from pipeline.provenance import file_sha256, plain
+from pipeline.render.design import Design, DesignError, Row, level_table
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "manifest.csv"
+CONTACT_SHEET = "contact_sheet.png"
+#: File suffix of each format.
+SUFFIXES = {"exr": ".exr", "png8": ".png", "png16": "_16bit.png"}
+#: manifest.csv columns, in order (every name a Python identifier: PsychoPy importConditions).
+MANIFEST_COLUMNS = (
+    "file", "exr", "png16", "identity", "expression", "expression_spec", "aus", "gaze", "gaze_azimuth_deg",
+    "gaze_elevation_deg", "gaze_distance_mm", "gaze_target", "pose", "head_yaw_deg", "head_pitch_deg",
+    "head_roll_deg", "view", "camera_azimuth_deg", "camera_elevation_deg", "camera_distance_mm",
+    "camera_position", "camera_target", "focal_length", "vertical_aperture", "lighting", "lights", "width",
+    "height", "spp", "quality", "seed", "mitsuba_variant", "clipped_share", "equalised", "render_seconds",
+    "recipe_hash", "facestim_version", "mitsuba_version", "usd_version",
+)
+
+
+# ============================================================================ seeds and recipes
+
+
+def image_seed(design_seed: int, row_key: str) -> int:
+    """The seed of one image, in [0, 2**32): SHA-256 of ``"<design_seed>/<row_key>"`` (module
+    docstring)."""
+    digest = hashlib.sha256(f"{int(design_seed)}/{row_key}".encode()).digest()
+    return int.from_bytes(digest[:4], "little")
+
+
+def software_versions() -> dict[str, str]:
+    """facestim, mitsuba, drjit and usd-core versions (package metadata: mitsuba is not imported)."""
+    out = {"facestim": __version__}
+    for name in ("mitsuba", "drjit", "usd-core"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = ""
+    return out
+
+
+def _hash(data) -> str:
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class ImageTask:
+    """One image, as sent to a worker (picklable).
+
+    stimulus : the stimulus.usda path; row : its variants; seed : its seed; width, height, spp,
+    quality : render options; labels : whether to return label masks."""
+
+    stimulus: str
+    row: Row
+    seed: int
+    width: int
+    height: int
+    spp: int
+    quality: str
+    labels: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class PlannedImage:
+    row: Row
+    task: ImageTask
+    recipe: dict
+    recipe_hash: str
+    files: dict[str, Path]
+    info: dict
+    todo: bool = True
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    design: Design
+    project: Project
+    stimulus: Path
+    stage: object  # the composed Usd.Stage, unsaved
+    images: list[PlannedImage]
+    folder: Path
+
+    @property
+    def todo(self) -> list[PlannedImage]:
+        return [image for image in self.images if image.todo]
+
+
+@dataclass(frozen=True, eq=False)
+class TaskResult:
+    """What a worker returns: the image (h, w, 3) float32 linear, optional label masks (name ->
+    (h, w) bool), the Mitsuba variant and seconds spent (compose, render)."""
+
+    key: str
+    image: np.ndarray
+    labels: dict | None
+    variant: str
+    seconds: dict
+
+
+@dataclass
+class BatchReport:
+    design: str
+    folder: Path
+    rendered: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    seconds: dict = field(default_factory=dict)
+    render_seconds: list[float] = field(default_factory=list)
+
+    def summary(self) -> str:
+        per = f", {np.mean(self.render_seconds):.2f} s per image in the workers" if self.render_seconds else ""
+        return (f"{self.design}: {len(self.rendered)} rendered, {len(self.skipped)} up to date in "
+                f"{self.seconds.get('total', 0.0):.1f} s{per} -> {self.folder}")
+
+
+# ============================================================================ planning
+
+
+def _read_manifest(path: Path) -> dict[str, dict]:
+    """file stem -> manifest row of an existing manifest (empty when absent or unreadable)."""
+    if not path.is_file():
+        return {}
+    try:
+        with open(path, newline="", encoding="utf-8") as handle:
+            return {Path(r["file"]).name: r for r in csv.DictReader(handle) if r.get("file")}
+    except (OSError, csv.Error, KeyError, UnicodeDecodeError):
+        log.warning("%s is unreadable; every image is rendered again", path)
+        return {}
+
+
+def _check_labels(design: Design) -> None:
+    if not design.render.labels:
+        return
+    from pipeline.render.bridge import StageRenderer
+
+    if not hasattr(StageRenderer, "labels"):
+        raise DesignError("render.labels: this renderer gives no label images yet (set labels = false)", design.path)
+
+
+def plan(design: Design, project: Project | str | os.PathLike, force: bool = False) -> Plan:
+    """Check the design against the project and plan every image (module docstring, step 1).
+    Nothing is written. InputError (one line) for an unknown identity, an AU the rigs lack, a
+    gaze factor on rigs without eyes, labels the renderer cannot make."""
+    from pipeline.geometry.viewpoint import orbit_position
+    from pipeline.usd import stimulus_layer as sl
+    from pipeline.usd.rig_layer import texture_path
+
+    project = project if isinstance(project, Project) else Project(project)
+    rig_paths = {identity: project.rig_layer(identity) for identity in design.identities}
+    rigs = sl.inspect_rigs(rig_paths, design.path)
+    _check_labels(design)
+    stimulus = project.stimulus_layer(design.name)
+    stage = sl.build_stimulus_stage(design, rigs, stimulus)
+    folder = project.render_dir(design.name)
+    previous = _read_manifest(folder / MANIFEST)
+    versions = software_versions()
+    centre = sl.head_centre(design, rigs)
+    rig_hashes = {}
+    for identity, path in rig_paths.items():
+        texture = texture_path(path)
+        rig_hashes[identity] = {"rig": file_sha256(path), "albedo": file_sha256(texture) if texture.is_file() else ""}
+    weights = {name: sl.expression_weights(design, level, rigs) for name, level in design.expressions.items()}
+    r = design.render
+    images = []
+    for row in design.rows():
+        expression, gaze, pose = design.expressions[row.expression], design.gaze[row.gaze], design.poses[row.pose]
+        view, lighting = design.views[row.view], design.lighting[row.lighting]
+        distance = view.distance if view.distance is not None else design.camera.distance
+        camera = sl.camera_matrix(design, view, rigs)
+        seed = image_seed(r.seed, row.key)
+        lights = [{**plain(light), "texture_sha256": file_sha256(light.texture) if light.texture else ""}
+                  for light in lighting.lights]
+        aus = {t: float(w) for t, w in zip(rigs.tokens, weights[row.expression]) if w}
+        recipe = {
+            "design": design.name, "row": row.levels(), "seed": seed,
+            "expression": {"spec": expression.spec, "weights": aus}, "gaze": plain(gaze), "pose": plain(pose),
+            "view": plain(view), "camera": {**plain(design.camera), "matrix": camera.round(9).tolist()},
+            "centre": np.round(centre, 9).tolist(), "lighting": lights,
+            "render": {"width": r.width, "height": r.height, "spp": r.spp, "quality": r.quality,
+                       "formats": list(r.formats), "labels": r.labels, "equalise": r.equalise},
+            "inputs": rig_hashes[row.identity], "versions": versions,
+        }
+        digest = _hash(recipe)
+        files = {fmt: folder / f"{row.stem}{SUFFIXES[fmt]}" for fmt in r.formats}
+        if r.labels:
+            files["labels"] = folder / f"{row.stem}_labels.png"
+        primary = files.get("png8", files.get("png16", files.get("exr")))
+        old = previous.get(primary.name)
+        up_to_date = (not force and old is not None and old.get("recipe_hash") == digest
+                      and all(p.is_file() for p in files.values()))
+        task = ImageTask(str(stimulus), row, seed, r.width, r.height, r.spp, r.quality, r.labels)
+        target = None
+        if gaze.target is not None:
+            target = list(gaze.target)
+        info = {
+            "identity": row.identity, "expression": row.expression, "expression_spec": expression.spec,
+            "aus": " ".join(f"{t}={w:g}" for t, w in aus.items()), "gaze": row.gaze,
+            "gaze_azimuth_deg": "" if gaze.target is not None or not design.has_gaze else gaze.azimuth,
+            "gaze_elevation_deg": "" if gaze.target is not None or not design.has_gaze else gaze.elevation,
+            "gaze_distance_mm": "" if not design.has_gaze or gaze.target is not None else
+            (gaze.distance if gaze.distance is not None else design.camera.distance),
+            "gaze_target": "" if target is None else " ".join(f"{v:g}" for v in target),
+            "pose": row.pose, "head_yaw_deg": pose.yaw, "head_pitch_deg": pose.pitch, "head_roll_deg": pose.roll,
+            "view": row.view, "camera_azimuth_deg": view.azimuth, "camera_elevation_deg": view.elevation,
+            "camera_distance_mm": distance,
+            "camera_position": " ".join(f"{v:.3f}" for v in orbit_position(centre, view.azimuth, view.elevation,
+                                                                            distance)),
+            "camera_target": " ".join(f"{v:.3f}" for v in centre), "focal_length": design.camera.focal_length,
+            "vertical_aperture": design.camera.vertical_aperture, "lighting": row.lighting,
+            "lights": " ".join(f"{light.name}:{light.type}" for light in lighting.lights),
+            "width": r.width, "height": r.height, "spp": r.spp, "quality": r.quality, "seed": seed,
+            "recipe_hash": digest, "facestim_version": versions["facestim"],
+            "mitsuba_version": versions["mitsuba"], "usd_version": versions["usd-core"],
+        }
+        if up_to_date:
+            for key in ("mitsuba_variant", "clipped_share", "equalised", "render_seconds"):
+                info[key] = old.get(key, "")
+        images.append(PlannedImage(row, task, recipe, digest, files, info, not up_to_date))
+    return Plan(design, project, stimulus, stage, images, folder)
+
+
+# ============================================================================ the task (runs in workers)
+
+_WORKER: dict = {}
+
+
+def _worker_stage(path: str):
+    """The worker's stage of ``path`` (reopened when the file changed)."""
+    from pxr import Usd
+
+    import pipeline.usd  # noqa: F401  (registers the schema plugin first)
+
+    stamp = (path, os.stat(path).st_mtime_ns)
+    if _WORKER.get("stamp") != stamp:
+        _WORKER.clear()
+        _WORKER["stamp"] = stamp
+        _WORKER["stage"] = Usd.Stage.Open(path)
+    return _WORKER["stage"]
+
+
+def render_task(task: ImageTask) -> TaskResult:
+    """Render one image (module docstring, step 3); runs in any process that sees the project."""
+    from pxr import Usd
+
+    from pipeline.render.bridge import RenderOptions, StageRenderer
+    from pipeline.usd.stimulus_layer import select
+
+    start = time.perf_counter()
+    stage = _worker_stage(task.stimulus)
+    select(stage, task.row)
+    timecode = Usd.TimeCode(0)
+    options = RenderOptions(width=task.width, height=task.height, spp=task.spp, seed=task.seed, quality=task.quality)
+    renderer = _WORKER.get("renderer")
+    if renderer is not None and replace(renderer.options, seed=task.seed) == options:
+        renderer.update(stage, timecode)  # rebuilds by itself when the identity or lighting changed
+    else:
+        renderer = StageRenderer(stage, options, timecode)
+        _WORKER["renderer"] = renderer
+    composed = time.perf_counter()
+    image = renderer.render(seed=task.seed, spp=task.spp)
+    labels = renderer.labels() if task.labels else None
+    done = time.perf_counter()
+    return TaskResult(task.row.key, image, labels, renderer.variant,
+                      {"compose": composed - start, "render": done - composed})
+
+
+# ============================================================================ executors
+
+
+def _executor_results(tasks: list[ImageTask], jobs: int, scheduler):
+    """Yield TaskResults as they complete (order not guaranteed)."""
+    if scheduler is not None:
+        yield from _dask_results(tasks, scheduler)
+    elif jobs <= 1:
+        for task in tasks:
+            yield render_task(task)
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(render_task, task) for task in _interleave(tasks, jobs)]
+            for future in as_completed(futures):
+                yield future.result()
+
+
+def _interleave(tasks: list[ImageTask], jobs: int) -> list[ImageTask]:
+    """Tasks in design order (the pool hands them out in turn; neighbours share an identity, so
+    each worker mostly updates its scene instead of rebuilding it)."""
+    return tasks
+
+
+def _dask_client(scheduler):
+    try:
+        from distributed import Client
+    except ImportError as exc:  # habit 11
+        raise InputError("--scheduler needs Dask distributed: pip install 'facestim[dask]'") from exc
+    if isinstance(scheduler, Client):
+        return scheduler, False
+    if isinstance(scheduler, str):
+        try:
+            return Client(scheduler, timeout="20s"), True
+        except (OSError, TimeoutError) as exc:
+            raise InputError(f"cannot reach the Dask scheduler {scheduler!r}: {exc}") from None
+    return Client(scheduler), True
+
+
+def _dask_results(tasks: list[ImageTask], scheduler):
+    from distributed import as_completed
+
+    client, own = _dask_client(scheduler)
+    try:
+        futures = client.map(render_task, tasks, pure=False, key=[f"facestim-{t.row.stem}-{t.seed}" for t in tasks])
+        for future in as_completed(futures):
+            yield future.result()
+    finally:
+        if own:
+            client.close()
+
+
+# ============================================================================ writing
+
+
+def _recipe_header(image: PlannedImage, variant: str) -> dict:
+    return {**image.recipe, "recipe_hash": image.recipe_hash, "mitsuba_variant": variant}
+
+
+def _write_image(image: PlannedImage, result: TaskResult) -> dict:
+    """Write one image's files atomically; returns the manifest fields the render adds."""
+    from pipeline.render.colour import write_exr, write_png
+
+    clipped = ""
+    for fmt, path in image.files.items():
+        if fmt == "exr":
+            write_exr(path, result.image, _recipe_header(image, result.variant))
+        elif fmt in ("png8", "png16"):
+            exposed = write_png(path, result.image, bits=8 if fmt == "png8" else 16)
+            clipped = f"{exposed.clipped_high:.6f}"
+        elif fmt == "labels" and result.labels:
+            _write_labels(path, result.labels)
+    return {"mitsuba_variant": result.variant, "clipped_share": clipped, "equalised": "",
+            "render_seconds": f"{result.seconds['compose'] + result.seconds['render']:.3f}"}
+
+
+def _write_labels(path: Path, labels: dict) -> None:
+    """Label masks as one 8-bit PNG: the masks' bits (1: first mask, 2: second, ...)."""
+    from PIL import Image
+
+    names = sorted(labels)
+    code = np.zeros(np.asarray(labels[names[0]]).shape, np.uint8)
+    for bit, name in enumerate(names):
+        code |= (np.asarray(labels[name], bool).astype(np.uint8) << bit)
+    buffer = io.BytesIO()
+    Image.fromarray(code, "L").save(buffer, "PNG")
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def _relative(path: Path | None, folder: Path) -> str:
+    return "" if path is None else path.relative_to(folder).as_posix()
+
+
+def manifest_text(plan_: Plan, done: dict[str, dict]) -> str:
+    """manifest.csv text: one row per image that exists (rendered now or up to date), design order."""
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=MANIFEST_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for image in plan_.images:
+        if image.todo and image.row.key not in done:
+            continue
+        files = image.files
+        primary = files.get("png8", files.get("png16", files.get("exr")))
+        row = {**image.info, **done.get(image.row.key, {}), "file": _relative(primary, plan_.folder),
+               "exr": _relative(files.get("exr"), plan_.folder), "png16": _relative(files.get("png16"), plan_.folder)}
+        writer.writerow({k: row.get(k, "") for k in MANIFEST_COLUMNS})
+    return buffer.getvalue()
+
+
+def contact_sheet(plan_: Plan, thumb: int = 128) -> bytes | None:
+    """PNG bytes of a labelled grid of the design's PNGs: one column per expression, one row per
+    combination of the other factors (None when no PNG exists)."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    images = [i for i in plan_.images if (i.files.get("png8") or i.files.get("png16"))]
+    images = [i for i in images if (i.files.get("png8") or i.files.get("png16")).is_file()]
+    if not images:
+        return None
+    columns = list(plan_.design.expressions)
+
+    def group(row: Row) -> str:
+        parts = [row.identity, row.gaze, row.pose, row.view, row.lighting]
+        return " ".join(p for p, single in zip(parts, _single_levels(plan_.design)) if not single) or row.identity
+
+    groups = list(dict.fromkeys(group(i.row) for i in images))
+    font = ImageFont.load_default()
+    label_w, head_h, pad = 190, 18, 2
+    aspect = plan_.design.render.height / plan_.design.render.width
+    tw, th = thumb, max(1, round(thumb * aspect))
+    sheet = Image.new("RGB", (label_w + len(columns) * (tw + pad), head_h + len(groups) * (th + pad)), (255, 255, 255))
+    draw = ImageDraw.Draw(sheet)
+    for c, name in enumerate(columns):
+        draw.text((label_w + c * (tw + pad) + 4, 3), name, fill=(0, 0, 0), font=font)
+    for g, name in enumerate(groups):
+        draw.text((4, head_h + g * (th + pad) + th // 2 - 6), name, fill=(0, 0, 0), font=font)
+    for image in images:
+        path = image.files.get("png8") or image.files.get("png16")
+        with Image.open(path) as picture:
+            small = picture.convert("RGB").resize((tw, th), Image.LANCZOS)
+        c, g = columns.index(image.row.expression), groups.index(group(image.row))
+        sheet.paste(small, (label_w + c * (tw + pad), head_h + g * (th + pad)))
+    buffer = io.BytesIO()
+    sheet.save(buffer, "PNG")
+    return buffer.getvalue()
+
+
+def _single_levels(design: Design) -> list[bool]:
+    tables = level_table(design)
+    return [len(tables[k]) == 1 for k in ("identity", "gaze", "pose", "view", "lighting")]
+
+
+def _equalise(plan_: Plan, done: dict[str, dict]) -> None:
+    """Rewrite every PNG from its EXR with mean luminance and RMS contrast matched (design
+    render.equalise); the EXRs stay as rendered."""
+    from pipeline.render.colour import equalise, read_exr, write_png
+
+    mean, rms = plan_.design.render.equalise
+    images = [i for i in plan_.images if i.files["exr"].is_file()]
+    pixels = [read_exr(i.files["exr"])[0][..., :3] for i in images]
+    try:
+        results = equalise(pixels, mean, rms)
+    except ValueError as exc:
+        raise DesignError(f"render.equalise: {exc}", plan_.design.path) from None
+    for image, result in zip(images, results):
+        for fmt in ("png8", "png16"):
+            if fmt in image.files:
+                write_png(image.files[fmt], result.image, bits=8 if fmt == "png8" else 16)
+        done.setdefault(image.row.key, {})["equalised"] = f"mean {result.mean:.6g} rms {result.rms:.6g}"
+
+
+# ============================================================================ the batch
+
+
+def render_design(design: Design, project: Project | str | os.PathLike, *, jobs: int = 1, scheduler=None,
+                  force: bool = False, progress: Callable[[str], None] | None = None,
+                  on_plan: Callable[[Plan], None] | None = None) -> BatchReport:
+    """Render ``design`` into ``<project>/renders/<design>/`` (module docstring); returns what was
+    rendered and skipped, and seconds spent (plan, render, write, total).
+
+    jobs : local processes (1: this process); scheduler : a Dask scheduler address, cluster or
+    Client (overrides ``jobs``); force : render every image again; progress : called with each
+    image's file stem as it is written; on_plan : called with the plan before rendering (the CLI
+    sizes its progress bar from ``len(plan.todo)``)."""
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise InputError(f"jobs must be a positive integer, got {jobs!r}")
+    from pipeline.usd.layers import save_stage
+
+    start = time.perf_counter()
+    plan_ = plan(design, project, force)
+    planned = time.perf_counter()
+    save_stage(plan_.stage, plan_.stimulus, validate=True)
+    report = BatchReport(design.name, plan_.folder, skipped=[i.row.stem for i in plan_.images if not i.todo])
+    if on_plan is not None:
+        on_plan(plan_)
+    todo = {image.row.key: image for image in plan_.todo}
+    done: dict[str, dict] = {}
+    write_seconds = 0.0
+    try:
+        for result in _executor_results([image.task for image in todo.values()], jobs, scheduler):
+            image = todo[result.key]
+            t = time.perf_counter()
+            done[result.key] = _write_image(image, result)
+            write_seconds += time.perf_counter() - t
+            report.rendered.append(image.row.stem)
+            report.render_seconds.append(result.seconds["compose"] + result.seconds["render"])
+            if progress is not None:
+                progress(image.row.stem)
+    finally:
+        rendered = time.perf_counter()
+        if done or report.skipped:
+            if design.render.equalise is not None and len(done) == len(todo) and "exr" in design.render.formats:
+                _equalise(plan_, done)
+            atomic_write_bytes(plan_.folder / MANIFEST, manifest_text(plan_, done).encode("utf-8"))
+            sheet = contact_sheet(plan_)
+            if sheet is not None:
+                atomic_write_bytes(plan_.folder / CONTACT_SHEET, sheet)
+    end = time.perf_counter()
+    report.seconds = {"plan": planned - start, "render": rendered - planned - write_seconds, "write": write_seconds
+                      + end - rendered, "total": end - start}
+    return report
