@@ -1,0 +1,178 @@
+"""stimulus.usda (pipeline.usd.stimulus_layer): validation, and plain pxr composition of every
+variant selection gives the expected blendShapeWeights, camera transform, head pose and lights --
+what another USD tool opening the file sees."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import pipeline.usd  # noqa: F401  (registers the schema plugin first)
+from pipeline.geometry.viewpoint import look_at, orbit_position
+from pipeline.model.facs import resolve
+from pipeline.render.design import Row, parse_design
+from pipeline.usd import stimulus_layer as sl
+from pipeline.usd.validate import validation_errors
+from pxr import Usd, UsdGeom, UsdLux, UsdRender, UsdSkel
+from tests.stimulus_rigs import IDENTITIES, make_rigs
+
+DESIGN = '''
+name = "st"
+identities = ["face_a", "face_b"]
+[expressions]
+neutral = "neutral"
+smile = "6C+12E"
+left_smile = "12L"
+[poses]
+upright = {}
+turned = {yaw = 20}
+[views]
+frontal = {}
+left30 = {azimuth = 30, distance = 900}
+[lighting.studio]
+key = {type = "RectLight", position = [-300, 300, 600], size = [200, 100], intensity = 20}
+[lighting.dim]
+fill = {type = "SphereLight", position = [300, 0, 600], radius = 40, intensity = 3}
+sky = {type = "DomeLight", intensity = 0.2}
+[render]
+resolution = [48, 32]
+spp = 8
+seed = 7
+'''
+
+
+@pytest.fixture(scope="module")
+def project(anny, tmp_path_factory):
+    return make_rigs(tmp_path_factory.mktemp("stimulus"))
+
+
+@pytest.fixture(scope="module")
+def written(project):
+    design = parse_design(DESIGN, project.root / "st.toml")
+    rigs = sl.inspect_rigs({i: project.rig_layer(i) for i in design.identities}, design.path)
+    path = sl.write_stimulus_layer(project.stimulus_layer("st"), design, rigs)
+    return design, rigs, path
+
+
+def _open(path, **selection):
+    stage = Usd.Stage.Open(str(path))
+    sets = stage.GetPrimAtPath("/Stimulus").GetVariantSets()
+    for name, value in selection.items():
+        sets.SetSelection(name, value)
+    return stage
+
+
+def test_layer_validates_and_references_the_rigs_relatively(written, project):
+    design, rigs, path = written
+    assert path == project.root / "stimuli" / "st" / "stimulus.usda"
+    assert validation_errors(path) == []
+    text = path.read_text()
+    assert "@../../faces/face_a/rig.usdc@" in text and "@../../faces/face_b/rig.usdc@" in text
+    stage = Usd.Stage.Open(str(path))
+    assert stage.GetDefaultPrim().GetPath() == sl.ROOT
+    assert UsdGeom.GetStageMetersPerUnit(stage) == 0.001
+    sets = stage.GetPrimAtPath("/Stimulus").GetVariantSets()
+    assert set(sets.GetNames()) == set(sl.VARIANT_SETS)
+    assert sets.GetVariantSet("expression").GetVariantNames() == ["left_smile", "neutral", "smile"]
+    assert not rigs.eyes
+
+
+@pytest.mark.parametrize("expression", ["neutral", "smile", "left_smile"])
+@pytest.mark.parametrize("identity", IDENTITIES)
+def test_expression_variant_gives_the_weights_on_the_rig(written, identity, expression):
+    design, rigs, path = written
+    stage = _open(path, identity=identity, expression=expression)
+    anim = UsdSkel.Animation(stage.GetPrimAtPath(sl.ANIMATION))
+    tokens = [str(t) for t in anim.GetBlendShapesAttr().Get()]
+    expected = resolve(dict(design.expressions[expression].weights), tokens)
+    for time in (Usd.TimeCode(0), Usd.TimeCode(5), Usd.TimeCode.Default()):
+        weights = dict(zip(tokens, np.asarray(anim.GetBlendShapeWeightsAttr().Get(time), float)))
+        assert {t: w for t, w in weights.items() if w} == pytest.approx(expected)
+    if expression == "left_smile":
+        assert expected == {"AU12_L": 1.0}  # the rig's sided token, not its bilateral one
+
+
+def test_identity_variant_brings_that_rigs_head(written, project):
+    design, rigs, path = written
+    for identity in IDENTITIES:
+        stage = _open(path, identity=identity)
+        head = UsdGeom.Mesh(stage.GetPrimAtPath(sl.HEAD))
+        rig = Usd.Stage.Open(str(project.rig_layer(identity)))
+        expected = np.asarray(UsdGeom.Mesh(rig.GetPrimAtPath("/Rig/Head")).GetPointsAttr().Get())
+        assert np.array_equal(np.asarray(head.GetPointsAttr().Get()), expected)
+        assert stage.GetPrimAtPath(sl.FACE).IsA(UsdSkel.Root)  # the rig's SkelRoot type comes through
+
+
+def test_view_variant_orbits_the_head_centre(written):
+    design, rigs, path = written
+    centre = rigs.centre
+    for view, az, distance in (("frontal", 0, 700), ("left30", 30, 900)):
+        stage = _open(path, view=view)
+        camera = UsdGeom.Camera(stage.GetPrimAtPath(sl.CAMERA))
+        m = np.array(camera.ComputeLocalToWorldTransform(Usd.TimeCode(0)))
+        assert m == pytest.approx(look_at(orbit_position(centre, az, 0, distance), centre), abs=1e-9)
+        position = m[3, :3]
+        assert np.linalg.norm(position - centre) == pytest.approx(distance)
+        forward = -m[2, :3]  # USD cameras look down -Z
+        assert forward == pytest.approx((centre - position) / distance, abs=1e-9)
+    assert position[0] > centre[0]  # left30: azimuth + goes to the subject's left (+X)
+    gf = camera.GetCamera(Usd.TimeCode(0))
+    assert gf.focalLength == pytest.approx(50) and gf.verticalAperture == pytest.approx(20)
+    assert gf.horizontalAperture == pytest.approx(30)  # 48 x 32 pixels
+    assert tuple(camera.GetClippingRangeAttr().Get()) == (10, 10000)
+
+
+def test_pose_variant_turns_the_head_about_the_centre(written):
+    design, rigs, path = written
+    stage = _open(path, pose="turned")
+    m = np.array(UsdGeom.Xformable(stage.GetPrimAtPath(sl.FACE)).ComputeLocalToWorldTransform(0))
+    centre = rigs.centre
+    assert np.append(centre, 1) @ m == pytest.approx(np.append(centre, 1))
+    nose = np.array([0.0, 0.0, 1.0, 0.0]) @ m
+    assert nose[:3] == pytest.approx([np.sin(np.radians(20)), 0, np.cos(np.radians(20))])  # toward +X
+
+
+def test_lighting_variant_defines_its_lights_and_render_settings(written):
+    design, rigs, path = written
+    stage = _open(path, lighting="studio")
+    key = UsdLux.RectLight(stage.GetPrimAtPath(sl.LIGHTS.AppendChild("key")))
+    assert key and key.GetWidthAttr().Get() == 200 and key.GetIntensityAttr().Get() == 20
+    m = np.array(UsdGeom.Xformable(key.GetPrim()).ComputeLocalToWorldTransform(0))
+    assert m[3, :3] == pytest.approx([-300, 300, 600])
+    assert -m[2, :3] == pytest.approx((rigs.centre - m[3, :3]) / np.linalg.norm(rigs.centre - m[3, :3]))
+    assert not stage.GetPrimAtPath(sl.LIGHTS.AppendChild("sky"))
+    stage = _open(path, lighting="dim")
+    assert UsdLux.DomeLight(stage.GetPrimAtPath(sl.LIGHTS.AppendChild("sky")))
+    assert not stage.GetPrimAtPath(sl.LIGHTS.AppendChild("key"))
+    settings = UsdRender.Settings(stage.GetPrimAtPath(sl.SETTINGS))
+    assert tuple(settings.GetResolutionAttr().Get()) == (48, 32)
+    assert sl.render_settings(stage) == {"width": 48, "height": 32, "camera": "/Stimulus/Camera", "spp": 8,
+                                         "seed": 7, "quality": "preview"}
+
+
+def test_select_uses_the_session_layer(written):
+    design, rigs, path = written
+    before = path.read_bytes()
+    stage = Usd.Stage.Open(str(path))
+    sl.select(stage, Row("face_b", "smile", "none", "turned", "left30", "dim"))
+    sets = stage.GetPrimAtPath("/Stimulus").GetVariantSets()
+    assert sets.GetVariantSet("identity").GetVariantSelection() == "face_b"
+    assert not stage.GetRootLayer().dirty and path.read_bytes() == before
+
+
+def test_gaze_factor_on_rigs_without_eyes(written, project):
+    design = parse_design(DESIGN + '[gaze]\nleft15 = {azimuth = 15}\n', project.root / "g.toml")
+    _, rigs, _ = written
+    with pytest.raises(sl.StimulusError, match=r"g.toml: the design has a gaze factor \(left15\) but this rig has "
+                                               r"no eyes"):
+        sl.build_stimulus_stage(design, rigs, project.stimulus_layer("g"))
+
+
+def test_au_the_rigs_lack_and_unknown_identity(written, project):
+    _, rigs, _ = written
+    design = parse_design(DESIGN.replace('smile = "6C+12E"', 'smile = "anger"'), project.root / "a.toml")
+    with pytest.raises(sl.StimulusError, match=r"a.toml: expressions.smile: AU23 \(lip tightener\) is not among "
+                                               r"the model's \d+ AU blend shapes"):
+        sl.build_stimulus_stage(design, rigs, project.stimulus_layer("a"))
+    with pytest.raises(sl.StimulusError, match=r"unknown identity 'face_z': no .*faces/face_z/rig.usdc"):
+        sl.inspect_rigs({"face_z": project.rig_layer("face_z")}, project.root / "a.toml")
