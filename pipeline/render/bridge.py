@@ -247,7 +247,7 @@ def _where(stage: Usd.Stage) -> str:
 # --------------------------------------------------------------------------- camera
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class CameraModel:
     """A USD camera fitted to an image (module docstring).
 
@@ -266,6 +266,12 @@ class CameraModel:
     far: float
     width: int
     height: int
+
+    def same_as(self, other: CameraModel) -> bool:
+        return (np.array_equal(self.camera_to_world, other.camera_to_world)
+                and (self.tan_half_x, self.tan_half_y, self.offset_x, self.offset_y, self.near, self.far,
+                     self.width, self.height) == (other.tan_half_x, other.tan_half_y, other.offset_x, other.offset_y,
+                                                  other.near, other.far, other.width, other.height))
 
     @property
     def fov_x_deg(self) -> float:
@@ -908,7 +914,7 @@ class StageRenderer:
                 key = f"{source.key}.{name}"
                 params[key] = _buffer(params[key], value)
         camera = camera_model(stage, self.options.camera, self.options.width, self.options.height, time, cache)
-        if camera != self.camera:
+        if not camera.same_as(self.camera):
             params["sensor.to_world"] = self.mi.ScalarTransform4f(camera.camera_to_world @ _USD_TO_MITSUBA_CAMERA)
             params["sensor.x_fov"] = camera.fov_x_deg
             params["sensor.near_clip"] = camera.near

@@ -1,0 +1,325 @@
+"""pipeline.render.bridge: USD stage -> Mitsuba. Validity tests of issue 10 (camera projection
+within 0.5 px, colour of a known emitter, bit-identical images for a seed), blend shapes against
+UsdSkel, scene reuse, lights, materials (eyes: dielectric cornea), and one message per bad input.
+Renders are tiny (16-64 px, few spp)."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import pytest
+from PIL import Image
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, UsdSkel, Vt
+
+from pipeline.errors import RenderError
+from pipeline.model.rig import RigHead
+from pipeline.render import bridge, colour
+from pipeline.render.bridge import RenderOptions, StageRenderer, camera_projection, render_stage
+from pipeline.usd import rig_layer as rl
+from tests.render import scenes
+from tests.synthetic_faces import toy_expression_model
+
+#: Camera test limit (issue 10): the projected point and the rendered centroid agree to this (px).
+PROJECTION_LIMIT_PX = 0.5
+
+
+@pytest.fixture(scope="module", autouse=True)
+def variant():
+    return bridge.choose_variant()
+
+
+def _png(rgb, size=16) -> bytes:
+    buffer = io.BytesIO()
+    Image.fromarray(np.broadcast_to(np.asarray(rgb, np.uint8), (size, size, 3)).copy(), "RGB").save(buffer, "PNG")
+    return buffer.getvalue()
+
+
+# --------------------------------------------------------------------------- camera
+
+
+@pytest.mark.parametrize("width, height, aperture, offset, rotate", [
+    (64, 48, (36.0, 24.0), (0.0, 0.0), (0.0, 0.0, 0.0)),       # image narrower than the aperture
+    (48, 64, (24.0, 24.0), (1.5, -2.0), (-6.0, 9.0, 4.0)),     # taller image, shifted lens, turned camera
+])
+def test_a_known_point_renders_where_the_camera_model_projects_it(width, height, aperture, offset, rotate):
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(20.0, -10.0, 400.0), rotate=rotate, focal=50.0, aperture=aperture,
+                      offset=offset)
+    target = np.array([[38.0, 12.0, 5.0]])
+    glow = scenes.add_material(stage, "/Looks/Glow", diffuse=(0, 0, 0), emissive=(10.0, 10.0, 10.0))
+    points, faces, _ = scenes.uv_sphere(1.2, 16, 32)
+    scenes.add_mesh(stage, "/Marker", points, faces, material=glow, translate=tuple(target[0]))
+    projected = camera_projection(stage, None, width, height)(target)[0]
+    image = render_stage(stage, RenderOptions(width=width, height=height, spp=64))
+    y = image @ np.array([0.2126, 0.7152, 0.0722])
+    rows, cols = np.mgrid[0:height, 0:width] + 0.5
+    centroid = np.array([(y * cols).sum(), (y * rows).sum()]) / y.sum()
+    assert 4 < projected[0] < width - 4 and 4 < projected[1] < height - 4
+    assert np.linalg.norm(centroid - projected) < PROJECTION_LIMIT_PX, (centroid, projected)
+
+
+def test_camera_follows_usd_conventions():
+    """Looking down -Z, +Y up, +X to the right; expandAperture fits the wider image."""
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 100), focal=50, aperture=(36, 24))
+    project = camera_projection(stage, "/Camera", 60, 40)
+    (cx, cy), (rx, ry), (ux, uy) = project([[0, 0, 0], [10, 0, 0], [0, 10, 0]])
+    assert (cx, cy) == pytest.approx((30, 20)) and rx > cx and uy < cy
+    # 10 mm at 100 mm distance, focal 50 on a 36 mm aperture over 60 px: 10/100 * 50/18 * 30 px
+    assert rx - cx == pytest.approx(10 / 100 * 50 / 18 * 30)
+    model = bridge.camera_model(stage, None, 100, 100)            # square image: the vertical 24 mm is widened
+    assert model.tan_half_x == pytest.approx(18 / 50) and model.tan_half_y == pytest.approx(18 / 50)
+    assert np.isnan(project([[0, 0, 200]])).all()                 # behind the camera
+
+
+# --------------------------------------------------------------------------- colour
+
+
+def test_a_flat_emitter_renders_to_its_radiance_and_srgb_code(tmp_path):
+    """A RectLight filling the view: L = intensity * 2**exposure * color; the PNG code value is
+    round(255 * (1.055 L^(1/2.4) - 0.055)) (L > 0.0031308)."""
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 300), focal=50, aperture=(36, 36))
+    scenes.add_rect_light(stage, size=(1000, 1000), intensity=0.8, exposure=-1.0, colour=(0.25, 0.5, 1.0),
+                          translate=(0, 0, 0), rotate=(0, 180, 0))   # faces +Z, toward the camera
+    image = render_stage(stage, RenderOptions(width=16, height=16, spp=4))
+    expected = 0.8 * 2 ** -1.0 * np.array([0.25, 0.5, 1.0])          # (0.1, 0.2, 0.4)
+    assert np.allclose(image, expected, rtol=1e-6, atol=0)
+    colour.write_png(tmp_path / "flat.png", image)
+    code = np.asarray(Image.open(tmp_path / "flat.png"))
+    srgb = np.round(255 * (1.055 * expected ** (1 / 2.4) - 0.055))   # (89, 124, 170)
+    assert (code == srgb.astype(np.uint8)).all()
+    assert tuple(srgb) == (89.0, 124.0, 170.0)
+
+
+def test_normalize_divides_by_the_world_area_and_emissive_surfaces_emit():
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 300), focal=50, aperture=(36, 36))
+    light = scenes.add_rect_light(stage, size=(500, 400), intensity=2e5, normalize=True, translate=(0, 0, 0),
+                                  rotate=(0, 180, 0))
+    UsdGeom.XformCommonAPI(light).SetScale(Gf.Vec3f(2, 1, 1))
+    image = render_stage(stage, RenderOptions(width=8, height=8, spp=2))
+    assert np.allclose(image, 2e5 / (1000 * 400), rtol=1e-6)
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 300), focal=50, aperture=(36, 36))
+    glow = scenes.add_material(stage, "/Looks/Glow", diffuse=(0, 0, 0), emissive=(0.3, 0.6, 0.9))
+    points, faces, _ = scenes.quad(1000, 1000)
+    scenes.add_mesh(stage, "/Wall", points, faces, material=glow)
+    assert np.allclose(render_stage(stage, RenderOptions(width=8, height=8, spp=2)), (0.3, 0.6, 0.9), rtol=1e-6)
+
+
+def test_dome_light_constant_and_environment_map_orientation(tmp_path):
+    """A latlong EXR (OpenEXR's convention: the left half of the image is the +X hemisphere) seen
+    through a camera turned toward +X shows the left half's colour, times intensity * colour."""
+    env = np.zeros((16, 32, 3), np.float32)
+    env[:, :16] = (0.5, 0.0, 0.0)    # longitudes pi..0: +X side
+    env[:, 16:] = (0.0, 0.5, 0.0)    # -X side
+    colour.write_exr(tmp_path / "env.exr", env)
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 0), rotate=(0, -90, 0), focal=50, aperture=(10, 10))  # looks to +X
+    dome = UsdLux.DomeLight.Define(stage, "/Lights/Env")
+    dome.CreateTextureFileAttr(Sdf.AssetPath(str(tmp_path / "env.exr")))
+    dome.CreateIntensityAttr(2.0)
+    dome.CreateColorAttr(Gf.Vec3f(1.0, 1.0, 0.5))
+    image = render_stage(stage, RenderOptions(width=8, height=8, spp=4))
+    assert np.allclose(image[2:6, 2:6], (1.0, 0.0, 0.0), atol=1e-5)
+    stage = scenes.new_stage()
+    scenes.add_camera(stage)
+    UsdLux.DomeLight.Define(stage, "/Lights/Sky").CreateIntensityAttr(0.25)
+    assert np.allclose(render_stage(stage, RenderOptions(width=8, height=8, spp=2)), 0.25, rtol=1e-6)
+
+
+def test_distant_and_sphere_light_conversions():
+    import mitsuba as mi
+
+    stage = scenes.new_stage()
+    sun = UsdLux.DistantLight.Define(stage, "/Sun")
+    sun.CreateIntensityAttr(1000.0)
+    sun.CreateAngleAttr(2.0)
+    UsdGeom.XformCommonAPI(sun).SetRotate(Gf.Vec3f(-90, 0, 0))        # -Z turned to point down (-Y)
+    bulb = UsdLux.SphereLight.Define(stage, "/Bulb")
+    bulb.CreateRadiusAttr(5.0)
+    bulb.CreateIntensityAttr(3.0)
+    bulb.CreateNormalizeAttr(True)
+    lights = bridge._light_dicts(mi, stage, Usd.TimeCode.Default(), UsdGeom.XformCache())
+    sun_dict, bulb_dict = lights["light_0"], lights["light_1"]
+    assert sun_dict["type"] == "directional"
+    assert np.allclose(sun_dict["direction"], (0, -1, 0), atol=1e-9)
+    solid_angle = 2 * math.pi * (1 - math.cos(math.radians(1.0)))
+    assert np.allclose(sun_dict["irradiance"]["value"], 1000.0 * solid_angle)
+    assert bulb_dict["type"] == "sphere" and bulb_dict["radius"] == pytest.approx(5.0)
+    assert np.allclose(bulb_dict["emitter"]["radiance"]["value"], 3.0 / (4 * math.pi * 25))
+
+
+# --------------------------------------------------------------------------- rigs
+
+
+@pytest.fixture(scope="module")
+def toy_rig(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    texture = (rng.uniform(0.3, 0.9, (32, 32, 3)) * 255).astype(np.uint8)
+    buffer = io.BytesIO()
+    Image.fromarray(texture, "RGB").save(buffer, "PNG")
+    head = RigHead.from_expression_model(toy_expression_model())
+    animation = {0: {}, 1: {"AU12_L": 0.5}, 2: {"AU12_L": 1.0, "AU26": 0.75}}
+    return rl.write_rig_layer(tmp_path_factory.mktemp("toy") / "rig.usda", head, buffer.getvalue(), animation, fps=24)
+
+
+def _rig_stage(rig_path) -> Usd.Stage:
+    stage = scenes.new_stage()
+    face = stage.DefinePrim("/Face")
+    face.GetReferences().AddReference(str(rig_path))
+    scenes.add_camera(stage, translate=(0, 0, 400), focal=50, aperture=(36, 36))
+    scenes.add_rect_light(stage, size=(300, 300), intensity=4.0, translate=(-200, 150, 300), rotate=(-20, -30, 0))
+    UsdLux.DomeLight.Define(stage, "/Lights/Fill").CreateIntensityAttr(0.3)
+    return stage
+
+
+def _usdskel_points(stage, head_path, time):
+    cache = UsdSkel.Cache()
+    cache.Populate(UsdSkel.Root(stage.GetPrimAtPath("/Face")), Usd.PrimDefaultPredicate)
+    head = stage.GetPrimAtPath(head_path)
+    skinning = cache.GetSkinningQuery(head)
+    skel = cache.GetSkelQuery(UsdSkel.BindingAPI(head).GetInheritedSkeleton())
+    weights = skinning.GetBlendShapeMapper().Remap(skel.GetAnimQuery().ComputeBlendShapeWeights(Usd.TimeCode(time)))
+    query = UsdSkel.BlendShapeQuery(UsdSkel.BindingAPI(head))
+    points = UsdGeom.Mesh(head).GetPointsAttr().Get(time)
+    assert query.ComputeDeformedPoints(*query.ComputeSubShapeWeights(weights), query.ComputeBlendShapePointIndices(),
+                                       query.ComputeSubShapePointOffsets(), points)
+    return np.array(points, np.float64)
+
+
+def test_blend_shapes_match_usdskel_and_update_matches_a_fresh_build(toy_rig):
+    stage = _rig_stage(toy_rig)
+    options = RenderOptions(width=24, height=24, spp=4)
+    renderer = StageRenderer(stage, options, Usd.TimeCode(0))
+    (source,) = renderer.sources
+    assert source.path == "/Face/Head" and source.shapes is not None and source.uv is not None
+    for t in (0.0, 1.0, 2.0):
+        ours = bridge.posed_points(stage, source, Usd.TimeCode(t), UsdGeom.XformCache(t))
+        assert np.abs(ours - _usdskel_points(stage, "/Face/Head", t)).max() < 1e-4, t
+    moved = bridge.posed_points(stage, source, Usd.TimeCode(2), UsdGeom.XformCache(2))
+    assert np.abs(moved - bridge.posed_points(stage, source, Usd.TimeCode(0), UsdGeom.XformCache(0))).max() > 5
+    scene = renderer.scene
+    renderer.update(stage, Usd.TimeCode(2))
+    assert renderer.scene is scene                                   # reused, not rebuilt
+    updated = renderer.render()
+    fresh = StageRenderer(stage, options, Usd.TimeCode(2)).render()
+    assert np.allclose(updated, fresh, atol=1e-6)
+
+
+def test_same_stage_options_and_seed_give_bit_identical_images(toy_rig):
+    stage = _rig_stage(toy_rig)
+    options = RenderOptions(width=32, height=32, spp=8, seed=5)
+    first = StageRenderer(stage, options, Usd.TimeCode(1)).render()
+    renderer = StageRenderer(stage, options, Usd.TimeCode(1))
+    second = renderer.render()
+    assert first.tobytes() == second.tobytes()
+    assert renderer.render().tobytes() == first.tobytes()
+    assert renderer.render(seed=6).tobytes() != first.tobytes()
+    assert first.mean() > 0.01
+
+
+def test_textured_default_rig_head_renders_lit_and_framed(anny, tmp_path):
+    """The default generic model's head (face-varying UVs split at the seams) through write_rig_layer."""
+    from pipeline.assets.expression import load_expression_model
+
+    head = RigHead.from_expression_model(load_expression_model(None))
+    rig = rl.write_rig_layer(tmp_path / "rig.usdc", head, _png((200, 150, 120)))
+    stage = _rig_stage(rig)
+    renderer = StageRenderer(stage, RenderOptions(width=32, height=32, spp=4))
+    (source,) = renderer.sources
+    assert len(source.split) > head.n_vertices                      # split at the UV seams
+    image = renderer.render()
+    centre, corner = image[12:20, 12:20].mean((0, 1)), image[:3, :3].mean((0, 1))
+    assert centre[0] > centre[2] and abs(centre - corner).max() > 0.02   # a skin-coloured face in the middle
+
+
+# --------------------------------------------------------------------------- eyes / materials
+
+
+def _eye_stage(tmp_path) -> Usd.Stage:
+    """The contracts' eye prims: /Rig/Eyes/Eye_L/{Sclera, Iris, Cornea}, a blue iris texture."""
+    iris_png = tmp_path / "iris.png"
+    iris_png.write_bytes(_png((40, 90, 220)))
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 80), focal=50, aperture=(24, 24))
+    UsdLux.DomeLight.Define(stage, "/Lights/Sky").CreateIntensityAttr(1.0)
+    eye = UsdGeom.Xform.Define(stage, "/Rig/Eyes/Eye_L")
+    eye.AddTranslateOp().Set(Gf.Vec3d(0, 0, 0))
+    sclera = scenes.add_material(stage, "/Rig/Looks/Sclera", diffuse=(0.8, 0.8, 0.78), roughness=0.3)
+    iris = scenes.add_material(stage, "/Rig/Looks/Iris_L", texture=iris_png)
+    cornea = scenes.add_material(stage, "/Rig/Looks/Cornea", opacity=0.0, ior=1.376, roughness=0.0)
+    points, faces, uv = scenes.uv_sphere(12.0, 16, 32)
+    scenes.add_mesh(stage, "/Rig/Eyes/Eye_L/Sclera", points, faces, uv, material=sclera)
+    disc, disc_faces, disc_uv = scenes.quad(11.0, 11.0, z=12.2)
+    scenes.add_mesh(stage, "/Rig/Eyes/Eye_L/Iris", disc, disc_faces, disc_uv, material=iris)
+    cap, cap_faces, _ = scenes.uv_sphere(7.8, 8, 16, centre=(0, 0, 7.0))
+    scenes.add_mesh(stage, "/Rig/Eyes/Eye_L/Cornea", cap, cap_faces, material=cornea)
+    return stage
+
+
+def test_eye_prims_render_with_a_dielectric_cornea_and_a_textured_iris(tmp_path):
+    renderer = StageRenderer(_eye_stage(tmp_path), RenderOptions(width=24, height=24, spp=16))
+    by_path = {s.path: s for s in renderer.sources}
+    assert by_path["/Rig/Eyes/Eye_L/Cornea"].material.is_dielectric
+    assert by_path["/Rig/Eyes/Eye_L/Cornea"].material.ior == pytest.approx(1.376)
+    kinds = {shape.id(): shape.bsdf().class_name() for shape in renderer.scene.shapes()}
+    assert kinds[by_path["/Rig/Eyes/Eye_L/Cornea"].key] == "SmoothDielectric"
+    assert isinstance(by_path["/Rig/Eyes/Eye_L/Iris"].material.diffuse, bridge.TextureRef)
+    image = renderer.render()
+    centre = image[10:14, 10:14].mean((0, 1))
+    assert centre[2] > 1.5 * centre[0]                                # the blue iris seen through the cornea
+
+
+def test_texture_srgb_decoding_and_raw(tmp_path):
+    path = tmp_path / "t.png"
+    path.write_bytes(_png((128, 64, 255), size=4))
+    decoded = bridge.load_texture(str(path), "sRGB")
+    assert np.allclose(decoded[0, 0], colour.srgb_decode(np.array([128, 64, 255]) / 255.0), atol=1e-7)
+    assert np.allclose(bridge.load_texture(str(path), "raw")[0, 0], np.array([128, 64, 255]) / 255.0, atol=1e-7)
+
+
+# --------------------------------------------------------------------------- variant and bad input
+
+
+def test_choose_variant_prefers_a_jit_variant_and_names_bad_requests():
+    assert bridge.choose_variant() in ("cuda_ad_rgb", "llvm_ad_rgb", "scalar_rgb")
+    assert bridge.choose_variant("scalar_rgb") == "scalar_rgb"
+    with pytest.raises(RenderError, match="Mitsuba variant 'llvm_ad_rgbx' is not built"):
+        bridge.choose_variant("llvm_ad_rgbx")
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"spp": 0}, "render spp must be a positive integer, got 0"),
+    ({"width": -4}, "render width must be a positive integer, got -4"),
+    ({"quality": "best"}, "render quality must be one of preview, photoreal, got 'best'"),
+    ({"skin": "skin9"}, "unknown skin medium 'skin9'"),
+])
+def test_bad_options(kwargs, message):
+    with pytest.raises(RenderError, match=message):
+        RenderOptions(**kwargs)
+
+
+def test_unsupported_light_missing_environment_and_no_camera(tmp_path):
+    stage = scenes.new_stage()
+    scenes.add_camera(stage)
+    UsdLux.CylinderLight.Define(stage, "/Lights/Tube")
+    with pytest.raises(RenderError, match="light /Lights/Tube is a CylinderLight"):
+        StageRenderer(stage, RenderOptions(width=8, height=8, spp=1))
+    stage = scenes.new_stage()
+    scenes.add_camera(stage)
+    UsdLux.DomeLight.Define(stage, "/Lights/Env").CreateTextureFileAttr(Sdf.AssetPath(str(tmp_path / "nope.exr")))
+    with pytest.raises(RenderError, match=r"DomeLight /Lights/Env: environment map .*nope.exr' does not resolve"):
+        StageRenderer(stage, RenderOptions(width=8, height=8, spp=1))
+    broken = tmp_path / "broken.exr"
+    broken.write_bytes(b"not an exr")
+    stage.GetPrimAtPath("/Lights/Env").GetAttribute("inputs:texture:file").Set(Sdf.AssetPath(str(broken)))
+    with pytest.raises(RenderError, match="unreadable environment map"):
+        StageRenderer(stage, RenderOptions(width=8, height=8, spp=1))
+    with pytest.raises(RenderError, match="the stage has no UsdGeom.Camera"):
+        StageRenderer(scenes.new_stage(), RenderOptions(width=8, height=8, spp=1))
+    with pytest.raises(RenderError, match="camera /Nope is not a UsdGeom.Camera"):
+        camera_projection(stage, "/Nope", 8, 8)
