@@ -1,5 +1,5 @@
-"""Command line: ``facestim demo | cohort | build | scan | normalize | resample | pca | fit | face | rig | figures |
-expression``.
+"""Command line: ``facestim demo | cohort | build | scan | normalize | resample | pca | fit | face | rig | render |
+figures | expression``.
 
 Thin: parses, calls library functions, maps errors to exit codes (2: bad input or data, with one
 line naming the file and the problem). Stage options, their defaults and help come from each
@@ -202,17 +202,61 @@ def cmd_build(args) -> int:
 
 def cmd_demo(args) -> int:
     from pipeline.project import Project
+    from pipeline.render.design import DEMO_DESIGN
     from pipeline.render.figures import write_figures
 
-    start = time.perf_counter()
+    split = {}
+    start = last = time.perf_counter()
+
+    def lap(name):
+        nonlocal last
+        now = time.perf_counter()
+        split[name] = now - last
+        last = now
+
     args.out = args.scans = Project(args.project).demo_scans_dir
     cmd_cohort(args)
+    lap("cohort")
     cmd_build(args)
+    lap("build")
     project = _project(args)
     written = write_figures(project.root, project.figures_dir)
     log.info("wrote %d figures to %s", len(written), project.figures_dir)
-    demo_rigs(project)
-    log.info("demo finished in %.1f s: project %s", time.perf_counter() - start, project.root)
+    lap("figures")
+    rigs = demo_rigs(project)
+    lap("rigs")
+    if rigs:
+        report = render_with_progress(DEMO_DESIGN, project, args.jobs, None, args.force, args.quiet)
+        log.info("%s", report.summary())
+        lap("renders")
+    log.info("demo finished in %.1f s (%s): project %s", time.perf_counter() - start,
+             ", ".join(f"{k} {v:.1f} s" for k, v in split.items()), project.root)
+    return 0
+
+
+def render_with_progress(design_path, project, jobs: int, scheduler, force: bool, quiet: bool):
+    """Render a design file (:func:`pipeline.render.batch.render_design`) with a progress bar over
+    the images it has to render."""
+    from contextlib import ExitStack
+
+    from pipeline.render.batch import render_design
+    from pipeline.render.design import load_design
+
+    design = load_design(design_path)
+    with ExitStack() as stack:
+        advance = []
+
+        def on_plan(plan):
+            advance.append(stack.enter_context(progress_bar(f"render {design.name}", len(plan.todo), quiet)))
+
+        return render_design(design, project, jobs=jobs, scheduler=scheduler, force=force, on_plan=on_plan,
+                             progress=lambda stem: advance[0](stem))
+
+
+def cmd_render(args) -> int:
+    """``facestim render``: a design's images into renders/<design>/ (:mod:`pipeline.render.batch`)."""
+    report = render_with_progress(args.design, _project(args), args.jobs, args.scheduler, args.force, args.quiet)
+    print(report.summary())
     return 0
 
 
@@ -356,6 +400,16 @@ def _add_expression_parser(sub) -> None:
 # ============================================================================ parser
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     stages = _stage_modules()
     parser = argparse.ArgumentParser(prog="facestim", description=__doc__.splitlines()[0])
@@ -372,8 +426,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="run the pipeline on the built-in CC0 default cohort",
                           description="Generate the default cohort (30 young Asian women, 30 men), scan "
                                       "it with the virtual range finder, build the morphable model "
-                                      "(scan -> normalize -> resample -> pca) and write its figures.")
+                                      "(scan -> normalize -> resample -> pca), write its figures, rig the "
+                                      "average female and male faces and render the demo design (2 faces x "
+                                      "7 expressions x 3 gaze directions x 2 views) into renders/demo/.")
     demo.add_argument("--project", default=DEFAULT_PROJECT, help=f"project directory (default ./{DEFAULT_PROJECT})")
+    demo.add_argument("--jobs", type=_positive_int, default=1, metavar="N",
+                      help="render processes (default 1: Mitsuba's LLVM backend already uses every core)")
     _add_cohort_options(demo)
     with_build_options(demo)
     demo.set_defaults(func=cmd_demo)
@@ -448,6 +506,22 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="rewrite even when rig.usdc is up to date")
     add_config_options(r, rig.Config)
     r.set_defaults(func=cmd_rig)
+
+    rd = sub.add_parser("render", help="render a design file into renders/<design>/ (images, manifest.csv)",
+                        description="Render every image of a TOML design (identities x expressions x gaze x pose "
+                                    "x view x lighting; format in pipeline/render/design.py) from the project's "
+                                    "rigs into <project>/renders/<design>/: EXR and/or PNG per image, "
+                                    "manifest.csv (PsychoPy conditions file), contact_sheet.png. Images whose "
+                                    "recipe is unchanged are kept.")
+    rd.add_argument("design", help="design file (.toml)")
+    rd.add_argument("--project", required=True, help="project directory (its faces/<name>/rig.usdc)")
+    rd.add_argument("--jobs", type=_positive_int, default=1, metavar="N",
+                    help="local render processes (default 1: Mitsuba's LLVM backend already uses every core)")
+    rd.add_argument("--scheduler", metavar="ADDR",
+                    help="Dask distributed scheduler address (tcp://host:port) to render on instead; its "
+                         "workers must see the project folder (pip install 'facestim[dask]')")
+    rd.add_argument("--force", action="store_true", help="render every image again")
+    rd.set_defaults(func=cmd_render)
 
     g = sub.add_parser("figures", help="write PNG figures of the model (scree plot, components, averages)",
                        description="Render the model's figures with the built-in software rasteriser.")
