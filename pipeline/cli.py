@@ -202,7 +202,6 @@ def cmd_build(args) -> int:
 
 def cmd_demo(args) -> int:
     from pipeline.project import Project
-    from pipeline.render.design import DEMO_DESIGN
     from pipeline.render.figures import write_figures
 
     split = {}
@@ -226,7 +225,9 @@ def cmd_demo(args) -> int:
     rigs = demo_rigs(project)
     lap("rigs")
     if rigs:
-        report = render_with_progress(DEMO_DESIGN, project, args.jobs, None, args.force, args.quiet)
+        from pipeline.render.batch import demo_design
+
+        report = render_with_progress(demo_design(project), project, args.jobs, None, args.force, args.quiet)
         log.info("%s", report.summary())
         lap("renders")
     log.info("demo finished in %.1f s (%s): project %s", time.perf_counter() - start,
@@ -234,15 +235,15 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def render_with_progress(design_path, project, jobs: int, scheduler, force: bool, quiet: bool):
-    """Render a design file (:func:`pipeline.render.batch.render_design`) with a progress bar over
-    the images it has to render."""
+def render_with_progress(design, project, jobs: int, scheduler, force: bool, quiet: bool):
+    """Render a design (or design file) with :func:`pipeline.render.batch.render_design` and a
+    progress bar over the images it has to render."""
     from contextlib import ExitStack
 
     from pipeline.render.batch import render_design
-    from pipeline.render.design import load_design
+    from pipeline.render.design import Design, load_design
 
-    design = load_design(design_path)
+    design = design if isinstance(design, Design) else load_design(design)
     with ExitStack() as stack:
         advance = []
 

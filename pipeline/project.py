@@ -8,9 +8,9 @@
     <project>/model.usdc                      pca stage: the morphable model
     <project>/fit.usdc                        fit stage: generic model fitted through a sample face
     <project>/faces/<name>/face.usdc          synthesised faces (facestim face)
-    <project>/faces/<name>/rig.usdc           rig stage (planned): head, AU blendshapes, eyes
-    <project>/stimuli/<design>/stimulus.usda  stimulus designs (planned)
-    <project>/renders/<design>/               rendered images + manifest.csv (planned)
+    <project>/faces/<name>/rig.usdc           rig stage: head, AU blendshapes, eyes
+    <project>/stimuli/<design>/stimulus.usda  a design's stimulus stage (pipeline.usd.stimulus_layer)
+    <project>/renders/<design>/               rendered images, manifest.csv, contact_sheet.png
     <project>/figures/                        figures of the model (facestim figures, demo)
     <project>/scans/                          the demo's virtual scans (a scans folder)
 

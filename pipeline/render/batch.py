@@ -498,6 +498,24 @@ def _equalise(plan_: Plan, done: dict[str, dict]) -> None:
 # ============================================================================ the batch
 
 
+def demo_design(project: Project | str | os.PathLike) -> Design:
+    """The shipped demo design (:data:`pipeline.render.design.DEMO_DESIGN`); when the project's
+    rigs have no eyes (rigs made before the eye rig), without its gaze factor, with a warning."""
+    from dataclasses import replace as replace_fields
+
+    from pipeline.render.design import DEMO_DESIGN, NO_GAZE, Gaze, load_design
+    from pipeline.usd.stimulus_layer import inspect_rigs
+
+    design = load_design(DEMO_DESIGN)
+    project = project if isinstance(project, Project) else Project(project)
+    rigs = inspect_rigs({i: project.rig_layer(i) for i in design.identities}, design.path)
+    if not rigs.eyes:
+        log.warning("the demo rigs have no eyes: rendering the demo without its gaze factor (%d images, not %d)",
+                    len(design.rows()) // len(design.gaze), len(design.rows()))
+        design = replace_fields(design, gaze={NO_GAZE: Gaze(NO_GAZE)})
+    return design
+
+
 def render_design(design: Design, project: Project | str | os.PathLike, *, jobs: int = 1, scheduler=None,
                   force: bool = False, progress: Callable[[str], None] | None = None,
                   on_plan: Callable[[Plan], None] | None = None) -> BatchReport:
