@@ -59,9 +59,9 @@ Conventions (stated once, used by every public function here and by :mod:`pipeli
 
 from __future__ import annotations
 
-import logging
 import math
 import os
+import warnings
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
@@ -70,8 +70,6 @@ import numpy as np
 from pipeline.errors import InputError
 from pipeline.geometry.mesh import srgb_to_linear
 
-log = logging.getLogger(__name__)
-
 
 class EyeError(InputError):
     """Eye anatomy or eye-model arguments that cannot be used (one line naming the value)."""
@@ -79,6 +77,22 @@ class EyeError(InputError):
 
 class IrisImageError(EyeError):
     """An iris image that is unreadable, not square or not RGB (one line naming the file)."""
+
+
+class EyeWarning(UserWarning):
+    """An eye size was clamped to an anthropometric limit (the message names the limit)."""
+
+
+def finite_fields(instance, error: type[Exception], what: str, skip: tuple[str, ...] = ()) -> None:
+    """Check that every dataclass field of a frozen ``instance`` (except ``skip``) is a finite real
+    number and store it as a float; ``error(f"{what} {name} = {value!r} is not a finite number")``."""
+    for f in fields(instance):
+        if f.name in skip:
+            continue
+        value = getattr(instance, f.name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise error(f"{what} {f.name} = {value!r} is not a finite number")
+        object.__setattr__(instance, f.name, float(value))
 
 
 # ============================================================================ anatomy
@@ -153,11 +167,7 @@ class EyeAnatomy:
     iris_cone_mm: float = 0.0
 
     def __post_init__(self):
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise EyeError(f"eye anatomy {f.name} = {value!r} is not a finite number")
-            object.__setattr__(self, f.name, float(value))
+        finite_fields(self, EyeError, "eye anatomy")
         positive = ("sclera_diameter_mm", "cornea_radius_mm", "iris_diameter_mm", "apex_to_rotation_centre_mm",
                     "limbus_width_mm", "chamber_back_mm")
         for name in positive:
@@ -242,14 +252,12 @@ class EyeAnatomy:
                   (IRIS_DIAMETER_LIMITS_MM, self.iris_diameter_mm, "iris diameter")]
         f = float(factor)
         for (lo, hi), size, what in bounds:
-            if f * size < lo - 1e-12:
-                log.warning("eye scale %.4g would make the %s %.2f mm, below the anthropometric limit %g mm; "
-                            "clamped to %.4g", factor, what, f * size, lo, lo / size)
-                f = lo / size
-            elif f * size > hi + 1e-12:
-                log.warning("eye scale %.4g would make the %s %.2f mm, above the anthropometric limit %g mm; "
-                            "clamped to %.4g", factor, what, f * size, hi, hi / size)
-                f = hi / size
+            limit = lo if f * size < lo - 1e-12 else hi if f * size > hi + 1e-12 else None
+            if limit is not None:
+                warnings.warn(f"eye scale {f:.4g} would make the {what} {f * size:.2f} mm, "
+                              f"{'below' if limit == lo else 'above'} the anthropometric limit {limit:g} mm; "
+                              f"clamped to {limit / size:.4g}", EyeWarning, stacklevel=2)
+                f = limit / size
         for (lo, hi), size, what in bounds:
             if not lo - 1e-9 <= f * size <= hi + 1e-9:
                 raise EyeError(f"no eye scale keeps both the sclera and the iris within their anthropometric "

@@ -57,7 +57,7 @@ from fractions import Fraction
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.model.eye import KAPPA_DEG
+from pipeline.model.eye import KAPPA_DEG, finite_fields
 from pipeline.model.facs import ExpressionError, frame_times, parse_au, parse_fps, parse_token, token_of
 
 SIDES = ("L", "R")
@@ -159,24 +159,20 @@ class GazeRules:
     lid_up_full_deg: float = 17.5
 
     def __post_init__(self):
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name in ("listing", "clamp"):
-                if not isinstance(value, bool):
-                    raise GazeError(f"gaze rule {f.name} = {value!r} must be true or false")
-            elif f.name in ("lid_down_token", "lid_up_token"):
-                try:
-                    token = parse_au(value)
-                except ExpressionError as exc:
-                    raise GazeError(f"gaze rule {f.name}: {exc}") from None
-                if parse_token(token)[1] is not None:
-                    raise GazeError(f"gaze rule {f.name} = {value!r} must name an AU without a side "
-                                    "(the sides are per eye)")
-                object.__setattr__(self, f.name, token)
-            else:
-                if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                    raise GazeError(f"gaze rule {f.name} = {value!r} is not a finite number")
-                object.__setattr__(self, f.name, float(value))
+        flags, tokens = ("listing", "clamp"), ("lid_down_token", "lid_up_token")
+        finite_fields(self, GazeError, "gaze rule", skip=flags + tokens)
+        for name in flags:
+            if not isinstance(getattr(self, name), bool):
+                raise GazeError(f"gaze rule {name} = {getattr(self, name)!r} must be true or false")
+        for name in tokens:
+            value = getattr(self, name)
+            try:
+                token = parse_au(value)
+            except ExpressionError as exc:
+                raise GazeError(f"gaze rule {name}: {exc}") from None
+            if parse_token(token)[1] is not None:
+                raise GazeError(f"gaze rule {name} = {value!r} must name an AU without a side (the sides are per eye)")
+            object.__setattr__(self, name, token)
         if not 0 <= self.kappa_deg <= 15 or abs(self.kappa_vertical_deg) > 15:
             raise GazeError(f"kappa {self.kappa_deg:g} deg / vertical {self.kappa_vertical_deg:g} deg must be "
                             "within 0-15 / +-15 deg")
@@ -525,10 +521,10 @@ class MainSequence:
     accel_share: float = 0.4
 
     def __post_init__(self):
+        finite_fields(self, GazeError, "main sequence")
         for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise GazeError(f"main sequence {f.name} = {value!r} must be a finite number > 0")
+            if getattr(self, f.name) <= 0:
+                raise GazeError(f"main sequence {f.name} = {getattr(self, f.name):g} must be > 0")
         if self.accel_share >= 1:
             raise GazeError(f"main sequence accel_share {self.accel_share:g} must be below 1")
 
