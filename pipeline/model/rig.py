@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
@@ -391,3 +391,28 @@ def transfer_offsets(offsets: Mapping[str, np.ndarray], gradients: np.ndarray,
     full = gradients @ lin
     return {token: np.einsum("nab,nb->na", full, np.asarray(d, np.float64)).astype(np.float32)
             for token, d in offsets.items()}
+
+
+def remove_vertices(head: RigHead, remove: np.ndarray) -> tuple[RigHead, np.ndarray]:
+    """The head without the vertices under the (n,) bool mask ``remove`` and every triangle that
+    uses one (e.g. the generic model's eyeball helpers, region ``eyes``, before the anatomical
+    eyes go in): vertices, AU offsets and faces reindexed, UVs no triangle uses any more dropped.
+    Returns (the new head, (n,) int64 old -> new vertex id, -1 for a removed vertex). RigError
+    when the mask has the wrong length or nothing would be left."""
+    remove = np.asarray(remove, bool)
+    n = head.n_vertices
+    if remove.shape != (n,):
+        raise RigError(f"the vertex mask has shape {remove.shape} for the head's {n} vertices")
+    keep_faces = ~remove[head.faces].any(axis=1)
+    if not keep_faces.any():
+        raise RigError("removing these vertices leaves no triangle")
+    new_id = np.full(n, -1, np.int64)
+    new_id[~remove] = np.arange(int((~remove).sum()))
+    faces = new_id[head.faces[keep_faces]]
+    uv, uv_faces = head.uv, head.uv_faces
+    if uv is not None:
+        used, local = np.unique(uv_faces[keep_faces], return_inverse=True)
+        uv, uv_faces = uv[used], local.reshape(-1, 3).astype(np.int64)
+    keep = ~remove
+    return replace(head, vertices=head.vertices[keep], faces=faces, aus={k: v[keep] for k, v in head.aus.items()},
+                   uv=uv, uv_faces=uv_faces), new_id

@@ -1,0 +1,476 @@
+"""The eyes in a rig's sockets (issue 9 items 2 and 3), pure numpy: where each eyeball goes, how
+big it is, and the lids made to clear it over the supported gaze range.
+
+Conventions (those of :mod:`pipeline.model.expression`): the head frame, mm, +x the subject's
+left, +y up, +z out of the face; side ``'L'`` is the eye at +x. The eye's own frame (the eye
+meshes of :func:`pipeline.model.eye.eye_meshes`): origin = the rotation centre, +z = the optical
+axis; in primary position (the identity rotation) the optical axis is the head's +z.
+
+**Placement** (:func:`place_eyes`), per eye, from the rig head *before* the generic model's eyeball
+helpers are removed and from its eye landmarks:
+
+* the helper sphere: a least-squares sphere through the helper's vertices (the fit moves them
+  rigidly up to scale, so the residual is ~0.005 mm): centre ``c_h`` and radius ``r_h``;
+* size: ``anatomy.scaled(r_h / reference_radius)`` (``reference_radius`` = the generic model's own
+  helper radius, 14.95 mm for hm08: the face's socket relative to the generic one), which
+  :meth:`pipeline.model.eye.EyeAnatomy.scaled` clamps to anthropometric limits; the factor asked
+  for and the one applied are both reported;
+* rotation centre: x = the mean x of the inner and outer eye corners, y = the mean y of the upper
+  and lower lid points (the palpebral fissure's centre, so the cornea fills the opening); z such
+  that the corneal apex lies ``APEX_AHEAD_OF_LID_MARGIN_MM`` in front of the mean depth of the
+  upper and lower lid points, i.e. ``z = z_lids + 0.5 - apex_to_rotation_centre`` (on the generic
+  hm08 head this puts the apex within 0.02 mm of the helper sphere's front);
+* the interpupillary distance (between the rotation centres, which is the IPD at far fixation)
+  follows the face.
+
+**Eye openings** (:func:`conform_lids`): the hm08 lids tuck their inner edge *into* the helper
+sphere (the lid wraps round into the socket lining), so an anatomical eyeball intersects that
+inner edge. Every head vertex near the eye that, in any checked pose (gaze rotation x lid AU
+weights), lies closer to the rotation centre than the eyeball surface in its direction plus
+``clearance`` is pushed radially outward (from the rotation centre) in the *neutral* head by its
+worst deficit; the push is spread over the one-ring ``spread`` times (never shrinking below
+what a vertex itself needs), and the check is repeated until every pose clears (at most
+``max_rounds``). Pushing the neutral moves every pose by the same vector, so AU offsets stay as
+they are. The inner lid surface then lies against the eyeball: the lid margins sit on it.
+
+**Clearance** (:func:`eye_clearance`) is the radial gap: for a point ``p`` in the eye's frame,
+``|p| - rho(angle(p, +z))`` with ``rho`` the eyeball's radial profile
+(:class:`EyeProfile`: the largest radius of the sclera and cornea vertices per angle from the
+optical axis, made non-increasing away from the axis, so it bounds the meshes' surface from
+outside). A positive gap means the point is outside the sclera and the cornea. Edge midpoints of
+the head can be passed as points too (a chord between two outside vertices can dip inside).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.errors import InputError
+
+log = logging.getLogger(__name__)
+
+SIDES = ("L", "R")
+#: Corneal apex in front of the mean depth of the upper and lower lid landmarks, mm (calibrated
+#: on the generic hm08 head, where it reproduces the eyeball helper's front within 0.02 mm).
+APEX_AHEAD_OF_LID_MARGIN_MM = 0.5
+#: Default gap between a lid vertex and the eyeball, mm (covers the chord of a 2 mm lid edge over
+#: the cornea, ~0.07 mm, and float32 rounding).
+DEFAULT_CLEARANCE_MM = 0.2
+#: Extra push beyond a vertex's deficit, mm (so the next round does not chase 1e-6 mm deficits).
+PUSH_MARGIN_MM = 0.01
+#: Head vertices closer than this to a rotation centre (in the neutral head) are checked, mm.
+NEAR_EYE_MM = 20.0
+#: Profile resolution: angle bins from the optical axis.
+PROFILE_BINS = 181
+
+
+class EyePlacementError(InputError):
+    """The eyes cannot be placed in this head (one line; the caller adds the file)."""
+
+
+@dataclass(frozen=True)
+class SocketSphere:
+    """A least-squares sphere through one eyeball helper: centre (3,) float64 mm (head frame),
+    radius mm, residual_mm = the largest |distance - radius| of its vertices."""
+
+    centre: np.ndarray
+    radius: float
+    residual_mm: float
+
+
+def fit_sphere(points: np.ndarray) -> SocketSphere:
+    """The least-squares sphere (algebraic fit, |p|^2 = 2 c.p + k) through (n >= 4, 3) points."""
+    p = np.asarray(points, np.float64)
+    a = np.column_stack([2.0 * p, np.ones(len(p))])
+    x, *_ = np.linalg.lstsq(a, (p ** 2).sum(axis=1), rcond=None)
+    centre = x[:3]
+    radius = float(np.sqrt(x[3] + centre @ centre))
+    residual = float(np.abs(np.linalg.norm(p - centre, axis=1) - radius).max())
+    return SocketSphere(centre, radius, residual)
+
+
+def socket_spheres(vertices: np.ndarray, eye_mask: np.ndarray) -> dict[str, SocketSphere]:
+    """The two helper spheres of ``vertices`` (n, 3) mm under the (n,) bool ``eye_mask``: 'L' the
+    helper at +x (the subject's left), 'R' at -x. EyePlacementError when a side has < 4 vertices."""
+    v = np.asarray(vertices, np.float64)
+    mask = np.asarray(eye_mask, bool)
+    out = {}
+    for side, on_side in (("L", v[:, 0] > 0), ("R", v[:, 0] < 0)):
+        sel = mask & on_side
+        if sel.sum() < 4:
+            raise EyePlacementError(f"the eye region has {int(sel.sum())} vertices on the {side} side "
+                                    "(an eyeball helper needs at least 4)")
+        out[side] = fit_sphere(v[sel])
+    return out
+
+
+# --------------------------------------------------------------------------- the eyeball's outline
+
+
+@dataclass(frozen=True)
+class EyeProfile:
+    """The eyeball's radial outline about its rotation centre.
+
+    angles : (k,) float64 rad from the optical axis (0 .. pi, evenly spaced)
+    radius : (k,) float64 mm, non-increasing: the largest radius of the sclera and cornea at that
+        angle or any larger one (so ``radius_at`` bounds the surface from outside)
+    """
+
+    angles: np.ndarray
+    radius: np.ndarray
+
+    @classmethod
+    def from_meshes(cls, meshes: Mapping[str, object], parts: Sequence[str] = ("sclera", "cornea"),
+                    bins: int = PROFILE_BINS) -> EyeProfile:
+        """From :func:`pipeline.model.eye.eye_meshes` (eye-local frame): the vertices of ``parts``
+        binned by angle from +z, the maximum radius per bin, then the running maximum from the
+        back to the front (empty bins take their neighbour's value)."""
+        points = np.concatenate([np.asarray(meshes[p].vertices, np.float64) for p in parts])
+        r = np.linalg.norm(points, axis=1)
+        keep = r > 0
+        alpha = np.arccos(np.clip(points[keep, 2] / r[keep], -1.0, 1.0))
+        angles = np.linspace(0.0, np.pi, bins)
+        index = np.clip(np.rint(alpha / np.pi * (bins - 1)).astype(int), 0, bins - 1)
+        radius = np.zeros(bins)
+        np.maximum.at(radius, index, r[keep])
+        # a bin with no vertex borrows its neighbour's value (both sides, conservative)
+        radius = np.maximum(radius, np.maximum(np.r_[radius[1:], 0.0], np.r_[0.0, radius[:-1]]))
+        radius = np.maximum.accumulate(radius[::-1])[::-1]
+        return cls(angles, radius)
+
+    def radius_at(self, alpha: np.ndarray) -> np.ndarray:
+        """(...,) mm outline radius at angles ``alpha`` (rad from the optical axis)."""
+        return np.interp(alpha, self.angles, self.radius)
+
+    @property
+    def apex_mm(self) -> float:
+        return float(self.radius[0])
+
+
+def rotate(quaternions: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """Rotate (3,) or (n, 3) ``vectors`` by (4,) or (r, 4) unit quaternions (w, x, y, z):
+    (r, n, 3) (or the broadcast shape), float64."""
+    q = np.asarray(quaternions, np.float64)
+    v = np.asarray(vectors, np.float64)
+    w, u = q[..., :1], q[..., 1:]
+    if q.ndim == 2 and v.ndim == 2:
+        w, u, v = w[:, None], u[:, None], v[None]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def eye_clearance(points: np.ndarray, centre: np.ndarray, profile: EyeProfile,
+                  quaternion: np.ndarray | None = None) -> np.ndarray:
+    """(n,) float64 mm radial gap of head-frame ``points`` (n, 3) from an eyeball at ``centre``
+    (3,) rotated by ``quaternion`` (4,) w, x, y, z (None: primary position): positive outside
+    the sclera and cornea (module docstring)."""
+    d = np.asarray(points, np.float64) - np.asarray(centre, np.float64)
+    axis = np.array([0.0, 0.0, 1.0]) if quaternion is None else rotate(quaternion, [0.0, 0.0, 1.0])
+    r = np.linalg.norm(d, axis=1)
+    cos = np.divide(d @ axis, r, out=np.ones_like(r), where=r > 0)
+    return r - profile.radius_at(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+# --------------------------------------------------------------------------- placement
+
+
+@dataclass(frozen=True)
+class EyePlacement:
+    """Where the eyes of one rig go (module docstring).
+
+    centres : side -> (3,) float64 mm rotation centre, head frame
+    anatomy : side -> the scaled EyeAnatomy (pipeline.model.eye)
+    scale_requested : side -> r_h / reference_radius; scale_applied : side -> the factor of
+        ``anatomy`` (after the anthropometric clamp)
+    sockets : side -> the helper's SocketSphere
+    fissure : side -> (2,) float64 mm (x, y) of the palpebral fissure's centre (mean x of the eye
+        corners, mean y of the upper and lower lid points), for the report
+    """
+
+    centres: dict[str, np.ndarray]
+    anatomy: dict[str, object]
+    scale_requested: dict[str, float]
+    scale_applied: dict[str, float]
+    sockets: dict[str, SocketSphere]
+    fissure: dict[str, np.ndarray]
+
+    def fissure_offset_mm(self, side: str) -> np.ndarray:
+        """(2,) mm: the fissure centre minus the rotation centre in x and y."""
+        return self.fissure[side] - self.centres[side][:2]
+
+    @property
+    def interpupillary_mm(self) -> float:
+        """Distance between the rotation centres, mm (the IPD at far fixation)."""
+        return float(np.linalg.norm(self.centres["L"] - self.centres["R"]))
+
+    @property
+    def cyclopean(self) -> np.ndarray:
+        """(3,) float64 mm: the midpoint of the rotation centres (origin of gaze angles)."""
+        return 0.5 * (self.centres["L"] + self.centres["R"])
+
+
+def _landmark(landmarks: Mapping[str, np.ndarray], name: str) -> np.ndarray:
+    if name not in landmarks:
+        raise EyePlacementError(f"the head has no {name!r} landmark (eye placement needs the eye corners and "
+                                "the upper and lower lid points)")
+    return np.asarray(landmarks[name], np.float64)
+
+
+def place_eyes(vertices: np.ndarray, eye_mask: np.ndarray, landmarks: Mapping[str, np.ndarray], anatomy,
+               reference_radius: float) -> EyePlacement:
+    """Place both eyes (module docstring).
+
+    vertices : (n, 3) mm, the rig head with its eyeball helpers (head frame)
+    eye_mask : (n,) bool, the helpers' vertices (the generic model's region 'eyes')
+    landmarks : name -> (3,) mm on ``vertices``: eye_inner_l/r, eye_outer_l/r, eye_upper_l/r,
+        eye_lower_l/r
+    anatomy : the unscaled :class:`pipeline.model.eye.EyeAnatomy`
+    reference_radius : mm, the generic model's helper radius (its own :func:`socket_spheres`)
+    """
+    if not reference_radius > 0:
+        raise EyePlacementError(f"reference helper radius {reference_radius!r} must be positive")
+    sockets = socket_spheres(vertices, eye_mask)
+    centres, scaled, asked, applied, fissure = {}, {}, {}, {}, {}
+    for side in SIDES:
+        s = side.lower()
+        inner, outer = _landmark(landmarks, f"eye_inner_{s}"), _landmark(landmarks, f"eye_outer_{s}")
+        upper, lower = _landmark(landmarks, f"eye_upper_{s}"), _landmark(landmarks, f"eye_lower_{s}")
+        factor = sockets[side].radius / reference_radius
+        eye = anatomy.scaled(factor)
+        asked[side] = float(factor)
+        applied[side] = float(eye.apex_to_rotation_centre_mm / anatomy.apex_to_rotation_centre_mm)
+        c_h, r_h = sockets[side].centre, sockets[side].radius
+        apex_z = c_h[2] + r_h * anatomy.apex_to_rotation_centre_mm / reference_radius
+        centres[side] = np.array([c_h[0], c_h[1], apex_z - eye.apex_to_rotation_centre_mm])
+        fissure[side] = np.array([0.5 * (inner[0] + outer[0]), 0.5 * (upper[1] + lower[1])])
+        scaled[side] = eye
+    if not centres["L"][0] > centres["R"][0]:
+        raise EyePlacementError(f"the left eye's centre (x = {centres['L'][0]:.1f} mm) is not on the +x side of "
+                                f"the right one's ({centres['R'][0]:.1f} mm)")
+    return EyePlacement(centres, scaled, asked, applied, sockets, fissure)
+
+
+# --------------------------------------------------------------------------- eye openings
+
+
+@dataclass(frozen=True)
+class Poses:
+    """The poses a clearance is checked in, as arrays (one row per pose).
+
+    tokens : the AU tokens weighted; weights : (p, len(tokens)) float64 AU weights of the head
+    rotations : side -> (p, 4) float64 unit quaternions w, x, y, z of that eye (a side not given
+        stays in primary position)
+    """
+
+    tokens: tuple[str, ...]
+    weights: np.ndarray
+    rotations: Mapping[str, np.ndarray] = field(default_factory=dict)
+
+    @classmethod
+    def build(cls, rotations: Mapping[str, np.ndarray], weights: Sequence[Mapping[str, float]]) -> Poses:
+        """From per-pose rotations (side -> (p, 4)) and per-pose weights (p mappings token -> weight)."""
+        tokens = tuple(sorted({t for w in weights for t in w}))
+        column = {t: j for j, t in enumerate(tokens)}
+        array = np.zeros((len(weights), len(tokens)))
+        for i, w in enumerate(weights):
+            for t, x in w.items():
+                array[i, column[t]] = float(x)
+        return cls(tokens, array, {s: np.asarray(q, np.float64).reshape(-1, 4) for s, q in rotations.items()})
+
+    def __len__(self) -> int:
+        return len(self.weights)
+
+
+@dataclass(frozen=True)
+class LidFit:
+    """What :func:`conform_lids` did: vertices (n, 3) float32 the corrected neutral head; pushed
+    (k,) int64 the moved vertices; push_mm (k,) their displacement lengths; min_clearance_mm the
+    smallest gap over every checked pose afterwards (>= clearance unless rounds ran out); rounds."""
+
+    vertices: np.ndarray
+    pushed: np.ndarray
+    push_mm: np.ndarray
+    min_clearance_mm: float
+    rounds: int
+
+
+#: Poses evaluated at once (bounds memory: chunk x vertices x 3 float64).
+_CHUNK = 256
+
+
+def _gaps(vertices: np.ndarray, aus: Mapping[str, np.ndarray], centres: Mapping[str, np.ndarray],
+          profiles: Mapping[str, EyeProfile], poses: Poses, ids: np.ndarray, chunk: int = _CHUNK):
+    """Yield (pose slice, posed points (c, k, 3), side, gaps (c, k)) over the poses."""
+    base = np.asarray(vertices, np.float64)[ids]
+    offsets = np.stack([np.asarray(aus[t], np.float64)[ids] for t in poses.tokens]) if poses.tokens else \
+        np.zeros((0, len(ids), 3))
+    z = np.array([0.0, 0.0, 1.0])
+    for start in range(0, len(poses), chunk):
+        sl = slice(start, min(start + chunk, len(poses)))
+        p = base[None] + np.einsum("pt,tkd->pkd", poses.weights[sl], offsets)
+        for side, centre in centres.items():
+            q = poses.rotations.get(side)
+            axes = np.broadcast_to(z, (sl.stop - sl.start, 3)) if q is None else rotate(q[sl], z)
+            d = p - centre
+            r = np.linalg.norm(d, axis=2)
+            cos = np.divide(np.einsum("pkd,pd->pk", d, axes), r, out=np.ones_like(r), where=r > 0)
+            yield sl, p, side, r - profiles[side].radius_at(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def near_eye_vertices(vertices: np.ndarray, centres: Mapping[str, np.ndarray], radius: float = NEAR_EYE_MM) -> np.ndarray:
+    """(k,) int64 ids of the vertices within ``radius`` mm of a rotation centre."""
+    v = np.asarray(vertices, np.float64)
+    near = np.zeros(len(v), bool)
+    for c in centres.values():
+        near |= np.linalg.norm(v - c, axis=1) < radius
+    return np.flatnonzero(near)
+
+
+def _local_edges(faces: np.ndarray, ids: np.ndarray, n: int) -> np.ndarray:
+    local = np.full(n, -1)
+    local[ids] = np.arange(len(ids))
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.unique(np.sort(local[e], axis=1), axis=0)
+    return e[(e >= 0).all(axis=1)]
+
+
+def min_clearance(vertices: np.ndarray, aus: Mapping[str, np.ndarray], centres: Mapping[str, np.ndarray],
+                  profiles: Mapping[str, EyeProfile], poses: Poses, ids: np.ndarray | None = None,
+                  faces: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+    """The smallest radial gap (mm) of the head's vertices ``ids`` (default: those within
+    NEAR_EYE_MM of a centre) from either eyeball over ``poses``, and (n_ids,) the per-vertex
+    minimum. With ``faces``, the midpoints of the edges among ``ids`` are checked too (their
+    gaps enter the returned minimum, not the per-vertex array)."""
+    v = np.asarray(vertices, np.float64)
+    if ids is None:
+        ids = near_eye_vertices(v, centres)
+    per_vertex = np.full(len(ids), np.inf)
+    for _, _, _, gap in _gaps(v, aus, centres, profiles, poses, ids):
+        per_vertex = np.minimum(per_vertex, gap.min(axis=0))
+    best = float(per_vertex.min()) if len(ids) else np.inf
+    if faces is not None:
+        edges = _local_edges(np.asarray(faces, np.int64), ids, len(v))
+        mids = 0.5 * (v[ids[edges[:, 0]]] + v[ids[edges[:, 1]]])
+        for _, _, _, gap in _gaps(mids, _edge_aus(aus, poses, ids, edges), centres, profiles, poses, np.arange(len(mids))):
+            best = min(best, float(gap.min()))
+    return best, per_vertex
+
+
+def _edge_aus(aus, poses: Poses, ids: np.ndarray, e: np.ndarray) -> dict[str, np.ndarray]:
+    return {t: 0.5 * (np.asarray(aus[t], np.float64)[ids[e[:, 0]]] + np.asarray(aus[t], np.float64)[ids[e[:, 1]]])
+            for t in poses.tokens}
+
+
+def conform_lids(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, np.ndarray],
+                 centres: Mapping[str, np.ndarray], profiles: Mapping[str, EyeProfile], poses: Poses,
+                 clearance: float = DEFAULT_CLEARANCE_MM, spread: int = 2, max_rounds: int = 12) -> LidFit:
+    """Push the lid and socket vertices that come closer than ``clearance`` to an eyeball in any
+    of ``poses`` outward in the neutral head (module docstring): each along the radial direction
+    (from that eye's rotation centre) of its posed position in its worst pose, by its deficit
+    there, spread over the one-ring; repeated until every pose clears.
+
+    vertices : (n, 3) mm the head without the eyeball helpers; faces : (m, 3) its triangles;
+    aus : token -> (n, 3) offsets (only ``poses.tokens`` are read); centres, profiles :
+    side -> rotation centre (3,) / EyeProfile. Returns a :class:`LidFit`."""
+    v = np.asarray(vertices, np.float64).copy()
+    faces = np.asarray(faces, np.int64)
+    ids = near_eye_vertices(v, centres)
+    e = _local_edges(faces, ids, len(v))
+    total = np.zeros((len(ids), 3))
+    rounds = 0
+    for rounds in range(1, max_rounds + 1):
+        deficit = np.zeros(len(ids))
+        direction = np.zeros((len(ids), 3))
+        for sl, p, side, gap in _gaps(v, aus, centres, profiles, poses, ids):
+            need = clearance - gap                              # (c, k)
+            worst = np.argmax(need, axis=0)
+            value = need[worst, np.arange(len(ids))]
+            better = value > deficit
+            if better.any():
+                k = np.flatnonzero(better)
+                d = p[worst[k], k] - centres[side]
+                deficit[k] = value[k]
+                direction[k] = d / np.linalg.norm(d, axis=1, keepdims=True)
+        # an edge whose midpoint is short pushes both its ends (a chord can dip under the cornea)
+        for sl, p, side, gap in _gaps(0.5 * (v[ids[e[:, 0]]] + v[ids[e[:, 1]]]), _edge_aus(aus, poses, ids, e),
+                                      centres, profiles, poses, np.arange(len(e))):
+            need = (clearance - gap).max(axis=0)
+            for end in (0, 1):
+                k = e[:, end]
+                short = need > deficit[k]
+                if short.any():
+                    kk = k[short]
+                    d = v[ids[kk]] - centres[side]
+                    deficit[kk] = need[short]
+                    direction[kk] = d / np.linalg.norm(d, axis=1, keepdims=True)
+        if not (deficit > 0).any():
+            break
+        log.debug("conform_lids round %d: %d vertices short, worst %.3f mm", rounds, int((deficit > 0).sum()),
+                  deficit.max())
+        push = np.where(deficit > 0, deficit + PUSH_MARGIN_MM, 0.0)
+        smooth = push.copy()
+        counts = np.bincount(e.ravel(), minlength=len(ids)).astype(np.float64)
+        for _ in range(spread):
+            s = np.bincount(e[:, 0], smooth[e[:, 1]], len(ids)) + np.bincount(e[:, 1], smooth[e[:, 0]], len(ids))
+            smooth = np.maximum(push, 0.5 * smooth + 0.5 * np.divide(s, counts, out=np.zeros_like(s), where=counts > 0))
+        # a vertex moved only by the spreading goes along its own radial direction from the nearest centre
+        no_dir = (np.linalg.norm(direction, axis=1) == 0) & (smooth > 0)
+        if no_dir.any():
+            cs = np.stack(list(centres.values()))
+            pts = v[ids[no_dir]]
+            d = pts - cs[np.argmin(np.linalg.norm(pts[:, None] - cs[None], axis=2), axis=1)]
+            direction[no_dir] = d / np.linalg.norm(d, axis=1, keepdims=True)
+        step = smooth[:, None] * direction
+        v[ids] += step
+        total += step
+    gap, _ = min_clearance(v, aus, centres, profiles, poses, ids, faces)
+    moved = np.linalg.norm(total, axis=1) > 0
+    return LidFit(v.astype(np.float32), ids[moved], np.linalg.norm(total[moved], axis=1), gap, rounds)
+
+
+#: AU weight sets checked by default with every gaze (issue 9 item 3: with and without AU5, AU7,
+#: AU43, AU45; the ones the rig lacks are left out). Blinks at several weights: the lid's path
+#: over the cornea is a straight line per vertex (a chord), so the middle of a blink matters.
+LID_WEIGHT_SETS: tuple[dict[str, float], ...] = (
+    {}, {"AU05": 1.0}, {"AU07": 1.0}, {"AU43": 1.0}, {"AU45": 0.25}, {"AU45": 0.5}, {"AU45": 0.75}, {"AU45": 1.0},
+    {"AU05": 1.0, "AU45": 0.5}, {"AU07": 1.0, "AU45": 1.0}, {"AU07": 1.0, "AU43": 1.0})
+
+
+def gaze_poses(centres: Mapping[str, np.ndarray], tokens: Sequence[str], rules=None, step_deg: float = 7.5,
+               weight_sets: Sequence[Mapping[str, float]] = LID_WEIGHT_SETS) -> Poses:
+    """Every combination of a gaze direction on a grid over the supported range (the visual axis
+    from -limit to +limit horizontally, -down to +up vertically, ``step_deg`` apart, the limits
+    included; both eyes at the same angles, far fixation) with every weight set, the gaze's lid
+    weights combined with it as the gaze layer does (:func:`pipeline.model.gaze.combine_lids`:
+    blinks on top). Weights of tokens the rig lacks (``tokens``) are dropped (a set left empty by
+    that is dropped too, unless it was empty to begin with)."""
+    from pipeline.model.gaze import DEFAULT_RULES, combine_lids, direction_from_angles, eye_rotation, lid_weights
+
+    rules = DEFAULT_RULES if rules is None else rules
+    h, up, down = rules.limits
+    az = np.unique(np.r_[np.arange(-h, h, step_deg), h])
+    el = np.unique(np.r_[np.arange(-down, up, step_deg), up])
+    have = set(tokens)
+    sets = []
+    for w in weight_sets:
+        kept = {t: x for t, x in w.items() if t in have}
+        if kept or not w:
+            sets.append(kept)
+    sets = [dict(x) for x in {tuple(sorted(w.items())) for w in sets}]
+    rotations = {s: [] for s in centres}
+    weights = []
+    for a in az:
+        for e in el:
+            direction = direction_from_angles(a, e)
+            rot = {s: eye_rotation(c, np.asarray(c) + 1.0e5 * direction, s, rules) for s, c in centres.items()}
+            lids = lid_weights(rot["L"].elevation_deg, rot["R"].elevation_deg, rules)
+            lids = {t: x for t, x in lids.items() if t in have}
+            for w in sets:
+                weights.append({t: x for t, x in combine_lids(lids, w).items() if t in have})
+                for s in centres:
+                    rotations[s].append(rot[s].quaternion)
+    return Poses.build({s: np.array(q) for s, q in rotations.items()}, weights)
