@@ -36,3 +36,25 @@ def make_rigs(root: Path) -> Project:
     for identity, rig, seed in zip(IDENTITIES, (head, wide), (0, 1)):
         write_rig_layer(project.rig_layer(identity), rig, skin_png(seed=seed))
     return project
+
+
+#: Eye rotation centres of the test rigs (head frame, mm), the contract's /Rig/Eyes layout.
+EYE_CENTRES = {"L": (32.0, 38.0, -12.0), "R": (-32.0, 38.0, -12.0)}
+
+
+def add_eyes(rig_path: Path, offset: float = 0.0) -> None:
+    """Give a rig the eye prims of the rig contract (issue 9): /Rig/Eyes/Eye_L, Eye_R Xforms with
+    xformOp:translate (rotation centre) and a time-sampled xformOp:orient (identity), each with a
+    small sphere so a render shows them. ``offset`` widens the eyes (mm per side)."""
+    from pxr import Gf, Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(rig_path))
+    UsdGeom.Xform.Define(stage, "/Rig/Eyes")
+    for side, centre in EYE_CENTRES.items():
+        eye = UsdGeom.Xform.Define(stage, f"/Rig/Eyes/Eye_{side}")
+        x = centre[0] + (offset if centre[0] > 0 else -offset)
+        eye.AddTranslateOp().Set(Gf.Vec3d(x, centre[1], centre[2]))
+        eye.AddOrientOp().Set(Gf.Quatf(1, 0, 0, 0), Usd.TimeCode(0))
+        ball = UsdGeom.Sphere.Define(stage, f"/Rig/Eyes/Eye_{side}/Ball")
+        ball.CreateRadiusAttr(12.0)
+    stage.GetRootLayer().Save()

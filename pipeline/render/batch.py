@@ -70,7 +70,8 @@ SUFFIXES = {"exr": ".exr", "png8": ".png", "png16": "_16bit.png"}
 #: manifest.csv columns, in order (every name a Python identifier: PsychoPy importConditions).
 MANIFEST_COLUMNS = (
     "file", "exr", "png16", "identity", "expression", "expression_spec", "aus", "gaze", "gaze_azimuth_deg",
-    "gaze_elevation_deg", "gaze_distance_mm", "gaze_target", "pose", "head_yaw_deg", "head_pitch_deg",
+    "gaze_elevation_deg", "gaze_distance_mm", "gaze_target", "eye_l_azimuth_deg", "eye_l_elevation_deg",
+    "eye_r_azimuth_deg", "eye_r_elevation_deg", "vergence_deg", "pose", "head_yaw_deg", "head_pitch_deg",
     "head_roll_deg", "view", "camera_azimuth_deg", "camera_elevation_deg", "camera_distance_mm",
     "camera_position", "camera_target", "focal_length", "vertical_aperture", "lighting", "lights", "width",
     "height", "spp", "quality", "seed", "mitsuba_variant", "clipped_share", "equalised", "render_seconds",
@@ -239,6 +240,17 @@ def plan(design: Design, project: Project | str | os.PathLike, force: bool = Fal
                        "formats": list(r.formats), "labels": r.labels, "equalise": r.equalise},
             "inputs": rig_hashes[row.identity], "versions": versions,
         }
+        target, eyes = None, {}
+        if design.has_gaze:
+            solution = sl.gaze_of(design, gaze, rigs, row.identity)
+            target = solution.target.tolist()
+            for side in "LR":
+                rotation = solution.rotations[side]
+                eyes[f"eye_{side.lower()}_azimuth_deg"] = f"{rotation.azimuth_deg:.4f}"
+                eyes[f"eye_{side.lower()}_elevation_deg"] = f"{rotation.elevation_deg:.4f}"
+            eyes["vergence_deg"] = f"{solution.vergence_deg:.4f}"
+            recipe["gaze"]["target"] = np.round(solution.target, 9).tolist()
+            recipe["eyes"] = {side: np.round(rigs.eye_centres[row.identity][side], 9).tolist() for side in "LR"}
         digest = _hash(recipe)
         files = {fmt: folder / f"{row.stem}{SUFFIXES[fmt]}" for fmt in r.formats}
         if r.labels:
@@ -248,17 +260,14 @@ def plan(design: Design, project: Project | str | os.PathLike, force: bool = Fal
         up_to_date = (not force and old is not None and old.get("recipe_hash") == digest
                       and all(p.is_file() for p in files.values()))
         task = ImageTask(str(stimulus), row, seed, r.width, r.height, r.spp, r.quality, r.labels)
-        target = None
-        if gaze.target is not None:
-            target = list(gaze.target)
-        info = {
+        info = {**eyes, 
             "identity": row.identity, "expression": row.expression, "expression_spec": expression.spec,
             "aus": " ".join(f"{t}={w:g}" for t, w in aus.items()), "gaze": row.gaze,
             "gaze_azimuth_deg": "" if gaze.target is not None or not design.has_gaze else gaze.azimuth,
             "gaze_elevation_deg": "" if gaze.target is not None or not design.has_gaze else gaze.elevation,
             "gaze_distance_mm": "" if not design.has_gaze or gaze.target is not None else
             (gaze.distance if gaze.distance is not None else design.camera.distance),
-            "gaze_target": "" if target is None else " ".join(f"{v:g}" for v in target),
+            "gaze_target": "" if target is None else " ".join(f"{v:.3f}" for v in target),
             "pose": row.pose, "head_yaw_deg": pose.yaw, "head_pitch_deg": pose.pitch, "head_roll_deg": pose.roll,
             "view": row.view, "camera_azimuth_deg": view.azimuth, "camera_elevation_deg": view.elevation,
             "camera_distance_mm": distance,

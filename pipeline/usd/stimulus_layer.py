@@ -19,8 +19,12 @@ Layout (prim paths are stable; the batch and scripts use them)::
                                 the level's AU weights resolved onto the rigs' tokens
                                 (pipeline.model.facs.resolve: a bilateral AU goes to the bilateral
                                 token when the rig has it, else to both sides)
-    /Stimulus/Face/Eyes/Eye_L, Eye_R    variant gaze=<name> (rigs with eyes only): the eyes' orient
-                                and FaceStimGazeAPI target, authored by pipeline.usd.gaze_layer
+    /Stimulus/Face/Eyes/Eye_L, Eye_R    variant gaze=<name>, nested in each identity variant (the
+                                eyes' rotation centres are the identity's; rigs with eyes only):
+                                each eye's xformOp:orient (default and a held sample at 0) aiming
+                                its visual axis at the level's target (pipeline.model.gaze.gaze:
+                                kappa, Listing's law); the gaze-following lid weights are not
+                                added yet (a warning names vertical gaze levels)
     /Stimulus/Camera            Camera: focalLength, vertical/horizontalAperture (only their ratio
                                 matters: a pinhole), clippingRange (mm); variant view=<name>
                                 authors xformOp:transform (orbit about the head centre, looking at it)
@@ -68,7 +72,8 @@ RENDER = Sdf.Path("/Render")
 SETTINGS = RENDER.AppendChild("Settings")
 #: variantSet names (row keys of pipeline.render.design.FACTORS).
 VARIANT_SETS = ("identity", "expression", "gaze", "pose", "view", "lighting")
-#: The order they are authored in, which is their strength: identity last, because the rig it
+#: The order they are authored in (gaze is nested in identity when the design has a gaze factor),
+#: which is their strength: identity last, because the rig it
 #: references comes in under that variant and would otherwise be stronger than the expression and
 #: gaze overrides of its own prims (a reference inside a variant is as strong as the variant).
 STRENGTH_ORDER = ("expression", "gaze", "pose", "view", "lighting", "identity")
@@ -100,13 +105,14 @@ class Rigs:
     centre: np.ndarray
     eyes: bool
     fps: float = 30.0
+    eye_centres: dict = None  # identity -> {'L': (3,), 'R': (3,)} float64 mm (rigs with eyes)
 
 
 def inspect_rigs(paths: dict[str, Path], design_path: Path | None = None) -> Rigs:
     """Read what the stage needs from each rig (tokens, bounding box, eyes); StimulusError naming
     the design (or rig) for a missing rig or rigs whose AU tokens differ."""
     tokens = None
-    centres, eyes, fps = [], True, 30.0
+    centres, eyes, fps, eye_centres = [], True, 30.0, {}
     first = None
     for identity, path in paths.items():
         if not Path(path).is_file():
@@ -125,8 +131,39 @@ def inspect_rigs(paths: dict[str, Path], design_path: Path | None = None) -> Rig
                                 "stage needs rigs of one generic model)", path)
         points = np.asarray(head.GetPointsAttr().Get(Usd.TimeCode.EarliestTime()), np.float64)
         centres.append(0.5 * (points.min(axis=0) + points.max(axis=0)))
-        eyes = eyes and all(stage.GetPrimAtPath(p).IsValid() for p in RIG_EYES)
-    return Rigs({k: Path(v) for k, v in paths.items()}, tokens or (), np.mean(centres, axis=0), eyes, fps)
+        has_eyes = all(stage.GetPrimAtPath(p).IsValid() for p in RIG_EYES)
+        eyes = eyes and has_eyes
+        if has_eyes:
+            eye_centres[identity] = {side: _eye_centre(stage, path, p) for side, p in zip("LR", RIG_EYES)}
+    return Rigs({k: Path(v) for k, v in paths.items()}, tokens or (), np.mean(centres, axis=0), eyes, fps,
+                eye_centres)
+
+
+def _eye_centre(stage: Usd.Stage, path: Path, eye: str) -> np.ndarray:
+    """(3,) float64 mm: an eye's rotation centre, its xformOp:translate (the rig contract)."""
+    attr = stage.GetPrimAtPath(eye).GetAttribute("xformOp:translate")
+    value = attr.Get(Usd.TimeCode.EarliestTime()) if attr else None
+    if value is None:
+        raise StimulusError(f"{eye} has no xformOp:translate (its rotation centre)", path)
+    return np.asarray(value, np.float64)
+
+
+def gaze_of(design, level, rigs: Rigs, identity: str):
+    """The eyes of ``identity`` aimed for a gaze level (:func:`pipeline.model.gaze.gaze`): its target
+    from angles (at the level's distance, else the camera distance, from the eyes' cyclopean point)
+    or the level's point. StimulusError naming the design for a target the eyes cannot fixate."""
+    from pipeline.model.gaze import GazeError, gaze, target_from_angles
+
+    centres = rigs.eye_centres[identity]
+    try:
+        if level.target is not None:
+            target = np.asarray(level.target, np.float64)
+        else:
+            distance = level.distance if level.distance is not None else design.camera.distance
+            target = target_from_angles(level.azimuth, level.elevation, distance, origin=centres)
+        return gaze(centres, target)
+    except GazeError as exc:
+        raise StimulusError(f"gaze.{level.name}: {exc.problem}", design.path) from None
 
 
 def head_centre(design, rigs: Rigs) -> np.ndarray:
@@ -242,15 +279,25 @@ def build_stimulus_stage(design, rigs: Rigs, path: str | os.PathLike) -> Usd.Sta
 
     for identity in each("identity", design.identities):
         face.GetReferences().AddReference(relative_asset_path(rigs.paths[identity], path))
+    if design.has_gaze:
+        for identity in design.identities:
+            _author_gaze(stage, design, rigs, identity)
+        lids = {name: gaze_of(design, level, rigs, design.identities[0]).lid_weights
+                for name, level in design.gaze.items()}
+        moving = sorted(name for name, weights in lids.items() if any(w > 0 for w in weights.values()))
+        if moving:
+            log.warning("%s: gaze %s moves the eyes vertically; the stimulus stage does not yet add the "
+                        "gaze-following lid weights (pipeline.model.gaze.lid_weights) to the expressions",
+                        design.path or design.name, ", ".join(moving))
     for name in each("expression", design.expressions):
         attr = stage.OverridePrim(ANIMATION).CreateAttribute("blendShapeWeights", Sdf.ValueTypeNames.FloatArray)
         # a default alone loses to the rig's time samples at every time code (USD resolves time
         # samples of any layer before defaults), so the weights are also one held time sample
         attr.Set(convert.float_array(weights[name]))
         attr.Set(convert.float_array(weights[name]), Usd.TimeCode(0))
-    for name in each("gaze", design.gaze):
-        if design.has_gaze:
-            _author_gaze(stage, design.gaze[name], design, rigs)
+    if not design.has_gaze:
+        for _ in each("gaze", design.gaze):
+            pass
     for name in each("pose", design.poses):
         pose = design.poses[name]
         _set_transform(face, pose_about(centre, pose.yaw, pose.pitch, pose.roll))
@@ -262,7 +309,8 @@ def build_stimulus_stage(design, rigs: Rigs, path: str | os.PathLike) -> Usd.Sta
     first = design.rows()[0]
     for set_name, level in first.levels().items():
         sets.GetVariantSet(set_name).SetVariantSelection(level)
-    stage.GetRootLayer().GetPrimAtPath(ROOT).variantSetNameList.prependedItems = list(STRENGTH_ORDER)
+    sets_here = [n for n in STRENGTH_ORDER if n != "gaze" or not design.has_gaze]
+    stage.GetRootLayer().GetPrimAtPath(ROOT).variantSetNameList.prependedItems = sets_here
 
     render_scope = stage.DefinePrim(RENDER, "Scope")
     del render_scope
@@ -279,11 +327,25 @@ def build_stimulus_stage(design, rigs: Rigs, path: str | os.PathLike) -> Usd.Sta
     return stage
 
 
-def _author_gaze(stage: Usd.Stage, gaze, design, rigs: Rigs) -> None:
-    """The eyes' orient for a gaze level (pipeline.usd.gaze_layer, the eye rig's API)."""
-    from pipeline.usd import gaze_layer  # the eye rig (issue 9); absent rigs are refused above
-
-    gaze_layer.author_stimulus_gaze(stage, EYES, gaze, default_distance=design.camera.distance)
+def _author_gaze(stage: Usd.Stage, design, rigs: Rigs, identity: str) -> None:
+    """The gaze variantSet of one identity, nested in its identity variant (the eyes' rotation
+    centres are the identity's): per level, each eye's xformOp:orient (default and a held time
+    sample at 0, as the expression weights) from :func:`gaze_of`."""
+    layer = stage.GetRootLayer()
+    outer = layer.GetPrimAtPath(ROOT.AppendVariantSelection("identity", identity))
+    if "gaze" not in outer.variantSetNameList.prependedItems:
+        outer.variantSetNameList.prependedItems.append("gaze")
+    for name, level in design.gaze.items():
+        solution = gaze_of(design, level, rigs, identity)
+        site = ROOT.AppendVariantSelection("identity", identity).AppendVariantSelection("gaze", name)
+        for side in "LR":
+            prim_path = site.AppendPath(f"Face/Eyes/Eye_{side}")
+            spec = Sdf.CreatePrimInLayer(layer, prim_path)
+            spec.specifier = Sdf.SpecifierOver
+            attr = Sdf.AttributeSpec(spec, "xformOp:orient", Sdf.ValueTypeNames.Quatf)
+            w, x, y, z = (float(v) for v in solution.rotations[side].quaternion)
+            attr.default = Gf.Quatf(w, x, y, z)
+            layer.SetTimeSample(attr.path, 0.0, Gf.Quatf(w, x, y, z))
 
 
 def write_stimulus_layer(path: str | os.PathLike, design, rigs: Rigs, staging=None) -> Path:

@@ -176,3 +176,41 @@ def test_au_the_rigs_lack_and_unknown_identity(written, project):
         sl.build_stimulus_stage(design, rigs, project.stimulus_layer("a"))
     with pytest.raises(sl.StimulusError, match=r"unknown identity 'face_z': no .*faces/face_z/rig.usdc"):
         sl.inspect_rigs({"face_z": project.rig_layer("face_z")}, project.root / "a.toml")
+
+
+@pytest.fixture(scope="module")
+def eyed(anny, tmp_path_factory):
+    from tests.stimulus_rigs import add_eyes
+
+    project = make_rigs(tmp_path_factory.mktemp("eyes"))
+    add_eyes(project.rig_layer("face_a"))
+    add_eyes(project.rig_layer("face_b"), offset=3.0)
+    design = parse_design(DESIGN + '[gaze]\nstraight = {}\nleft15 = {azimuth = 15}\npoint = {target = [100, 0, 400]}\n',
+                          project.root / "g.toml")
+    rigs = sl.inspect_rigs({i: project.rig_layer(i) for i in design.identities}, design.path)
+    return design, rigs, sl.write_stimulus_layer(project.stimulus_layer("g"), design, rigs)
+
+
+@pytest.mark.parametrize("gaze", ["straight", "left15", "point"])
+@pytest.mark.parametrize("identity", IDENTITIES)
+def test_gaze_variant_aims_each_eye_of_that_identity(eyed, identity, gaze):
+    from pipeline.model.gaze import gaze as aim_eyes, target_from_angles
+
+    design, rigs, path = eyed
+    assert validation_errors(path) == []
+    stage = _open(path, identity=identity, gaze=gaze)
+    assert "gaze" in stage.GetPrimAtPath("/Stimulus").GetVariantSets().GetNames()
+    centres = rigs.eye_centres[identity]
+    level = design.gaze[gaze]
+    target = np.array(level.target) if level.target else target_from_angles(level.azimuth, 0, 700, origin=centres)
+    expected = aim_eyes(centres, target)
+    for side in "LR":
+        eye = stage.GetPrimAtPath(sl.EYES.AppendChild(f"Eye_{side}"))
+        for time in (Usd.TimeCode(0), Usd.TimeCode(3)):
+            q = eye.GetAttribute("xformOp:orient").Get(time)
+            got = np.array([q.GetReal(), *q.GetImaginary()])
+            assert got == pytest.approx(expected.rotations[side].quaternion, abs=1e-6)
+        m = np.array(UsdGeom.Xformable(eye).ComputeLocalToWorldTransform(Usd.TimeCode(0)))
+        assert m[3, :3] == pytest.approx(centres[side])  # the rig's rotation centre is kept
+    if gaze == "left15":
+        assert expected.rotations["L"].azimuth_deg > 10  # toward the subject's left

@@ -1,0 +1,157 @@
+"""Batch rendering (pipeline.render.batch): tiny renders (32 x 32, 4 spp) of rigs written straight
+from the generic model. Files, manifest (as PsychoPy reads it), contact sheet; re-runs render only
+what changed; the same bytes from this process, a process pool and a Dask LocalCluster; bad input
+leaves renders/ untouched."""
+
+from __future__ import annotations
+
+import csv
+import keyword
+import re
+import shutil
+
+import numpy as np
+import pytest
+
+import pipeline.usd  # noqa: F401  (registers the schema plugin first)
+from pipeline.errors import InputError
+from pipeline.render import batch
+from pipeline.render.design import parse_design
+from tests.stimulus_rigs import make_rigs
+
+DESIGN = '''
+name = "tiny"
+identities = ["face_a", "face_b"]
+[expressions]
+neutral = "neutral"
+smile = "6D+12E"
+[views]
+frontal = {}
+left30 = {azimuth = 30}
+[render]
+resolution = [32, 32]
+spp = 4
+seed = 11
+formats = ["exr", "png8"]
+'''
+
+
+@pytest.fixture(scope="module")
+def rigs_root(anny, tmp_path_factory):
+    return make_rigs(tmp_path_factory.mktemp("rigs")).root
+
+
+@pytest.fixture
+def project(rigs_root, tmp_path):
+    root = tmp_path / "project"
+    shutil.copytree(rigs_root, root)
+    return root
+
+
+def _design(text=DESIGN, name="tiny.toml"):
+    return parse_design(text, f"/designs/{name}")
+
+
+def _manifest(folder):
+    with open(folder / batch.MANIFEST, newline="", encoding="utf-8") as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_batch_writes_images_manifest_and_contact_sheet(project):
+    report = batch.render_design(_design(), project)
+    folder = project / "renders" / "tiny"
+    assert len(report.rendered) == 8 and report.skipped == []
+    assert (project / "stimuli" / "tiny" / "stimulus.usda").is_file()
+    rows = _manifest(folder)
+    assert len(rows) == 8
+    # PsychoPy's importConditions: a header row of valid, unique variable names, no index column
+    header = list(rows[0])
+    assert header == list(batch.MANIFEST_COLUMNS) and len(set(header)) == len(header)
+    assert all(re.fullmatch(r"[A-Za-z_]\w*", h) and not keyword.iskeyword(h) for h in header)
+    first = rows[0]
+    assert first["file"] == "face_a_neutral_none_upright_frontal_studio.png"
+    assert (folder / first["file"]).is_file() and (folder / first["exr"]).is_file()
+    smile = next(r for r in rows if r["expression"] == "smile")
+    assert smile["aus"] == "AU06=0.75 AU12=1" and smile["expression_spec"] == "6D+12E"
+    assert {r["view"] for r in rows} == {"frontal", "left30"} and rows[1]["camera_azimuth_deg"] == "30.0"
+    assert len({r["seed"] for r in rows}) == 8
+    assert rows[0]["seed"] == str(batch.image_seed(11, "face_a/neutral/none/upright/frontal/studio"))
+    from PIL import Image
+
+    with Image.open(folder / batch.CONTACT_SHEET) as sheet:
+        assert sheet.size[0] > 2 * 128 and sheet.size[1] > 4 * 128  # 2 expressions x 4 rows
+    from pipeline.render.colour import read_exr
+
+    image, header = read_exr(folder / first["exr"])
+    assert image.shape == (32, 32, 3) and image.mean() > 0.01
+    assert header["faceStimRecipe"]["recipe_hash"] == first["recipe_hash"]
+    assert header["faceStimRecipe"]["seed"] == int(first["seed"])
+
+
+def test_rerun_renders_nothing_and_a_changed_level_only_its_rows(project):
+    batch.render_design(_design(), project)
+    folder = project / "renders" / "tiny"
+    stamps = {p.name: p.stat().st_mtime_ns for p in folder.glob("*.exr")}
+    again = batch.render_design(_design(), project)
+    assert again.rendered == [] and len(again.skipped) == 8
+    assert {p.name: p.stat().st_mtime_ns for p in folder.glob("*.exr")} == stamps
+    changed = batch.render_design(_design(DESIGN.replace('smile = "6D+12E"', 'smile = "12C"')), project)
+    assert sorted(changed.rendered) == sorted(s for s in (p[:-4] for p in stamps) if "_smile_" in s)
+    assert len(_manifest(folder)) == 8
+    (folder / "face_b_neutral_none_upright_left30_studio.png").unlink()
+    assert batch.render_design(_design(), project, force=False).rendered.count(
+        "face_b_neutral_none_upright_left30_studio") == 1
+
+
+def test_same_bytes_whichever_executor(project, tmp_path):
+    pytest.importorskip("distributed")
+    from distributed import LocalCluster
+
+    design = _design(DESIGN.replace('identities = ["face_a", "face_b"]', 'identities = ["face_a"]'))
+    folder = project / "renders" / "tiny"
+    batch.render_design(design, project)
+    local = {p.name: p.read_bytes() for p in folder.glob("*.exr")}
+    batch.render_design(design, project, jobs=2, force=True)
+    pool = {p.name: p.read_bytes() for p in folder.glob("*.exr")}
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        batch.render_design(design, project, scheduler=cluster, force=True)
+    dask = {p.name: p.read_bytes() for p in folder.glob("*.exr")}
+    assert len(local) == 4 and local == pool == dask
+
+
+def test_bad_input_writes_nothing_in_renders(project):
+    for text, message in (
+            (DESIGN.replace('"face_b"', '"face_z"'), r"unknown identity 'face_z'"),
+            (DESIGN.replace('smile = "6D+12E"', 'smile = "anger"'), r"AU23 \(lip tightener\) is not among"),
+            (DESIGN + '[gaze]\nleft15 = {azimuth = 15}\n', r"this rig has no eyes")):
+        with pytest.raises(InputError, match=message):
+            batch.render_design(_design(text), project)
+        assert not (project / "renders").exists()
+    with pytest.raises(InputError, match="jobs must be a positive integer"):
+        batch.render_design(_design(), project, jobs=0)
+
+
+def test_image_seed_is_a_function_of_the_design_seed_and_row_key():
+    a = batch.image_seed(1, "x/y")
+    assert a == batch.image_seed(1, "x/y") and 0 <= a < 2**32
+    assert len({batch.image_seed(s, k) for s in (1, 2) for k in ("x/y", "x/z")}) == 4
+    assert np.uint32(a) == a
+
+
+def test_gaze_design_records_each_eyes_angles(project):
+    from tests.stimulus_rigs import add_eyes
+
+    for identity in ("face_a", "face_b"):
+        add_eyes(project / "faces" / identity / "rig.usdc")
+    text = DESIGN.replace('smile = "6D+12E"\n', '') + '[gaze]\nstraight = {azimuth = 0}\nleft15 = {azimuth = 15}\n'
+    design = _design(text.replace('left30 = {azimuth = 30}\n', ''))
+    report = batch.render_design(design, project)
+    rows = _manifest(project / "renders" / "tiny")
+    assert len(report.rendered) == len(rows) == 4
+    left = next(r for r in rows if r["gaze"] == "left15")
+    straight = next(r for r in rows if r["gaze"] == "straight")
+    # both eyes converge on the target 700 mm from their midpoint, 15 deg to the subject's left
+    left_eye, right_eye = float(left["eye_l_azimuth_deg"]), float(left["eye_r_azimuth_deg"])
+    assert left_eye < 15 < right_eye and (left_eye + right_eye) / 2 == pytest.approx(15, abs=0.3)
+    assert float(left["gaze_azimuth_deg"]) == 15 and float(left["gaze_distance_mm"]) == 700
+    assert float(straight["vergence_deg"]) > 0 and len(straight["gaze_target"].split()) == 3
