@@ -562,7 +562,7 @@ def render_design(design: Design, project: Project | str | os.PathLike, *, jobs:
     finally:
         rendered = time.perf_counter()
         if done or report.skipped:
-            if design.render.equalise is not None and len(done) == len(todo) and "exr" in design.render.formats:
+            if design.render.equalise is not None and done and len(done) == len(todo):
                 _equalise(plan_, done)
             atomic_write_bytes(plan_.folder / MANIFEST, manifest_text(plan_, done).encode("utf-8"))
             sheet = contact_sheet(plan_)

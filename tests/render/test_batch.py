@@ -115,8 +115,10 @@ def test_same_bytes_whichever_executor(project, tmp_path):
     pool = {p.name: p.read_bytes() for p in folder.glob("*.exr")}
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         batch.render_design(design, project, scheduler=cluster, force=True)
-    dask = {p.name: p.read_bytes() for p in folder.glob("*.exr")}
-    assert len(local) == 4 and local == pool == dask
+        dask = {p.name: p.read_bytes() for p in folder.glob("*.exr")}
+        batch.render_design(design, project, scheduler=cluster.scheduler_address, force=True)  # as --scheduler
+        address = {p.name: p.read_bytes() for p in folder.glob("*.exr")}
+    assert len(local) == 4 and local == pool == dask == address
 
 
 def test_bad_input_writes_nothing_in_renders(project):
@@ -155,3 +157,32 @@ def test_gaze_design_records_each_eyes_angles(project):
     assert left_eye < 15 < right_eye and (left_eye + right_eye) / 2 == pytest.approx(15, abs=0.3)
     assert float(left["gaze_azimuth_deg"]) == 15 and float(left["gaze_distance_mm"]) == 700
     assert float(straight["vergence_deg"]) > 0 and len(straight["gaze_target"].split()) == 3
+
+
+def test_equalised_pngs_match_the_target_luminance(project):
+    from PIL import Image
+
+    from pipeline.geometry.mesh import luminance, srgb_to_linear
+
+    design = _design(DESIGN.replace("seed = 11", "seed = 11\nequalise = {mean = 0.2, rms = 0.05}"))
+    batch.render_design(design, project)
+    rows = _manifest(project / "renders" / "tiny")
+    assert all(r["equalised"].startswith("mean 0.2") for r in rows)
+    for row in rows[:2]:
+        with Image.open(project / "renders" / "tiny" / row["file"]) as png:
+            y = luminance(srgb_to_linear(np.asarray(png, np.float64) / 255))
+        assert y.mean() == pytest.approx(0.2, rel=0.02)  # 8-bit rounding on top of the 0.5 % match
+
+
+def test_cli_render_and_bad_design_exit_code(project, tmp_path, capsys):
+    from pipeline.cli import main
+
+    good = tmp_path / "tiny.toml"
+    good.write_text(DESIGN)
+    assert main(["-q", "render", str(good), "--project", str(project)]) == 0
+    assert "tiny: 8 rendered, 0 up to date" in capsys.readouterr().out
+    bad = tmp_path / "bad.toml"
+    bad.write_text(DESIGN.replace('name = "tiny"', 'name = "bad"').replace("spp = 4", "spp = 0"))
+    assert main(["-q", "render", str(bad), "--project", str(project)]) == 2
+    assert f"facestim: error: {bad}: render.spp must be > 0, got 0" in capsys.readouterr().err
+    assert not (project / "renders" / "bad").exists()
