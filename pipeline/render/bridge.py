@@ -845,6 +845,21 @@ class StageRenderer:
             self.params["allow_thread_reordering"] = False
             self.params.update()
 
+    def _refresh_skeletons(self, stage: Usd.Stage) -> None:
+        """Skinning / skeleton queries of ``stage`` (another stage object, or the same after a
+        variant switch, may bind another animation); blend-shape matrices are kept (same topology)."""
+        skel_cache = UsdSkel.Cache()
+        for root in stage.Traverse():
+            if root.IsA(UsdSkel.Root):
+                skel_cache.Populate(UsdSkel.Root(root), Usd.PrimDefaultPredicate)
+        for source in self.sources:
+            if source.shapes is None:
+                continue
+            prim = stage.GetPrimAtPath(source.path)
+            skeleton = UsdSkel.BindingAPI(prim).GetInheritedSkeleton()
+            source.skinning = skel_cache.GetSkinningQuery(prim)
+            source.skeleton_query = skel_cache.GetSkelQuery(skeleton) if skeleton else None
+
     def _bsdf_and_medium(self, source: MeshSource):
         mi = self.mi
         spec = source.material
@@ -906,6 +921,7 @@ class StageRenderer:
             logger.info("the stage's meshes, materials or lights changed: rebuilding the Mitsuba scene")
             self._build(stage, time)
             return
+        self._refresh_skeletons(stage)
         self.stage = stage
         params = self.params
         for source in self.sources:

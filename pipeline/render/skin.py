@@ -120,7 +120,8 @@ def photoreal_skin(mi, texture: np.ndarray | None, spec, medium: str, mm_per_uni
     if transmittance is not None:
         bsdf["specular_transmittance"] = {"type": "bitmap", "bitmap": mi.Bitmap(transmittance), "raw": True,
                                           "filter_type": "bilinear", "wrap_mode": "clamp"}
-    volume = {"type": "homogeneous", "sigma_t": {"type": "rgb", "value": sigma_t.tolist()},
-              "albedo": {"type": "rgb", "value": alpha.tolist()}, "scale": float(mm_per_unit),
+    peak = float(sigma_t.max())    # Mitsuba's RGB inputs are reflectance-bounded: pass sigma_t / peak, scale by peak
+    volume = {"type": "homogeneous", "sigma_t": {"type": "rgb", "value": (sigma_t / peak).tolist()},
+              "albedo": {"type": "rgb", "value": alpha.tolist()}, "scale": peak * float(mm_per_unit),
               "phase": {"type": "isotropic"}}
     return mi.load_dict(bsdf), mi.load_dict(volume)

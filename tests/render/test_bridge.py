@@ -323,3 +323,21 @@ def test_unsupported_light_missing_environment_and_no_camera(tmp_path):
         StageRenderer(scenes.new_stage(), RenderOptions(width=8, height=8, spp=1))
     with pytest.raises(RenderError, match="camera /Nope is not a UsdGeom.Camera"):
         camera_projection(stage, "/Nope", 8, 8)
+
+
+def test_update_reads_the_animation_of_the_stage_it_is_given(toy_rig):
+    """A second stage (or a variant switch) that animates differently: update follows it."""
+    options = RenderOptions(width=16, height=16, spp=1)
+    renderer = StageRenderer(_rig_stage(toy_rig), options, Usd.TimeCode(1))
+    other = _rig_stage(toy_rig)
+    anim = UsdSkel.Animation(other.GetPrimAtPath("/Face/Skeleton/Animation"))
+    tokens = list(anim.GetBlendShapesAttr().Get())
+    weights = np.zeros(len(tokens), np.float32)
+    weights[tokens.index("AU26")] = 1.0
+    anim.GetBlendShapeWeightsAttr().Set(Vt.FloatArray.FromNumpy(weights), Usd.TimeCode(1))
+    renderer.update(other, Usd.TimeCode(1))
+    (source,) = renderer.sources
+    ours = bridge.posed_points(other, source, Usd.TimeCode(1), UsdGeom.XformCache(1))
+    assert np.abs(ours - _usdskel_points(other, "/Face/Head", 1)).max() < 1e-4
+    positions = np.array(renderer.params[f"{source.key}.vertex_positions"]).reshape(-1, 3)
+    assert np.allclose(positions, ours[source.split], atol=1e-4)
