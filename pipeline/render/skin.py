@@ -15,8 +15,17 @@ reduced coefficients with an isotropic phase function (similarity theory: sigma_
 Units: the coefficients are per mm; Mitsuba's ``scale`` is set to mm per stage unit, so a stage
 in mm (metersPerUnit 0.001) uses them as they are.
 
-Texture modulation (the albedo map): the measured data fix the **mean free path**
-``1 / (sigma_s' + sigma_a)`` per channel; the single-scattering albedo ``alpha'`` per channel is
+One extinction for all channels: Mitsuba's volpath samples free-flight distances in one colour
+channel and weights the others by the ratio of their transmittances, which with an RGB
+``sigma_t`` (skin1: 0.77 vs 1.49 mm^-1) grows exponentially along the long random walks and
+shows as coloured fireflies. So ``sigma_t`` is grey -- the mean of the measured ``sigma_s' +
+sigma_a`` over R, G, B (skin1: 1.10 mm^-1, a mean free path of 0.9 mm) -- and the colour lies in
+the albedo alone. The diffuse reflectance ``R_d`` depends on the albedo only, so the measured
+colour is kept; the diffusion lengths ``1 / sqrt(3 sigma_a sigma_t)`` come out within a factor
+of 1.5 of the measured ones (skin1: R 2.6 vs 3.7 mm, G 1.3 vs 1.4, B 0.9 vs 0.7).
+
+Texture modulation (the albedo map): the measured data fix the **mean free path** (above);
+the single-scattering albedo ``alpha'`` per channel is
 then chosen so that the medium's total diffuse reflectance ``R_d(alpha')`` (Jensen 2001, the
 dipole's eq. for a semi-infinite slab: ``R_d = alpha'/2 (1 + exp(-4/3 A sqrt(3 (1 - alpha'))))
 exp(-sqrt(3 (1 - alpha')))``, ``A = (1 + F_dr) / (1 - F_dr)``, ``F_dr`` the diffuse Fresnel
@@ -96,17 +105,18 @@ def albedo_for_reflectance(rd, eta: float) -> np.ndarray:
 
 
 def skin_parameters(texture: np.ndarray | None, medium: str = "jensen_skin1", eta: float = SKIN_IOR):
-    """(sigma_t (3,) mm^-1, alpha' (3,), transmittance (h, w, 3) float32 or None) for a texture
-    (module docstring)."""
+    """(sigma_t (3,) mm^-1 (grey), alpha' (3,), transmittance (h, w, 3) float32 or None) for a
+    texture (module docstring)."""
     m = SKIN_MEDIA[medium]
+    sigma_t = np.full(3, float(m.sigma_t.mean()))
     if texture is None or texture.size <= 3:
-        return m.sigma_t, m.albedo, None
+        return sigma_t, m.albedo, None
     tex = np.asarray(texture, np.float64)
     bright = np.percentile(tex.reshape(-1, 3), TEXTURE_PERCENTILE, axis=0)
     alpha = albedo_for_reflectance(bright, eta)
     rd = diffuse_reflectance(alpha, eta)
     transmittance = np.sqrt(np.clip(tex / rd, 0.0, 1.0)).astype(np.float32)
-    return m.sigma_t, alpha, transmittance
+    return sigma_t, alpha, transmittance
 
 
 def photoreal_skin(mi, texture: np.ndarray | None, spec, medium: str, mm_per_unit: float):

@@ -341,3 +341,34 @@ def test_update_reads_the_animation_of_the_stage_it_is_given(toy_rig):
     assert np.abs(ours - _usdskel_points(other, "/Face/Head", 1)).max() < 1e-4
     positions = np.array(renderer.params[f"{source.key}.vertex_positions"]).reshape(-1, 3)
     assert np.allclose(positions, ours[source.split], atol=1e-4)
+
+
+def test_skin_medium_inverts_the_dipole_and_filters_the_texture():
+    from pipeline.render import skin
+
+    alpha = np.array([0.5, 0.9, 0.99])
+    rd = skin.diffuse_reflectance(alpha, 1.4)
+    assert np.allclose(skin.albedo_for_reflectance(rd, 1.4), alpha, atol=1e-9)
+    texture = np.random.default_rng(0).uniform(0.1, 0.6, (16, 16, 3)).astype(np.float32)
+    sigma_t, albedo, transmittance = skin.skin_parameters(texture)
+    assert np.allclose(sigma_t, np.mean(np.array(skin.SKIN_MEDIA["jensen_skin1"].sigma_s_prime)
+                                        + np.array(skin.SKIN_MEDIA["jensen_skin1"].sigma_a)))
+    bright = np.percentile(texture.reshape(-1, 3), skin.TEXTURE_PERCENTILE, axis=0)
+    assert np.allclose(skin.diffuse_reflectance(albedo, skin.SKIN_IOR), bright, rtol=1e-6)
+    assert transmittance.max() <= 1.0
+    # below the bright end every texel's t**2 R_d is its albedo (light crosses the boundary twice)
+    inside = (texture <= bright).all(-1)
+    assert np.allclose((transmittance ** 2 * skin.diffuse_reflectance(albedo, skin.SKIN_IOR))[inside],
+                       texture[inside], rtol=1e-5)
+
+
+def test_photoreal_skin_is_a_medium_under_volpath_and_deterministic(toy_rig):
+    stage = _rig_stage(toy_rig)
+    options = RenderOptions(width=16, height=16, spp=4, quality="photoreal")
+    renderer = StageRenderer(stage, options, Usd.TimeCode(0))
+    assert renderer.scene.integrator().class_name() == "VolumetricPathIntegrator"
+    (shape,) = [s for s in renderer.scene.shapes() if s.id() == renderer.sources[0].key]
+    assert shape.bsdf().class_name() == "RoughDielectric" and shape.interior_medium() is not None
+    image = renderer.render()
+    assert np.isfinite(image).all() and image.mean() > 0.01
+    assert StageRenderer(stage, options, Usd.TimeCode(0)).render().tobytes() == image.tobytes()
