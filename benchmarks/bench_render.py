@@ -24,14 +24,14 @@ Figures (preview quality, ``--size``\\ :sup:`2`, ``--spp``):
 from __future__ import annotations
 
 import argparse
-import io
-import statistics
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 from _table import Row, print_table  # also makes the repository root importable
+from bench_rangefinder import time_it
+from bench_rig import procedural_png
 
 import pipeline.usd  # noqa: F401  (registers the schema plugin first)
 from pxr import Gf, Usd, UsdGeom, UsdLux
@@ -39,17 +39,6 @@ from pxr import Gf, Usd, UsdGeom, UsdLux
 TITLE = "bench_render: USD -> Mitsuba bridge, per-image overhead and scene reuse"
 TARGET_OVERHEAD = 0.05
 TARGET_BATCH_RATIO = 1.15
-
-
-def _texture_png(size: int = 1024, seed: int = 0) -> bytes:
-    from PIL import Image
-
-    rng = np.random.default_rng(seed)
-    y, x = np.mgrid[0:size, 0:size] / size
-    rgb = np.stack([0.78 + 0.08 * x, 0.58 + 0.08 * y, 0.48 + 0.04 * x * y], -1) + rng.normal(0, 0.02, (size, size, 3))
-    buffer = io.BytesIO()
-    Image.fromarray((np.clip(rgb, 0, 1) * 255).round().astype(np.uint8), "RGB").save(buffer, "PNG")
-    return buffer.getvalue()
 
 
 def _rig(folder: Path, batch: int, seed: int = 0) -> Path:
@@ -63,7 +52,7 @@ def _rig(folder: Path, batch: int, seed: int = 0) -> Path:
     for t in range(batch):
         chosen = rng.choice(len(head.tokens), size=rng.integers(3, 7), replace=False)
         animation[t] = {head.tokens[i]: float(rng.uniform(0.3, 1.0)) for i in chosen}
-    return rl.write_rig_layer(folder / "rig.usdc", head, _texture_png(), animation, fps=30)
+    return rl.write_rig_layer(folder / "rig.usdc", head, procedural_png(), animation, fps=30)
 
 
 def stimulus_stage(folder: Path, rig: Path) -> Path:
@@ -92,15 +81,6 @@ def stimulus_stage(folder: Path, rig: Path) -> Path:
     return path
 
 
-def _median_time(function, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
 def rows(argv=None) -> list[Row]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--size", type=int, default=512)
@@ -127,8 +107,7 @@ def rows(argv=None) -> list[Row]:
         renderer = StageRenderer(stage, options, Usd.TimeCode(times[0]))
         build = time.perf_counter() - start
         n_vertices = sum(len(s.split) for s in renderer.sources)
-        renderer.render()                                            # warm-up: kernel compilation
-        render_alone = _median_time(renderer.render, args.repeat)
+        render_alone = time_it(renderer.render, args.repeat)      # after a warm-up (kernel compilation)
 
         def pipeline_image(index: int, open_stage: bool) -> None:
             nonlocal stage
@@ -139,7 +118,7 @@ def rows(argv=None) -> list[Row]:
             write_png(folder / f"image_{index}.png", image)
             write_exr(folder / f"image_{index}.exr", image, {"time": times[index % len(times)], "seed": 0})
 
-        per_image = _median_time(lambda: pipeline_image(1, True), args.repeat)
+        per_image = time_it(lambda: pipeline_image(1, True), args.repeat)
         start = time.perf_counter()
         for i in range(args.batch):
             pipeline_image(i, False)
@@ -172,8 +151,7 @@ def rows(argv=None) -> list[Row]:
             start = time.perf_counter()
             real = StageRenderer(stage, photo, Usd.TimeCode(times[-1]))
             photo_build = time.perf_counter() - start
-            real.render()
-            photo_render = _median_time(real.render, max(1, args.repeat - 1))
+            photo_render = time_it(real.render, max(1, args.repeat - 1))
             out += [Row("render", f"photoreal per image ({args.size}², {args.spp} spp, volpath SSS)",
                         f"{photo_render:.2f} s = {photo_render / render_alone:.1f} x preview (build {photo_build:.2f} s)")]
     return out
