@@ -651,23 +651,6 @@ def _blend_shapes(stage: Usd.Stage, prim: Usd.Prim, n: int, skel_cache: UsdSkel.
     return matrix, skinning, skel_query
 
 
-def _refresh_skel_queries(stage: Usd.Stage, sources: list[MeshSource]) -> None:
-    """New UsdSkel queries for the sources: the queries of the build cache the animation's value
-    resolution, so after a recomposition (another expression variant selected) they would keep
-    returning the old blendShapeWeights."""
-    skel_cache = UsdSkel.Cache()
-    for root in stage.Traverse():
-        if root.IsA(UsdSkel.Root):
-            skel_cache.Populate(UsdSkel.Root(root), Usd.PrimDefaultPredicate)
-    for source in sources:
-        if source.shapes is None:
-            continue
-        prim = stage.GetPrimAtPath(source.path)
-        skeleton = UsdSkel.BindingAPI(prim).GetInheritedSkeleton()
-        source.skinning = skel_cache.GetSkinningQuery(prim)
-        source.skeleton_query = skel_cache.GetSkelQuery(skeleton) if skeleton else None
-
-
 def blend_shape_weights(source: MeshSource, time) -> np.ndarray | None:
     """(s,) float64 weights of the mesh's blend shapes (skel:blendShapes order) at ``time`` from its
     SkelAnimation (zeros when the skeleton has no animation), or None for a mesh without shapes."""
@@ -862,6 +845,21 @@ class StageRenderer:
             self.params["allow_thread_reordering"] = False
             self.params.update()
 
+    def _refresh_skeletons(self, stage: Usd.Stage) -> None:
+        """Skinning / skeleton queries of ``stage`` (another stage object, or the same after a
+        variant switch, may bind another animation); blend-shape matrices are kept (same topology)."""
+        skel_cache = UsdSkel.Cache()
+        for root in stage.Traverse():
+            if root.IsA(UsdSkel.Root):
+                skel_cache.Populate(UsdSkel.Root(root), Usd.PrimDefaultPredicate)
+        for source in self.sources:
+            if source.shapes is None:
+                continue
+            prim = stage.GetPrimAtPath(source.path)
+            skeleton = UsdSkel.BindingAPI(prim).GetInheritedSkeleton()
+            source.skinning = skel_cache.GetSkinningQuery(prim)
+            source.skeleton_query = skel_cache.GetSkelQuery(skeleton) if skeleton else None
+
     def _bsdf_and_medium(self, source: MeshSource):
         mi = self.mi
         spec = source.material
@@ -923,9 +921,9 @@ class StageRenderer:
             logger.info("the stage's meshes, materials or lights changed: rebuilding the Mitsuba scene")
             self._build(stage, time)
             return
+        self._refresh_skeletons(stage)
         self.stage = stage
         params = self.params
-        _refresh_skel_queries(stage, self.sources)
         for source in self.sources:
             positions, normals = self._geometry(stage, source, time, cache)
             for name, value in (("vertex_positions", positions), ("vertex_normals", normals)):
