@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 import time
 from contextlib import contextmanager
+from pathlib import Path
 
 from pipeline import __version__
 from pipeline.config import add_config_options, config_from_args
@@ -235,7 +237,8 @@ def demo_rigs(project, sexes=("female", "male")) -> list:
                 continue
             report = rig.run(project, name)
             for layer, d in report.details.items():
-                log.info("wrote %s (%d AUs, seam %.2f %%, %.1f s)", layer, d["aus"], d["seam_percent"], d["seconds"])
+                log.info("wrote %s (%d AUs, seam %.2f %%, %.1f s)%s", layer, d["aus"], d["seam_percent"], d["seconds"],
+                         _eye_summary(d))
             written.append(project.rig_layer(name))
     except (FaceStimError, ValueError) as exc:
         log.warning("demo: no rigs: %s", exc)
@@ -262,6 +265,14 @@ def cmd_fit(args) -> int:
 # ============================================================================ faces and figures
 
 
+def _eye_summary(d: dict) -> str:
+    """The eyes part of a rig report line ('' without eyes)."""
+    if "ipd_mm" not in d:
+        return ""
+    return (f"; eyes: IPD {d['ipd_mm']:.1f} mm, scale {d['eye_scale']['L']:.3f}/{d['eye_scale']['R']:.3f}, lid "
+            f"clearance >= {d['min_clearance_mm']:.2f} mm (lids pushed up to {d['max_lid_push_mm']:.2f} mm)")
+
+
 def cmd_rig(args) -> int:
     """``facestim rig``: the FACS rig of one face (:mod:`pipeline.stages.rig`)."""
     from pipeline.stages import rig
@@ -270,7 +281,7 @@ def cmd_rig(args) -> int:
     report = rig.run(_project(args), args.face, config, force=args.force)
     for layer, d in report.details.items():
         print(f"{layer}: {d['aus']} AU blend shapes on {d['vertices']} vertices, {d['texture_size']}^2 albedo "
-              f"(seam {d['seam_percent']:.2f} %) in {d['seconds']:.1f} s")
+              f"(seam {d['seam_percent']:.2f} %) in {d['seconds']:.1f} s{_eye_summary(d)}")
     for layer in report.up_to_date:
         print(f"{layer}: up to date")
     return 0
@@ -294,6 +305,90 @@ def cmd_figures(args) -> int:
     written = write_figures(args.project, args.out, size=args.size)
     log.info("wrote %d figures to %s: %s", len(written), args.out, ", ".join(p.name for p in written))
     return 0
+
+
+# ============================================================================ gaze
+
+
+def _numbers(text: str, counts: tuple[int, ...], option: str, what: str) -> list[float]:
+    """Comma-separated finite numbers; InputError naming the option."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) not in counts or not all(math.isfinite(v) for v in values):
+        raise InputError(f"{option} {text!r} must be {what}")
+    return values
+
+
+def cmd_gaze(args) -> int:
+    """``facestim gaze RIG``: aim the rig's eyes (:func:`pipeline.usd.gaze_layer.author_gaze`)."""
+    from pipeline.io.fixations import read_fixations
+    from pipeline.model.gaze import GazeRules, target_from_angles
+    from pipeline.usd.gaze_layer import author_gaze, find_eyes
+    from pipeline.usd.layers import open_stage
+
+    rules = GazeRules(kappa_deg=args.kappa, listing=not args.no_listing, clamp=args.clamp)
+    rig = Path(args.rig)
+    if not rig.is_file():
+        raise InputError("no such rig or stage file", rig)
+    kwargs: dict = {}
+    times = None if args.time is None else [args.time]
+    space = args.space
+    if args.target is not None:
+        kwargs["target"] = _numbers(args.target, (3,), "--target", "three numbers x,y,z (mm)")
+    elif args.angles is not None:
+        kwargs["angles"] = _numbers(args.angles, (2, 3), "--angles", "az,el or az,el,distance (degrees, mm)")
+    elif args.camera or args.camera_prim:
+        kwargs["camera"] = args.camera_prim or True
+    else:
+        spec = read_fixations(args.sequence)
+        space = spec.space or space
+        centres = find_eyes(open_stage(rig), args.rig_prim).centres
+        fixations = []
+        for t, kind, values in spec.fixations:
+            if kind == "angles" and space == "stage":
+                raise InputError("angles are head-frame; a sequence in stage space takes targets only", args.sequence)
+            fixations.append((t, list(values) if kind == "target" else target_from_angles(*values, centres)))
+        kwargs["fixations"] = fixations
+        kwargs["fps"] = spec.fps or args.fps or float(open_stage(rig).GetTimeCodesPerSecond())
+        if spec.start is not None and times is None:
+            times = [spec.start]
+    result = author_gaze(rig, times=times, space=space, rules=rules, rig=args.rig_prim, **kwargs)
+    first, last = result.times[0], result.times[-1]
+    span = f"time code {first:g}" if len(result.times) == 1 else f"{len(result.times)} time codes {first:g}-{last:g}"
+    print(f"{rig}: gaze at {span}: target ({', '.join(f'{v:.1f}' for v in result.targets[0])}) mm; "
+          f"L az {result.azimuth_deg['L'][0]:+.2f} el {result.elevation_deg['L'][0]:+.2f}, "
+          f"R az {result.azimuth_deg['R'][0]:+.2f} el {result.elevation_deg['R'][0]:+.2f} deg, "
+          f"vergence {result.vergence_deg[0]:.3f} deg" + (", clamped" if result.clamped.any() else ""))
+    return 0
+
+
+def _add_gaze_parser(sub) -> None:
+    g = sub.add_parser("gaze", help="aim a rig's eyes at a target, at angles, at the camera, or through a sequence",
+                       description="Author the eyes' gaze (xformOp:orient time samples, FaceStimGazeAPI, lids that "
+                                   "follow gaze in the SkelAnimation) in RIG (a rig.usdc, or a stage that holds "
+                                   "one), saved in place atomically. Targets in mm; angles in degrees from the "
+                                   "cyclopean point (azimuth + toward the subject's left, elevation + up). A "
+                                   "sequence FILE (.toml or .csv) lists fixations joined by main-sequence saccades "
+                                   "(format: pipeline/io/fixations.py, README).")
+    g.add_argument("rig", metavar="RIG", help="the rig or stage file")
+    what = g.add_mutually_exclusive_group(required=True)
+    what.add_argument("--target", metavar="X,Y,Z", help="look at this point (mm, --space frame)")
+    what.add_argument("--angles", metavar="AZ,EL[,DIST]", help="look in this direction, DIST mm away (default 1000)")
+    what.add_argument("--camera", action="store_true", help="look at the stage's (first) camera")
+    what.add_argument("--camera-prim", metavar="PATH", help="look at this camera prim")
+    what.add_argument("--sequence", metavar="FILE", help="a fixation sequence (.toml or .csv) for dynamic gaze")
+    g.add_argument("--space", choices=("head", "stage"), default="head",
+                   help="frame of --target and sequence targets: the rig's head frame (default) or stage space")
+    g.add_argument("--time", type=float, metavar="T", help="time code of the (first) sample (default: the start)")
+    g.add_argument("--fps", metavar="FPS", help="frame rate of a CSV sequence's samples (default: the stage's)")
+    g.add_argument("--rig-prim", metavar="PATH", help="the rig prim when the stage holds several rigs")
+    g.add_argument("--kappa", type=float, default=5.0, help="angle kappa in degrees (0 = off; default 5)")
+    g.add_argument("--no-listing", action="store_true", help="Fick gimbal instead of Listing's law")
+    g.add_argument("--clamp", action="store_true",
+                   help="move a target behind or too near the eyes onto the nearest allowed point (warns)")
+    g.set_defaults(func=cmd_gaze)
 
 
 # ============================================================================ expressions
@@ -457,6 +552,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.set_defaults(func=cmd_figures)
 
     _add_expression_parser(sub)
+    _add_gaze_parser(sub)
     return parser
 
 

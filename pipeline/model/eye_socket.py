@@ -15,11 +15,15 @@ helpers are removed and from its eye landmarks:
   helper radius, 14.95 mm for hm08: the face's socket relative to the generic one), which
   :meth:`pipeline.model.eye.EyeAnatomy.scaled` clamps to anthropometric limits; the factor asked
   for and the one applied are both reported;
-* rotation centre: x = the mean x of the inner and outer eye corners, y = the mean y of the upper
-  and lower lid points (the palpebral fissure's centre, so the cornea fills the opening); z such
-  that the corneal apex lies ``APEX_AHEAD_OF_LID_MARGIN_MM`` in front of the mean depth of the
-  upper and lower lid points, i.e. ``z = z_lids + 0.5 - apex_to_rotation_centre`` (on the generic
-  hm08 head this puts the apex within 0.02 mm of the helper sphere's front);
+* rotation centre: concentric with the helper sphere in x and y, and in depth such that the
+  corneal apex keeps the helper's proportion: ``apex = c_h + r_h * (13.5 / reference_radius)``
+  along +z, so on the generic head the rotation centre *is* the helper's centre. The hm08 lids
+  are modelled round the helper sphere (their shell is concentric with it), so a concentric eye
+  needs the least lid correction: tried on the generic head, an eye centred on the palpebral
+  fissure instead (1.1 mm lateral, 1.9 mm lower) needed pushes of up to 3.7 mm against 2.1 mm;
+* the eye corners and lid points give the palpebral fissure's centre (mean x of the corners, mean
+  y of the upper and lower lid points), reported as :meth:`EyePlacement.fissure_offset_mm` (on
+  hm08 the fissure centre lies 1.1 mm lateral and 1.9 mm below the socket centre);
 * the interpupillary distance (between the rotation centres, which is the IPD at far fixation)
   follows the face.
 
@@ -54,9 +58,6 @@ from pipeline.errors import InputError
 log = logging.getLogger(__name__)
 
 SIDES = ("L", "R")
-#: Corneal apex in front of the mean depth of the upper and lower lid landmarks, mm (calibrated
-#: on the generic hm08 head, where it reproduces the eyeball helper's front within 0.02 mm).
-APEX_AHEAD_OF_LID_MARGIN_MM = 0.5
 #: Default gap between a lid vertex and the eyeball, mm (covers the chord of a 2 mm lid edge over
 #: the cornea, ~0.07 mm, and float32 rounding).
 DEFAULT_CLEARANCE_MM = 0.2
@@ -226,8 +227,8 @@ def place_eyes(vertices: np.ndarray, eye_mask: np.ndarray, landmarks: Mapping[st
 
     vertices : (n, 3) mm, the rig head with its eyeball helpers (head frame)
     eye_mask : (n,) bool, the helpers' vertices (the generic model's region 'eyes')
-    landmarks : name -> (3,) mm on ``vertices``: eye_inner_l/r, eye_outer_l/r, eye_upper_l/r,
-        eye_lower_l/r
+    landmarks : name -> (3,) mm on ``vertices``: eye_inner_l/r, eye_outer_l/r (required) and
+        eye_upper_l/r, eye_lower_l/r (the fissure's height; the corners' when absent)
     anatomy : the unscaled :class:`pipeline.model.eye.EyeAnatomy`
     reference_radius : mm, the generic model's helper radius (its own :func:`socket_spheres`)
     """
@@ -238,7 +239,8 @@ def place_eyes(vertices: np.ndarray, eye_mask: np.ndarray, landmarks: Mapping[st
     for side in SIDES:
         s = side.lower()
         inner, outer = _landmark(landmarks, f"eye_inner_{s}"), _landmark(landmarks, f"eye_outer_{s}")
-        upper, lower = _landmark(landmarks, f"eye_upper_{s}"), _landmark(landmarks, f"eye_lower_{s}")
+        lids = [landmarks[f"eye_{k}_{s}"] for k in ("upper", "lower") if f"eye_{k}_{s}" in landmarks]
+        upper, lower = (np.asarray(lids[0]), np.asarray(lids[1])) if len(lids) == 2 else (inner, outer)
         factor = sockets[side].radius / reference_radius
         eye = anatomy.scaled(factor)
         asked[side] = float(factor)
@@ -436,7 +438,7 @@ def conform_lids(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, np.n
 #: AU43, AU45; the ones the rig lacks are left out). Blinks at several weights: the lid's path
 #: over the cornea is a straight line per vertex (a chord), so the middle of a blink matters.
 LID_WEIGHT_SETS: tuple[dict[str, float], ...] = (
-    {}, {"AU05": 1.0}, {"AU07": 1.0}, {"AU43": 1.0}, {"AU45": 0.25}, {"AU45": 0.5}, {"AU45": 0.75}, {"AU45": 1.0},
+    {}, {"AU05": 1.0}, {"AU07": 1.0}, {"AU43": 0.5}, {"AU43": 1.0}, {"AU45": 0.25}, {"AU45": 0.5}, {"AU45": 0.75}, {"AU45": 1.0},
     {"AU05": 1.0, "AU45": 0.5}, {"AU07": 1.0, "AU45": 1.0}, {"AU07": 1.0, "AU43": 1.0})
 
 
@@ -474,3 +476,75 @@ def gaze_poses(centres: Mapping[str, np.ndarray], tokens: Sequence[str], rules=N
                 for s in centres:
                     rotations[s].append(rot[s].quaternion)
     return Poses.build({s: np.array(q) for s, q in rotations.items()}, weights)
+
+
+@dataclass(frozen=True, eq=False)
+class RigEyes:
+    """The eyes of one rig, ready to write (:func:`pipeline.usd.gaze_layer.define_eyes`).
+
+    centres : side -> (3,) float64 mm rotation centre, head frame; anatomy : side -> EyeAnatomy
+    scale_requested, scale_applied : side -> factor (EyePlacement); iris : side -> (s, s, 3)
+    float32 linear iris texture; min_clearance_mm : the smallest lid-eyeball gap over the checked
+    poses; max_lid_push_mm : the largest neutral-head push conform_lids made; pushed : (k,) int64
+    the pushed vertices (ids of the head without helpers); poses : how many poses were checked
+    """
+
+    centres: dict[str, np.ndarray]
+    anatomy: dict[str, object]
+    scale_requested: dict[str, float]
+    scale_applied: dict[str, float]
+    iris: dict[str, np.ndarray]
+    min_clearance_mm: float
+    max_lid_push_mm: float
+    pushed: np.ndarray
+    poses: int
+
+    @property
+    def interpupillary_mm(self) -> float:
+        return float(np.linalg.norm(self.centres["L"] - self.centres["R"]))
+
+
+#: Default iris: the procedural texture (pipeline.model.eye.procedural_iris), size and colour.
+IRIS_SIZE = 512
+IRIS_COLOUR = "brown"
+
+
+def fit_rig_eyes(head, eye_mask: np.ndarray, landmark_ids: Mapping[str, int], reference_radius: float,
+                 anatomy=None, rules=None, clearance: float = DEFAULT_CLEARANCE_MM, step_deg: float = 7.5,
+                 iris: Mapping[str, np.ndarray] | None = None, segments: int = 64):
+    """The generic model's eyeball helpers replaced by anatomical eyes (issue 9 items 2-3).
+
+    head : a :class:`pipeline.model.rig.RigHead` on the generic model's topology (helpers
+    included); eye_mask : (n,) bool the helpers (region 'eyes'); landmark_ids : the generic
+    model's landmark vertex ids; reference_radius : the generic model's own helper radius, mm;
+    anatomy : EyeAnatomy (default the documented one); rules : GazeRules (range, lid coupling);
+    iris : side -> texture (default procedural brown, seeds 0 / 1 so the eyes differ slightly).
+
+    Returns (the head without helpers, lids conformed; RigEyes). EyeWarnings of the anatomy's
+    clamp are logged, not raised."""
+    import warnings
+
+    from pipeline.model.eye import EyeAnatomy, eye_meshes, procedural_iris
+    from pipeline.model.rig import remove_vertices
+
+    anatomy = EyeAnatomy() if anatomy is None else anatomy
+    vertices = np.asarray(head.vertices, np.float64)
+    landmarks = {name: vertices[i] for name, i in landmark_ids.items()}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        placement = place_eyes(vertices, eye_mask, landmarks, anatomy, reference_radius)
+    for w in caught:
+        log.info("eye placement: %s", w.message)
+    bare, _ = remove_vertices(head, eye_mask)
+    profiles = {s: EyeProfile.from_meshes(eye_meshes(placement.anatomy[s], segments)) for s in SIDES}
+    poses = gaze_poses(placement.centres, bare.tokens, rules, step_deg)
+    fit = conform_lids(bare.vertices, bare.faces, bare.aus, placement.centres, profiles, poses, clearance)
+    from dataclasses import replace
+
+    fitted = replace(bare, vertices=fit.vertices)
+    if iris is None:
+        iris = {s: procedural_iris(IRIS_SIZE, IRIS_COLOUR, seed=i) for i, s in enumerate(SIDES)}
+    eyes = RigEyes(placement.centres, placement.anatomy, placement.scale_requested, placement.scale_applied,
+                   dict(iris), fit.min_clearance_mm, float(fit.push_mm.max()) if len(fit.push_mm) else 0.0,
+                   fit.pushed, len(poses))
+    return fitted, eyes

@@ -25,6 +25,15 @@ barycentric point on the layout's global grid, the others NaN; the face's colour
 and the eye openings (the model's textureExcludedPoints, or for a subject without a model the
 ellipses of :func:`pipeline.model.pca.eye_region_mask` from its lattice) filled from the skin.
 
+**Eyes** (issue 9; ``--no-eyes`` keeps the helpers): the generic model's eyeball helpers (region
+``eyes``) are removed from the head and anatomical eyes go in their sockets, concentric with the
+fitted helpers, sized by them within anthropometric limits; the lid and socket vertices that would
+touch an eyeball anywhere in the gaze range, with and without the lid AUs, are pushed outward
+(:mod:`pipeline.model.eye_socket`); the eyes look straight ahead at 1 m
+(:func:`pipeline.usd.gaze_layer.author_gaze`). The albedo is baked before, on the full topology (the
+helpers' UV islands stay in the map unused); the eye openings were filled from the skin there, so
+no scanned eye colour is in the skin texture.
+
 **Identity coefficients**: the face projected into model.usdc (exact for a synthesised face), when
 the project has a model; empty otherwise.
 
@@ -59,6 +68,8 @@ class Config:
     texture_size: int = option(DEFAULT_SIZE, "albedo texture edge in texels (a power of two >= 64)", metavar="N")
     model: str | None = option(None, "the generic expression model fit.usdc was fitted with (default: the CC0 "
                                      "MakeHuman model)", metavar="PATH")
+    eyes: bool = option(True, "replace the generic model's eyeball helpers by anatomical eyes looking straight "
+                              "ahead at 1 m (issue 9; needs the model's 'eyes' region)")
 
     def __post_init__(self):
         size = self.texture_size
@@ -105,9 +116,41 @@ def vertex_grid(correspondence, layout) -> np.ndarray:
     return grid
 
 
+def rig_eyes(generic, rig, where: Path):
+    """The rig's eyeball helpers replaced by anatomical eyes (:func:`pipeline.model.eye_socket.fit_rig_eyes`):
+    (the head without helpers, lids conformed; RigEyes; report details: ipd_mm, eye_scale {L, R},
+    eye_scale_requested, min_clearance_mm, max_lid_push_mm, eye_poses, eye_seconds). InputError
+    naming ``where`` when the generic model has no 'eyes' region or the eyes cannot be placed."""
+    import time
+
+    from pipeline.model.eye_socket import EyePlacementError, fit_rig_eyes, socket_spheres
+
+    mask = generic.regions.get("eyes")
+    if mask is None or not mask.any():
+        raise InputError(f"the generic model {generic.name or generic.source!r} has no 'eyes' region to replace by "
+                         "anatomical eyes (give --no-eyes)", where)
+    start = time.perf_counter()
+    try:
+        reference = socket_spheres(generic.vertices, mask)
+        radius = 0.5 * (reference["L"].radius + reference["R"].radius)
+        head, eyes = fit_rig_eyes(rig, mask, generic.landmark_ids, radius)
+    except EyePlacementError as exc:
+        raise InputError(exc.problem, where) from None
+    details = {"ipd_mm": eyes.interpupillary_mm, "eye_scale": dict(eyes.scale_applied),
+               "eye_scale_requested": dict(eyes.scale_requested), "min_clearance_mm": eyes.min_clearance_mm,
+               "max_lid_push_mm": eyes.max_lid_push_mm, "eye_poses": eyes.poses,
+               "eye_seconds": time.perf_counter() - start}
+    log.info("eyes: IPD %.2f mm, scale L %.3f R %.3f (asked %.3f, %.3f), lid clearance >= %.3f mm after pushes "
+             "up to %.2f mm over %d poses, %.1f s", details["ipd_mm"], eyes.scale_applied["L"],
+             eyes.scale_applied["R"], eyes.scale_requested["L"], eyes.scale_requested["R"], eyes.min_clearance_mm,
+             eyes.max_lid_push_mm, eyes.poses, details["eye_seconds"])
+    return head, eyes, details
+
+
 def run(project: Project, name: str, config: Config = Config(), *, force: bool = False) -> StageReport:
     """Write ``faces/<name>/rig.usdc`` (module docstring); skipped when up to date unless ``force``.
-    report.details[<rig path>]: seconds, seam_percent, aus, vertices, texture_size, face layer."""
+    report.details[<rig path>]: seconds, seam_percent, aus, vertices, texture_size, face layer, and
+    with eyes (:func:`rig_eyes`) ipd_mm, eye_scale, min_clearance_mm, max_lid_push_mm, ..."""
     from pipeline.assets.expression import load_expression_model
     from pipeline.model.fit import fitted_head
     from pipeline.model.pca import eye_region_mask
@@ -188,13 +231,16 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
         rig = RigHead.from_expression_model(generic, vertices=head, aus=aus,
                                             shape_coefficients=np.asarray(shape, np.float32),
                                             texture_coefficients=np.asarray(texture, np.float32))
+        eyes, eye_details = None, {}
+        if config.eyes:
+            rig, eyes, eye_details = rig_eyes(generic, rig, layer)
         from pipeline.usd.rig_layer import write_rig_layer
 
         project.remove_stale_temps()
-        write_rig_layer(out, rig, png, provenance=provenance)
+        write_rig_layer(out, rig, png, provenance=provenance, eyes=eyes)
         report.written.append(str(out))
         report.details[str(out)] = {"face": str(layer), "synthesised": synthesised, "aus": len(aus),
-                                    "vertices": len(head), "texture_size": config.texture_size,
-                                    "seam_percent": 100 * seam_step(baked), "to_fit": to_fit}
+                                    "vertices": rig.n_vertices, "texture_size": config.texture_size,
+                                    "seam_percent": 100 * seam_step(baked), "to_fit": to_fit, **eye_details}
     report.details[str(out)]["seconds"] = report.seconds
     return report

@@ -32,8 +32,11 @@ MODEL_API = "FaceStimMorphableModelAPI"
 EXPRESSION_API = "FaceStimExpressionModelAPI"
 RIG_API = "FaceStimRigAPI"
 FIT_API = "FaceStimFitAPI"
+EYES_API = "FaceStimEyesAPI"
+EYE_API = "FaceStimEyeAPI"
+GAZE_API = "FaceStimGazeAPI"
 SCHEMA_IDENTIFIERS: tuple[str, ...] = (SCAN_API, LANDMARKS_API, SUBJECT_API, NORMALIZE_API, RESAMPLE_API, MODEL_API,
-                                       EXPRESSION_API, RIG_API, FIT_API)
+                                       EXPRESSION_API, RIG_API, FIT_API, EYES_API, EYE_API, GAZE_API)
 
 _lock = threading.Lock()
 _registered = False

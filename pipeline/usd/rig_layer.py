@@ -29,6 +29,9 @@ texture and an AU animation -- as a UsdSkel rig that usdview, Blender and the re
     /Rig/Looks/Skin/Albedo       UsdUVTexture, inputs:file = @./textures/<layer stem>_albedo.png@
                                  (written beside the layer), sourceColorSpace sRGB, st <- StReader
     /Rig/Looks/Skin/StReader     UsdPrimvarReader_float2, varname "st"
+    /Rig/Eyes ...                with ``eyes``: the anatomical eyes, their materials under /Rig/Looks
+                                 and iris textures beside the albedo (pipeline.usd.gaze_layer); the
+                                 head then has no eyeball helpers
 
 Normals are the neutral head's; UsdSkel adds ``w * normalOffsets`` to them as it adds
 ``w * offsets`` to the points (``UsdSkel.BakeSkinning`` does; Blender's importer recomputes its
@@ -149,30 +152,51 @@ def _checked_fps(fps, path: Path) -> Fraction:
         raise InputError(exc.problem, path) from None
 
 
-def _define_material(stage: Usd.Stage, mesh: UsdGeom.Mesh, texture_asset: str) -> UsdShade.Material:
-    material = UsdShade.Material.Define(stage, MATERIAL)
-    surface = UsdShade.Shader.Define(stage, SURFACE)
-    surface.CreateIdAttr("UsdPreviewSurface")
-    albedo = UsdShade.Shader.Define(stage, ALBEDO)
-    albedo.CreateIdAttr("UsdUVTexture")
-    albedo.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(texture_asset))
-    albedo.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("sRGB")
-    reader = UsdShade.Shader.Define(stage, ST_READER)
+def connect_texture(stage: Usd.Stage, surface: UsdShade.Shader, texture_path: Sdf.Path, reader_path: Sdf.Path,
+                    asset: str) -> UsdShade.Shader:
+    """Drive ``surface``'s diffuseColor by a UsdUVTexture at ``texture_path`` (file ``asset``, sRGB)
+    read at primvars:st through a UsdPrimvarReader_float2 at ``reader_path``."""
+    texture = UsdShade.Shader.Define(stage, texture_path)
+    texture.CreateIdAttr("UsdUVTexture")
+    texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(asset))
+    texture.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("sRGB")
+    reader = UsdShade.Shader.Define(stage, reader_path)
     reader.CreateIdAttr("UsdPrimvarReader_float2")
     reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
-    albedo.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(
+    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(
         reader.CreateOutput("result", Sdf.ValueTypeNames.Float2))
     surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(
-        albedo.CreateOutput("rgb", Sdf.ValueTypeNames.Float3))
+        texture.CreateOutput("rgb", Sdf.ValueTypeNames.Float3))
+    return texture
+
+
+def preview_material(stage: Usd.Stage, path: Sdf.Path, inputs: dict | None = None
+                     ) -> tuple[UsdShade.Material, UsdShade.Shader]:
+    """A Material at ``path`` whose surface is a UsdPreviewSurface ``<path>/PreviewSurface`` with
+    ``inputs`` (name -> (Sdf type, value))."""
+    material = UsdShade.Material.Define(stage, path)
+    surface = UsdShade.Shader.Define(stage, path.AppendChild("PreviewSurface"))
+    surface.CreateIdAttr("UsdPreviewSurface")
+    for name, (kind, value) in (inputs or {}).items():
+        surface.CreateInput(name, kind).Set(value)
     material.CreateSurfaceOutput().ConnectToSource(surface.CreateOutput("surface", Sdf.ValueTypeNames.Token))
+    return material, surface
+
+
+def _define_material(stage: Usd.Stage, mesh: UsdGeom.Mesh, texture_asset: str) -> UsdShade.Material:
+    material, surface = preview_material(stage, MATERIAL)
+    connect_texture(stage, surface, ALBEDO, ST_READER, texture_asset)
     UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
     return material
 
 
 def build_rig_stage(head: RigHead, animation: dict[float, np.ndarray], fps: Fraction, texture_asset: str,
-                    path: str | os.PathLike | None = None, normal_offsets: bool = True) -> Usd.Stage:
+                    path: str | os.PathLike | None = None, normal_offsets: bool = True, eyes=None,
+                    iris_assets: dict[str, str] | None = None) -> Usd.Stage:
     """The rig as an unsaved in-memory stage (layout: module docstring) from a checked head and
-    checked weights (:func:`pipeline.model.rig.animation_weights`)."""
+    checked weights (:func:`pipeline.model.rig.animation_weights`); with ``eyes``
+    (:class:`pipeline.model.eye_socket.RigEyes`) and their iris textures' asset paths, /Rig/Eyes
+    in primary position (:func:`pipeline.usd.gaze_layer.define_eyes`)."""
     stage = new_stage(path)
     root = UsdSkel.Root.Define(stage, ROOT)
     set_default_prim(stage, root.GetPrim())
@@ -203,12 +227,17 @@ def build_rig_stage(head: RigHead, animation: dict[float, np.ndarray], fps: Frac
     set_uniform(prim, SOURCE_MODEL, t.String, head.source_model)
     set_uniform(prim, SHAPE_COEFFICIENTS, t.FloatArray, convert.float_array(head.shape_coefficients))
     set_uniform(prim, TEXTURE_COEFFICIENTS, t.FloatArray, convert.float_array(head.texture_coefficients))
+    if eyes is not None:
+        from pipeline.usd.gaze_layer import define_eyes
+
+        define_eyes(stage, ROOT, LOOKS, eyes, iris_assets)
     return stage
 
 
 def write_rig_layer(path: str | os.PathLike, head: RigHead, texture_png: bytes | str | os.PathLike,
                     animation=None, fps: int | float | str | Fraction = 30, provenance: Provenance | None = None,
-                    staging: Staging | None = None, normal_offsets: bool = True) -> Path:
+                    staging: Staging | None = None, normal_offsets: bool = True, eyes=None,
+                    gaze_angles: tuple[float, float, float] | None = None) -> Path:
     """Write the rig of ``head`` to ``path`` (``.usdc``; ``.usda`` reads well for small heads) and
     its albedo beside it (:func:`texture_path`); returns ``path``.
 
@@ -219,6 +248,11 @@ def write_rig_layer(path: str | os.PathLike, head: RigHead, texture_png: bytes |
     fps : time codes per second (:func:`pipeline.model.facs.parse_fps`: 30, "29.97", "30000/1001")
 
     normal_offsets : write each AU's normalOffsets (module docstring; False: smaller files)
+    eyes : :class:`pipeline.model.eye_socket.RigEyes` (the head then has no eyeball helpers): the
+        eyes under /Rig/Eyes, their iris textures beside the albedo
+        (:func:`pipeline.usd.gaze_layer.iris_texture_path`), and the gaze ``gaze_angles`` (az, el,
+        distance mm from the cyclopean point; default straight ahead at 1 m) authored through
+        :func:`pipeline.usd.gaze_layer.author_gaze` at the animation's first time code
 
     Validated and saved atomically; ``provenance`` goes to customLayerData, ``staging`` holds the
     layer back for a batch (module docstring). InputError (one line naming the file) for a bad
@@ -237,9 +271,20 @@ def write_rig_layer(path: str | os.PathLike, head: RigHead, texture_png: bytes |
                          path)
     data = _png_bytes(texture_png, path)
     texture = texture_path(path)
-    stage = build_rig_stage(head, weights, rate, f"./{TEXTURE_FOLDER}/{texture.name}", path, normal_offsets)
-    if not (texture.is_file() and texture.stat().st_size == len(data) and texture.read_bytes() == data):
-        atomic_write_bytes(texture, data)
+    irises, iris_assets = {}, None
+    if eyes is not None:
+        from pipeline.render.bake import to_png
+        from pipeline.usd.gaze_layer import STRAIGHT_AHEAD, author_gaze, iris_texture_path
+
+        irises = {iris_texture_path(path, s): to_png(eyes.iris[s]) for s in ("L", "R")}
+        iris_assets = {s: f"./{TEXTURE_FOLDER}/{iris_texture_path(path, s).name}" for s in ("L", "R")}
+    stage = build_rig_stage(head, weights, rate, f"./{TEXTURE_FOLDER}/{texture.name}", path, normal_offsets,
+                            eyes, iris_assets)
+    if eyes is not None:
+        author_gaze(stage, angles=STRAIGHT_AHEAD if gaze_angles is None else gaze_angles, times=[min(weights)])
+    for file, png in {texture: data, **irises}.items():
+        if not (file.is_file() and file.stat().st_size == len(png) and file.read_bytes() == png):
+            atomic_write_bytes(file, png)
     return save_stage(stage, path, validate=True, provenance=provenance, staging=staging)
 
 
