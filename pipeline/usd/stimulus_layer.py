@@ -4,27 +4,28 @@ renders it (``<project>/stimuli/<design>/stimulus.usda``; the design: :mod:`pipe
 
 Layout (prim paths are stable; the batch and scripts use them)::
 
-    /Stimulus                   Xform, the defaultPrim; variantSets expression, gaze, pose, view,
-                                lighting, identity (strongest first: identity is last so that the
-                                rig it references is weaker than the overrides of the others), one
-                                variant per level, named as the level
-    /Stimulus/Face              Xform; variant identity=<name> adds a reference to
+    /Stimulus                   Xform, the defaultPrim; variantSets pose, view, lighting, identity
+                                (strongest first), one variant per level, named as the level; gaze
+                                is nested in each identity variant (the eyes' rotation centres are
+                                the identity's) and expression in each gaze variant (the lids
+                                follow the gaze on top of the expression), so every selection is
+                                set on /Stimulus as for flat variantSets
+    /Stimulus/Face              variant identity=<name> adds a reference to
                                 @../../faces/<name>/rig.usdc@ (its defaultPrim /Rig, so the rig's
-                                /Rig/Head is /Stimulus/Face/Head); variant pose=<name> authors
+                                /Rig/Head is /Stimulus/Face/Head; Face is typeless here so the rig's
+                                SkelRoot type comes through); variant pose=<name> authors
                                 xformOp:transform (the head rotated about the head centre)
-    /Stimulus/Face/Skeleton/Animation   variant expression=<name>: blendShapeWeights (the default
-                                and one time sample at 0, held at every time code: USD resolves
-                                time samples before defaults, so a default alone would lose to the
-                                rig's samples),
-                                the level's AU weights resolved onto the rigs' tokens
-                                (pipeline.model.facs.resolve: a bilateral AU goes to the bilateral
-                                token when the rig has it, else to both sides)
-    /Stimulus/Face/Eyes/Eye_L, Eye_R    variant gaze=<name>, nested in each identity variant (the
-                                eyes' rotation centres are the identity's; rigs with eyes only):
-                                each eye's xformOp:orient (default and a held sample at 0) aiming
-                                its visual axis at the level's target (pipeline.model.gaze.gaze:
-                                kappa, Listing's law); the gaze-following lid weights are not
-                                added yet (a warning names vertical gaze levels)
+    /Stimulus/Face/Eyes/Eye_L, Eye_R    {identity}{gaze} (rigs with eyes): xformOp:orient aiming the
+                                eye's visual axis at the level's target (pipeline.model.gaze.gaze:
+                                kappa, Listing's law) and FaceStimGazeAPI azimuth, elevation,
+                                torsion, clamped (and target, stage space, when no pose turns the head)
+    /Stimulus/Face/Skeleton/Animation   {identity}{gaze}{expression}: blendShapeWeights, the level's
+                                AU weights resolved onto the rigs' tokens (pipeline.model.facs.resolve:
+                                a bilateral AU goes to the bilateral token when the rig has it, else to
+                                both sides) with the gaze's lid weights combined in
+                                (pipeline.model.gaze.combine_lids)
+    Every override is a default plus one time sample at 0 (held at every time code): USD resolves
+    time samples before defaults, so a default alone would lose to the rig's samples.
     /Stimulus/Camera            Camera: focalLength, vertical/horizontalAperture (only their ratio
                                 matters: a pinhole), clippingRange (mm); variant view=<name>
                                 authors xformOp:transform (orbit about the head centre, looking at it)
@@ -72,11 +73,11 @@ RENDER = Sdf.Path("/Render")
 SETTINGS = RENDER.AppendChild("Settings")
 #: variantSet names (row keys of pipeline.render.design.FACTORS).
 VARIANT_SETS = ("identity", "expression", "gaze", "pose", "view", "lighting")
-#: The order they are authored in (gaze is nested in identity when the design has a gaze factor),
-#: which is their strength: identity last, because the rig it
-#: references comes in under that variant and would otherwise be stronger than the expression and
-#: gaze overrides of its own prims (a reference inside a variant is as strong as the variant).
-STRENGTH_ORDER = ("expression", "gaze", "pose", "view", "lighting", "identity")
+#: The variantSets declared on /Stimulus, strongest first; gaze is nested in each identity variant
+#: and expression in each gaze variant (module docstring). Identity is last: the rig it
+#: references comes in under that variant, and a sibling variantSet authored before it would be
+#: weaker than the rig's own opinions on its prims; the nested ones are stronger than the reference.
+TOP_LEVEL_SETS = ("pose", "view", "lighting", "identity")
 
 _NS = "faceStim:render:"
 SPP = _NS + "spp"
@@ -247,6 +248,10 @@ def build_stimulus_stage(design, rigs: Rigs, path: str | os.PathLike) -> Usd.Sta
                             "the rigs with eyes", design.path)
     weights = {name: expression_weights(design, level, rigs) for name, level in design.expressions.items()}
     centre = head_centre(design, rigs)
+    if design.has_gaze:
+        for identity in design.identities:  # errors (a target behind the eyes) before anything is built
+            for level in design.gaze.values():
+                gaze_of(design, level, rigs, identity)
 
     stage = _stage_beside(path)
     stage.SetTimeCodesPerSecond(rigs.fps)  # the rigs' rate: their time codes map 1:1
@@ -266,7 +271,7 @@ def build_stimulus_stage(design, rigs: Rigs, path: str | os.PathLike) -> Usd.Sta
     camera.CreateClippingRangeAttr(Gf.Vec2f(*design.camera.clipping))
 
     sets = root.GetPrim().GetVariantSets()
-    for set_name in STRENGTH_ORDER:
+    for set_name in TOP_LEVEL_SETS:
         sets.AddVariantSet(set_name)
 
     def each(set_name: str, levels):
@@ -277,27 +282,6 @@ def build_stimulus_stage(design, rigs: Rigs, path: str | os.PathLike) -> Usd.Sta
             with vset.GetVariantEditContext():
                 yield name
 
-    for identity in each("identity", design.identities):
-        face.GetReferences().AddReference(relative_asset_path(rigs.paths[identity], path))
-    if design.has_gaze:
-        for identity in design.identities:
-            _author_gaze(stage, design, rigs, identity)
-        lids = {name: gaze_of(design, level, rigs, design.identities[0]).lid_weights
-                for name, level in design.gaze.items()}
-        moving = sorted(name for name, weights in lids.items() if any(w > 0 for w in weights.values()))
-        if moving:
-            log.warning("%s: gaze %s moves the eyes vertically; the stimulus stage does not yet add the "
-                        "gaze-following lid weights (pipeline.model.gaze.lid_weights) to the expressions",
-                        design.path or design.name, ", ".join(moving))
-    for name in each("expression", design.expressions):
-        attr = stage.OverridePrim(ANIMATION).CreateAttribute("blendShapeWeights", Sdf.ValueTypeNames.FloatArray)
-        # a default alone loses to the rig's time samples at every time code (USD resolves time
-        # samples of any layer before defaults), so the weights are also one held time sample
-        attr.Set(convert.float_array(weights[name]))
-        attr.Set(convert.float_array(weights[name]), Usd.TimeCode(0))
-    if not design.has_gaze:
-        for _ in each("gaze", design.gaze):
-            pass
     for name in each("pose", design.poses):
         pose = design.poses[name]
         _set_transform(face, pose_about(centre, pose.yaw, pose.pitch, pose.roll))
@@ -306,11 +290,15 @@ def build_stimulus_stage(design, rigs: Rigs, path: str | os.PathLike) -> Usd.Sta
     for name in each("lighting", design.lighting):
         for light in design.lighting[name].lights:
             _define_light(stage, LIGHTS.AppendChild(light.name), light, centre, path)
+    for identity in each("identity", design.identities):
+        face.GetReferences().AddReference(relative_asset_path(rigs.paths[identity], path))
+    upright = all(p.yaw == p.pitch == p.roll == 0 for p in design.poses.values())
+    for identity in design.identities:
+        _author_gaze_and_expressions(stage, design, rigs, identity, weights, upright)
     first = design.rows()[0]
     for set_name, level in first.levels().items():
         sets.GetVariantSet(set_name).SetVariantSelection(level)
-    sets_here = [n for n in STRENGTH_ORDER if n != "gaze" or not design.has_gaze]
-    stage.GetRootLayer().GetPrimAtPath(ROOT).variantSetNameList.prependedItems = sets_here
+    stage.GetRootLayer().GetPrimAtPath(ROOT).variantSetNameList.prependedItems = list(TOP_LEVEL_SETS)
 
     render_scope = stage.DefinePrim(RENDER, "Scope")
     del render_scope
@@ -327,25 +315,67 @@ def build_stimulus_stage(design, rigs: Rigs, path: str | os.PathLike) -> Usd.Sta
     return stage
 
 
-def _author_gaze(stage: Usd.Stage, design, rigs: Rigs, identity: str) -> None:
-    """The gaze variantSet of one identity, nested in its identity variant (the eyes' rotation
-    centres are the identity's): per level, each eye's xformOp:orient (default and a held time
-    sample at 0, as the expression weights) from :func:`gaze_of`."""
+def _nest(layer: Sdf.Layer, site: Sdf.Path, set_name: str) -> None:
+    """Declare the variantSet ``set_name`` on the prim spec at ``site`` (a variant's prim)."""
+    spec = layer.GetPrimAtPath(site) or Sdf.CreatePrimInLayer(layer, site)
+    if set_name not in spec.variantSetNameList.prependedItems:
+        spec.variantSetNameList.prependedItems.append(set_name)
+
+
+def _held(layer: Sdf.Layer, prim_path: Sdf.Path, name: str, kind, value) -> None:
+    """An over at ``prim_path`` with attribute ``name`` = ``value`` as the default and as a time
+    sample at 0 (held at every time code: USD resolves time samples of any layer before defaults,
+    so a default alone would lose to the rig's samples)."""
+    spec = Sdf.CreatePrimInLayer(layer, prim_path)
+    attr = spec.attributes.get(name) or Sdf.AttributeSpec(spec, name, kind)
+    attr.default = value
+    layer.SetTimeSample(attr.path, 0.0, value)
+
+
+def _author_gaze_and_expressions(stage: Usd.Stage, design, rigs: Rigs, identity: str, weights: dict,
+                                 upright: bool) -> None:
+    """Inside identity=<identity>: the gaze variantSet, and inside each gaze variant the
+    expression variantSet (module docstring). Per gaze level each eye's xformOp:orient and
+    FaceStimGazeAPI angles (:func:`gaze_of`, this identity's rotation centres); per expression
+    the blendShapeWeights with the gaze's lid weights combined in
+    (:func:`pipeline.model.gaze.combine_lids`: blinks on top)."""
+    from pipeline.model.gaze import combine_lids
+    from pipeline.usd.gaze_layer import AZIMUTH, CLAMPED, ELEVATION, TARGET, TORSION
+
     layer = stage.GetRootLayer()
-    outer = layer.GetPrimAtPath(ROOT.AppendVariantSelection("identity", identity))
-    if "gaze" not in outer.variantSetNameList.prependedItems:
-        outer.variantSetNameList.prependedItems.append("gaze")
-    for name, level in design.gaze.items():
-        solution = gaze_of(design, level, rigs, identity)
-        site = ROOT.AppendVariantSelection("identity", identity).AppendVariantSelection("gaze", name)
-        for side in "LR":
-            prim_path = site.AppendPath(f"Face/Eyes/Eye_{side}")
-            spec = Sdf.CreatePrimInLayer(layer, prim_path)
-            spec.specifier = Sdf.SpecifierOver
-            attr = Sdf.AttributeSpec(spec, "xformOp:orient", Sdf.ValueTypeNames.Quatf)
-            w, x, y, z = (float(v) for v in solution.rotations[side].quaternion)
-            attr.default = Gf.Quatf(w, x, y, z)
-            layer.SetTimeSample(attr.path, 0.0, Gf.Quatf(w, x, y, z))
+    t = Sdf.ValueTypeNames
+    site_i = ROOT.AppendVariantSelection("identity", identity)
+    _nest(layer, site_i, "gaze")
+    column = {token: j for j, token in enumerate(rigs.tokens)}
+    for gaze_name, level in design.gaze.items():
+        site_g = site_i.AppendVariantSelection("gaze", gaze_name)
+        _nest(layer, site_g, "expression")
+        lids = {}
+        if design.has_gaze:
+            solution = gaze_of(design, level, rigs, identity)
+            lids = {k: v for k, v in solution.lid_weights.items() if k in column}
+            for side in "LR":
+                eye = site_g.AppendPath(f"Face/Eyes/Eye_{side}")
+                rotation = solution.rotations[side]
+                w, x, y, z = (float(v) for v in rotation.quaternion)
+                _held(layer, eye, "xformOp:orient", t.Quatf, Gf.Quatf(w, x, y, z))
+                _held(layer, eye, AZIMUTH, t.Double, float(rotation.azimuth_deg))
+                _held(layer, eye, ELEVATION, t.Double, float(rotation.elevation_deg))
+                _held(layer, eye, TORSION, t.Double, float(rotation.torsion_deg))
+                _held(layer, eye, CLAMPED, t.Bool, bool(rotation.clamped))
+                if upright:  # the head frame is stage space only when the head is not turned
+                    _held(layer, eye, TARGET, t.Point3f, Gf.Vec3f(*(float(v) for v in solution.target)))
+        for expression_name in design.expressions:
+            vector = weights[expression_name]
+            if any(lids.values()):
+                combined = combine_lids(lids, {tok: float(w) for tok, w in zip(rigs.tokens, vector) if w})
+                vector = np.zeros(len(rigs.tokens), np.float32)
+                for tok, w in combined.items():
+                    if tok in column:
+                        vector[column[tok]] = w
+            site_e = site_g.AppendVariantSelection("expression", expression_name)
+            _held(layer, site_e.AppendPath("Face/Skeleton/Animation"), "blendShapeWeights", t.FloatArray,
+                  convert.float_array(vector))
 
 
 def write_stimulus_layer(path: str | os.PathLike, design, rigs: Rigs, staging=None) -> Path:

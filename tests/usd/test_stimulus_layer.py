@@ -214,3 +214,32 @@ def test_gaze_variant_aims_each_eye_of_that_identity(eyed, identity, gaze):
         assert m[3, :3] == pytest.approx(centres[side])  # the rig's rotation centre is kept
     if gaze == "left15":
         assert expected.rotations["L"].azimuth_deg > 10  # toward the subject's left
+
+
+def test_lids_follow_vertical_gaze_on_top_of_each_expression(eyed, tmp_path):
+    from pipeline.model.gaze import combine_lids, gaze as aim_eyes, target_from_angles
+    from tests.stimulus_rigs import add_eyes
+
+    _, rigs, _ = eyed
+    project = make_rigs(tmp_path)
+    add_eyes(project.rig_layer("face_a"))
+    add_eyes(project.rig_layer("face_b"), offset=3.0)
+    design = parse_design(DESIGN.replace('left_smile = "12L"', 'blink = "45:0.5"')
+                          + '[gaze]\nahead = {}\ndown = {elevation = -20}\n', tmp_path / "lids.toml")
+    rigs = sl.inspect_rigs({i: project.rig_layer(i) for i in design.identities}, design.path)
+    path = sl.write_stimulus_layer(project.stimulus_layer("lids"), design, rigs)
+    assert validation_errors(path) == []
+    lids = aim_eyes(rigs.eye_centres["face_a"], target_from_angles(0, -20, 700, rigs.eye_centres["face_a"])).lid_weights
+    assert lids["AU64_L"] > 0.1  # looking down lowers the lids
+    for expression in ("smile", "blink"):
+        stage = _open(path, identity="face_a", gaze="down", expression=expression)
+        anim = UsdSkel.Animation(stage.GetPrimAtPath(sl.ANIMATION))
+        tokens = [str(t) for t in anim.GetBlendShapesAttr().Get()]
+        got = {t: w for t, w in zip(tokens, np.asarray(anim.GetBlendShapeWeightsAttr().Get(0), float)) if w}
+        expected = combine_lids({k: v for k, v in lids.items() if k in tokens},
+                                resolve(dict(design.expressions[expression].weights), tokens))
+        assert got == pytest.approx({t: w for t, w in expected.items() if w}, abs=1e-6)
+        ahead = _open(path, identity="face_a", gaze="ahead", expression=expression)
+        anim = UsdSkel.Animation(ahead.GetPrimAtPath(sl.ANIMATION))
+        plain_weights = {t: w for t, w in zip(tokens, np.asarray(anim.GetBlendShapeWeightsAttr().Get(0), float)) if w}
+        assert plain_weights == pytest.approx(resolve(dict(design.expressions[expression].weights), tokens))
