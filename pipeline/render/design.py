@@ -33,7 +33,7 @@ Format (every table optional except ``identities``)::
     left30 = {azimuth = 30, elevation = 0} #   elevation + above; distance (mm) optional
 
     [lighting.studio]                      # a lighting level = named UsdLux lights
-    key = {type = "RectLight", position = [350, 250, 600], size = [250, 250], intensity = 40}
+    key = {type = "RectLight", position = [350, 250, 600], size = [250, 250], intensity = 20}
     fill = {type = "SphereLight", position = [-450, 50, 500], radius = 80, intensity = 8}
     sky = {type = "DomeLight", intensity = 0.3, texture = "studio.exr"}   # texture optional
     sun = {type = "DistantLight", direction = [0, -1, -1], intensity = 2, angle = 1}
@@ -177,8 +177,8 @@ class Expression:
 #: The default lighting level ``studio``: a soft key above and to the subject's right of the
 #: camera, a dimmer fill on the other side and a faint uniform dome (radiance units per UsdLux).
 DEFAULT_LIGHTS = (
-    Light("key", "RectLight", intensity=30.0, position=(-350.0, 300.0, 650.0), size=(300.0, 300.0)),
-    Light("fill", "SphereLight", intensity=6.0, position=(450.0, 50.0, 550.0), radius=100.0),
+    Light("key", "RectLight", intensity=20.0, position=(-350.0, 300.0, 650.0), size=(300.0, 300.0)),
+    Light("fill", "SphereLight", intensity=4.0, position=(450.0, 50.0, 550.0), radius=100.0),
     Light("ambient", "DomeLight", intensity=0.15),
 )
 
