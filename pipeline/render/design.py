@@ -75,9 +75,9 @@ import itertools
 import math
 import re
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping
 
 from pipeline.errors import ExpressionError, InputError
 from pipeline.model.facs import Preset, all_presets, parse_expression
@@ -398,7 +398,7 @@ def check_environment_map(path: Path) -> Path:
     checked by its header), else DesignError naming the file."""
     path = Path(path)
     if path.suffix.lower() not in ENVIRONMENT_SUFFIXES:
-        raise DesignError(f"environment map must be an OpenEXR (.exr) or Radiance (.hdr) file", path)
+        raise DesignError("environment map must be an OpenEXR (.exr) or Radiance (.hdr) file", path)
     try:
         with open(path, "rb") as handle:
             head = handle.read(16)

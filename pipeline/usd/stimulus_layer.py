@@ -52,12 +52,20 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdSkel, Vt
 
+from pipeline.atomic import temp_path
 from pipeline.errors import ExpressionError, InputError
 from pipeline.geometry.viewpoint import aim, look_at, orbit_position, pose_about
 from pipeline.model.facs import resolve
 from pipeline.usd import convert
-from pipeline.atomic import temp_path
-from pipeline.usd.layers import METERS_PER_UNIT, UP_AXIS, open_stage, relative_asset_path, save_stage, set_default_prim, set_uniform
+from pipeline.usd.layers import (
+    METERS_PER_UNIT,
+    UP_AXIS,
+    open_stage,
+    relative_asset_path,
+    save_stage,
+    set_default_prim,
+    set_uniform,
+)
 from pipeline.usd.plugin import RENDER_SETTINGS_API
 
 log = logging.getLogger(__name__)

@@ -5,8 +5,15 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.render.design import (DEMO_DESIGN, DEFAULT_LIGHTS, DesignError, NO_GAZE, Row, load_design,
-                                    parse_design)
+from pipeline.render.design import (
+    DEFAULT_LIGHTS,
+    DEMO_DESIGN,
+    NO_GAZE,
+    DesignError,
+    Row,
+    load_design,
+    parse_design,
+)
 
 MINIMAL = 'identities = ["face_a", "face_b"]\n'
 

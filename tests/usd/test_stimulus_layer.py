@@ -194,7 +194,8 @@ def eyed(anny, tmp_path_factory):
 @pytest.mark.parametrize("gaze", ["straight", "left15", "point"])
 @pytest.mark.parametrize("identity", IDENTITIES)
 def test_gaze_variant_aims_each_eye_of_that_identity(eyed, identity, gaze):
-    from pipeline.model.gaze import gaze as aim_eyes, target_from_angles
+    from pipeline.model.gaze import gaze as aim_eyes
+    from pipeline.model.gaze import target_from_angles
 
     design, rigs, path = eyed
     assert validation_errors(path) == []
@@ -217,7 +218,8 @@ def test_gaze_variant_aims_each_eye_of_that_identity(eyed, identity, gaze):
 
 
 def test_lids_follow_vertical_gaze_on_top_of_each_expression(eyed, tmp_path):
-    from pipeline.model.gaze import combine_lids, gaze as aim_eyes, target_from_angles
+    from pipeline.model.gaze import combine_lids, target_from_angles
+    from pipeline.model.gaze import gaze as aim_eyes
     from tests.stimulus_rigs import add_eyes
 
     _, rigs, _ = eyed
