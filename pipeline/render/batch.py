@@ -4,8 +4,8 @@ to ``<project>/renders/<design>/`` with ``manifest.csv`` and a contact sheet.
 Steps of :func:`render_design` (the design: :mod:`pipeline.render.design`):
 
 1. **Plan** (:func:`plan`): read the rigs, compose the stimulus stage in memory (every bad input
-   -- unknown identity, an AU the rigs lack, a gaze factor on rigs without eyes, labels the
-   renderer cannot give -- is an InputError here, before anything is written), and give each
+   -- unknown identity, an AU the rigs lack, a gaze factor on rigs without eyes -- is an
+   InputError here, before anything is written), and give each
    row its seed, recipe and recipe hash.
 2. Write ``stimuli/<design>/stimulus.usda`` (validated, atomic).
 3. **Render** the rows whose files are missing or whose recipe hash differs from the manifest's
@@ -16,6 +16,8 @@ Steps of :func:`render_design` (the design: :mod:`pipeline.render.design`):
    (the scene is updated, not rebuilt, between expressions of one identity). Tasks return the
    pixels; this process writes the files (atomically), so workers need to read the project but
    never write to it.
+   With ``render.labels`` a label image per image (:func:`label_image`: skin, sclera, iris and
+   pupil of each eye, :data:`LABELS`; geometric, seen through the cornea without its refraction).
 4. Write ``manifest.csv`` (:data:`MANIFEST_COLUMNS`) and ``contact_sheet.png``, also when a render
    fails half way (then with the images finished so far, so a re-run renders only the rest).
 
@@ -69,7 +71,7 @@ CONTACT_SHEET = "contact_sheet.png"
 SUFFIXES = {"exr": ".exr", "png8": ".png", "png16": "_16bit.png"}
 #: manifest.csv columns, in order (every name a Python identifier: PsychoPy importConditions).
 MANIFEST_COLUMNS = (
-    "file", "exr", "png16", "identity", "expression", "expression_spec", "aus", "gaze", "gaze_azimuth_deg",
+    "file", "exr", "png16", "labels", "identity", "expression", "expression_spec", "aus", "gaze", "gaze_azimuth_deg",
     "gaze_elevation_deg", "gaze_distance_mm", "gaze_target", "eye_l_azimuth_deg", "eye_l_elevation_deg",
     "eye_r_azimuth_deg", "eye_r_elevation_deg", "vergence_deg", "pose", "head_yaw_deg", "head_pitch_deg",
     "head_roll_deg", "view", "camera_azimuth_deg", "camera_elevation_deg", "camera_distance_mm",
@@ -109,7 +111,7 @@ class ImageTask:
     """One image, as sent to a worker (picklable).
 
     stimulus : the stimulus.usda path; row : its variants; seed : its seed; width, height, spp,
-    quality : render options; labels : whether to return label masks."""
+    quality : render options; labels : whether to return the label image (:func:`label_image`)."""
 
     stimulus: str
     row: Row
@@ -148,12 +150,12 @@ class Plan:
 
 @dataclass(frozen=True, eq=False)
 class TaskResult:
-    """What a worker returns: the image (h, w, 3) float32 linear, optional label masks (name ->
-    (h, w) bool), the Mitsuba variant and seconds spent (compose, render)."""
+    """What a worker returns: the image (h, w, 3) float32 linear, the label image ((h, w) uint8
+    :data:`LABELS` ids, or None), the Mitsuba variant and seconds spent (compose, render)."""
 
     key: str
     image: np.ndarray
-    labels: dict | None
+    labels: np.ndarray | None
     variant: str
     seconds: dict
 
@@ -188,19 +190,10 @@ def _read_manifest(path: Path) -> dict[str, dict]:
         return {}
 
 
-def _check_labels(design: Design) -> None:
-    if not design.render.labels:
-        return
-    from pipeline.render.bridge import StageRenderer
-
-    if not hasattr(StageRenderer, "labels"):
-        raise DesignError("render.labels: this renderer gives no label images yet (set labels = false)", design.path)
-
-
 def plan(design: Design, project: Project | str | os.PathLike, force: bool = False) -> Plan:
     """Check the design against the project and plan every image (module docstring, step 1).
     Nothing is written. InputError (one line) for an unknown identity, an AU the rigs lack, a
-    gaze factor on rigs without eyes, labels the renderer cannot make."""
+    gaze factor on rigs without eyes."""
     from pipeline.geometry.viewpoint import orbit_position
     from pipeline.usd import stimulus_layer as sl
     from pipeline.usd.rig_layer import texture_path
@@ -208,7 +201,6 @@ def plan(design: Design, project: Project | str | os.PathLike, force: bool = Fal
     project = project if isinstance(project, Project) else Project(project)
     rig_paths = {identity: project.rig_layer(identity) for identity in design.identities}
     rigs = sl.inspect_rigs(rig_paths, design.path)
-    _check_labels(design)
     stimulus = project.stimulus_layer(design.name)
     stage = sl.build_stimulus_stage(design, rigs, stimulus)
     folder = project.render_dir(design.name)
@@ -326,10 +318,71 @@ def render_task(task: ImageTask) -> TaskResult:
         _WORKER["renderer"] = renderer
     composed = time.perf_counter()
     image = renderer.render(seed=task.seed, spp=task.spp)
-    labels = renderer.labels() if task.labels else None
+    labels = label_image(stage, renderer, timecode) if task.labels else None
     done = time.perf_counter()
     return TaskResult(task.row.key, image, labels, renderer.variant,
                       {"compose": composed - start, "render": done - composed})
+
+
+#: Label ids of the label images (8-bit PNG, one id per pixel): what the camera sees first at
+#: each pixel centre, looking through the cornea (a clear dielectric) and nothing else.
+LABELS = {"background": 0, "skin": 1, "sclera_L": 2, "sclera_R": 3, "iris_L": 4, "iris_R": 5, "pupil_L": 6,
+          "pupil_R": 7, "other": 8}
+#: Mesh prim name (and eye) -> label; meshes named Cornea are transparent to the labels.
+_PART_LABELS = {"Head": "skin", "Sclera": "sclera", "Iris": "iris", "Pupil": "pupil"}
+
+
+def _label_of(path: str) -> str | None:
+    parts = path.split("/")
+    name = parts[-1]
+    if name == "Cornea":
+        return None
+    label = _PART_LABELS.get(name, "other")
+    if label in ("sclera", "iris", "pupil"):
+        side = next((p[-1] for p in parts if p in ("Eye_L", "Eye_R")), None)
+        return f"{label}_{side}" if side else "other"
+    return label
+
+
+def label_image(stage, renderer, timecode) -> np.ndarray:
+    """(h, w) uint8 label ids (:data:`LABELS`) of the posed stage as the renderer's camera sees it:
+    every visible mesh but the corneas, projected with the bridge's camera model
+    (:meth:`pipeline.render.bridge.CameraModel.project`) and z-buffered at the pixel centres
+    (:func:`pipeline.render.raster.rasterize`; projected triangles are exact, no perspective
+    correction needed for coverage)."""
+    from pxr import UsdGeom
+
+    from pipeline.render.bridge import posed_points
+    from pipeline.render.raster import View, rasterize
+
+    camera = renderer.camera
+    width, height = camera.width, camera.height
+    world_to_camera = np.linalg.inv(camera.camera_to_world)
+    cache = UsdGeom.XformCache(timecode)
+    points, faces, ids = [], [], []
+    offset = 0
+    for source in renderer.sources:
+        label = _label_of(source.path)
+        if label is None:
+            continue
+        world = posed_points(stage, source, timecode, cache)
+        depth = -(world @ world_to_camera[:3, :3].T + world_to_camera[:3, 3])[:, 2]
+        pixels = camera.project(world)
+        keep = np.isfinite(pixels).all(1) & (depth > camera.near)
+        tris = source.triangles[keep[source.triangles].all(1)]
+        pixels = np.nan_to_num(pixels)
+        points.append(np.column_stack([pixels[:, 0], -pixels[:, 1], -depth]))
+        faces.append(tris + offset)
+        ids.append(np.full(len(tris), LABELS[label], np.uint8))
+        offset += len(world)
+    out = np.zeros((height, width), np.uint8)
+    if not points:
+        return out
+    view = View((width / 2, -height / 2), 1.0, width, height)  # pixel coordinates straight through
+    fragments = rasterize(np.concatenate(points), np.concatenate(faces), view)
+    covered = fragments.triangle >= 0
+    out[covered] = np.concatenate(ids)[fragments.triangle[covered]]
+    return out
 
 
 # ============================================================================ executors
@@ -404,22 +457,18 @@ def _write_image(image: PlannedImage, result: TaskResult) -> dict:
         elif fmt in ("png8", "png16"):
             exposed = write_png(path, result.image, bits=8 if fmt == "png8" else 16)
             clipped = f"{exposed.clipped_high:.6f}"
-        elif fmt == "labels" and result.labels:
+        elif fmt == "labels" and result.labels is not None:
             _write_labels(path, result.labels)
     return {"mitsuba_variant": result.variant, "clipped_share": clipped, "equalised": "",
             "render_seconds": f"{result.seconds['compose'] + result.seconds['render']:.3f}"}
 
 
-def _write_labels(path: Path, labels: dict) -> None:
-    """Label masks as one 8-bit PNG: the masks' bits (1: first mask, 2: second, ...)."""
+def _write_labels(path: Path, labels: np.ndarray) -> None:
+    """A label image (:data:`LABELS` ids) as an 8-bit greyscale PNG."""
     from PIL import Image
 
-    names = sorted(labels)
-    code = np.zeros(np.asarray(labels[names[0]]).shape, np.uint8)
-    for bit, name in enumerate(names):
-        code |= (np.asarray(labels[name], bool).astype(np.uint8) << bit)
     buffer = io.BytesIO()
-    Image.fromarray(code, "L").save(buffer, "PNG")
+    Image.fromarray(np.asarray(labels, np.uint8), "L").save(buffer, "PNG")
     atomic_write_bytes(path, buffer.getvalue())
 
 
@@ -438,7 +487,8 @@ def manifest_text(plan_: Plan, done: dict[str, dict]) -> str:
         files = image.files
         primary = files.get("png8", files.get("png16", files.get("exr")))
         row = {**image.info, **done.get(image.row.key, {}), "file": _relative(primary, plan_.folder),
-               "exr": _relative(files.get("exr"), plan_.folder), "png16": _relative(files.get("png16"), plan_.folder)}
+               "exr": _relative(files.get("exr"), plan_.folder), "png16": _relative(files.get("png16"), plan_.folder),
+               "labels": _relative(files.get("labels"), plan_.folder)}
         writer.writerow({k: row.get(k, "") for k in MANIFEST_COLUMNS})
     return buffer.getvalue()
 

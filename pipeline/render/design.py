@@ -51,7 +51,8 @@ Format (every table optional except ``identities``)::
     seed = 0                               # design seed; each image's seed = f(seed, row key)
     quality = "preview"                    # or "photoreal"
     formats = ["exr", "png8"]              # any of exr, png8, png16
-    labels = false                         # face / eye / iris masks per image (when the renderer has them)
+    labels = false                         # true: a label image per image (skin, sclera, iris, pupil;
+                                           #   pipeline.render.batch.LABELS), <stem>_labels.png
     equalise = false                       # or {mean = 0.2, rms = 0.1}: SHINE-style, linear luminance
 
     [[rows]]                               # with crossing = "rows": one table per image, naming a

@@ -186,3 +186,23 @@ def test_cli_render_and_bad_design_exit_code(project, tmp_path, capsys):
     assert main(["-q", "render", str(bad), "--project", str(project)]) == 2
     assert f"facestim: error: {bad}: render.spp must be > 0, got 0" in capsys.readouterr().err
     assert not (project / "renders" / "bad").exists()
+
+
+def test_label_image_covers_what_the_render_shows(project):
+    from PIL import Image
+
+    from pipeline.render.colour import read_exr
+
+    design = _design(DESIGN.replace("seed = 11", "seed = 11\nlabels = true").replace(
+        'identities = ["face_a", "face_b"]', 'identities = ["face_a"]'))
+    batch.render_design(design, project)
+    folder = project / "renders" / "tiny"
+    row = _manifest(folder)[0]
+    assert row["labels"] == "face_a_neutral_none_upright_frontal_studio_labels.png"
+    labels = np.asarray(Image.open(folder / row["labels"]))
+    image = read_exr(folder / row["exr"])[0]
+    assert labels.shape == (32, 32) and set(np.unique(labels)) == {batch.LABELS["background"], batch.LABELS["skin"]}
+    background = np.isclose(image, 0.15, atol=1e-4).all(-1)  # the default dome seen directly
+    skin = labels == batch.LABELS["skin"]
+    assert 0.1 < skin.mean() < 0.9
+    assert (background == ~skin).mean() > 0.95  # all but the anti-aliased silhouette pixels agree
