@@ -21,8 +21,11 @@ Steps of :func:`render_design` (the design: :mod:`pipeline.render.design`):
 4. Write ``manifest.csv`` (:data:`MANIFEST_COLUMNS`) and ``contact_sheet.png``, also when a render
    fails half way (then with the images finished so far, so a re-run renders only the rest).
 
-Executors: ``jobs = 1`` renders in this process; ``jobs = N`` a process pool of N (spawned
-processes: Mitsuba's JIT state must not be forked); ``scheduler`` a Dask distributed scheduler
+Executors: ``jobs = 1`` renders in this process (the default: Mitsuba's LLVM backend already
+uses every core; on the 2 shared cores here 12 images at 512², 32 spp took 37.7 s with 1 job and
+46.2 s with 2); ``jobs = N`` a process pool of N (spawned processes, as Mitsuba's JIT state must
+not be forked, so a script that calls :func:`render_design` with ``jobs > 1`` needs the usual
+``if __name__ == "__main__":`` guard); ``scheduler`` a Dask distributed scheduler
 address (``tcp://host:port``), a ``dask.distributed`` cluster (``LocalCluster``, a job-queue
 cluster) or ``Client`` (``pip install 'facestim[dask]'``); the workers must see the project folder
 at the same path.
@@ -168,9 +171,14 @@ class BatchReport:
     skipped: list[str] = field(default_factory=list)
     seconds: dict = field(default_factory=dict)
     render_seconds: list[float] = field(default_factory=list)
+    compose_seconds: list[float] = field(default_factory=list)
 
     def summary(self) -> str:
-        per = f", {np.mean(self.render_seconds):.2f} s per image in the workers" if self.render_seconds else ""
+        per = ""
+        if self.render_seconds:
+            compose = np.mean(self.compose_seconds)
+            per = (f", {np.mean(self.render_seconds):.2f} s per image in the workers ({compose:.2f} s variant "
+                   f"selection and scene update, {np.mean(self.render_seconds) - compose:.2f} s mi.render)")
         return (f"{self.design}: {len(self.rendered)} rendered, {len(self.skipped)} up to date in "
                 f"{self.seconds.get('total', 0.0):.1f} s{per} -> {self.folder}")
 
@@ -607,6 +615,7 @@ def render_design(design: Design, project: Project | str | os.PathLike, *, jobs:
             write_seconds += time.perf_counter() - t
             report.rendered.append(image.row.stem)
             report.render_seconds.append(result.seconds["compose"] + result.seconds["render"])
+            report.compose_seconds.append(result.seconds["compose"])
             if progress is not None:
                 progress(image.row.stem)
     finally:
