@@ -144,6 +144,8 @@ def rows(argv=None) -> list[Row]:
                     f"{t_open * 1e3:.0f} / {t_update * 1e3:.0f} / {t_write * 1e3:.0f} ms"),
                 Row("render", "per-image overhead over mi.render", f"{(per_image / render_alone - 1) * 100:+.1f} %",
                     f"<= {TARGET_OVERHEAD:.0%}"),
+                Row("render", "  the same from the split ((compose + update + write) / mi.render; steady under load)",
+                    f"{(t_open + t_update + t_write) / render_alone * 100:.1f} %", f"<= {TARGET_OVERHEAD:.0%}"),
                 Row("render", f"batch of {args.batch} expressions, one identity: per image / mi.render",
                     f"{batch_per_image:.3f} s = {batch_per_image / render_alone:.3f} x", f"<= {TARGET_BATCH_RATIO}")]
         if not args.no_photoreal:

@@ -772,6 +772,20 @@ def _light_dicts(mi, stage: Usd.Stage, time, cache: UsdGeom.XformCache) -> dict[
     return out
 
 
+def _light_signature(stage: Usd.Stage, time, cache: UsdGeom.XformCache) -> tuple:
+    """What the lights of ``stage`` are at ``time`` (type, inputs, visibility, world transform),
+    cheap to compare: a change rebuilds the scene."""
+    out = []
+    for prim in stage.Traverse():
+        if prim.HasAPI(UsdLux.LightAPI):
+            inputs = tuple((a.GetName(), repr(a.Get(time))) for a in prim.GetAttributes()
+                           if a.GetName().startswith("inputs:"))
+            visible = UsdGeom.Imageable(prim).ComputeVisibility(time) if UsdGeom.Imageable(prim) else ""
+            out.append((str(prim.GetPath()), prim.GetTypeName(), inputs, str(visible),
+                        tuple(np.array(cache.GetLocalToWorldTransform(prim)).ravel())))
+    return tuple(out)
+
+
 # --------------------------------------------------------------------------- renderer
 
 
@@ -827,7 +841,7 @@ class StageRenderer:
         if not lights:
             logger.warning("%s: the stage has no UsdLux lights; the image will be black", where)
         scene.update(lights)
-        self._lights_signature = repr(sorted((k, repr(v)) for k, v in lights.items()))
+        self._lights_signature = _light_signature(stage, time, cache)
         for i, prim in enumerate(_visible_meshes(stage, time)):
             n, triangles, corners = _read_topology(prim, time, where)
             uv_faces, uv_values = _read_uv(prim, n, triangles, corners, time, where)
@@ -916,8 +930,8 @@ class StageRenderer:
         meshes, their materials or the lights differ from the built scene (another identity,
         another light set-up), the scene is rebuilt instead (logged)."""
         cache = UsdGeom.XformCache(time)
-        lights = repr(sorted((k, repr(v)) for k, v in _light_dicts(self.mi, stage, time, cache).items()))
-        if self._signature(stage, time) != self._signature_value or lights != self._lights_signature:
+        if (self._signature(stage, time) != self._signature_value
+                or _light_signature(stage, time, cache) != self._lights_signature):
             logger.info("the stage's meshes, materials or lights changed: rebuilding the Mitsuba scene")
             self._build(stage, time)
             return
@@ -945,6 +959,65 @@ class StageRenderer:
         image = self.mi.render(self.scene, seed=self.options.seed if seed is None else int(seed),
                                spp=self.options.spp if spp is None else int(spp))
         return np.array(image, np.float32)[..., :3]
+
+    def labels(self, max_layers: int = 4) -> dict[str, np.ndarray]:
+        """Per-pixel label masks, (h, w) bool each, of what the camera ray through each pixel
+        centre meets first, looking through dielectric surfaces (the cornea) without refracting:
+
+        * ``background``: nothing (or a light);
+        * ``skin``: a mesh whose material is Skin (the face-region mask);
+        * one mask per mesh, keyed by its prim path (``/Stimulus/Face/Head``, ...);
+        * per eye, for meshes below a prim named ``Eye_L`` / ``Eye_R``: ``eye_L`` (any part),
+          ``sclera_L``, ``iris_L``, ``pupil_L`` (by the mesh's prim name) and ``cornea_L``
+          (a dielectric part of that eye on the ray's way).
+
+        Needs a JIT variant (llvm / cuda): RenderError with scalar_rgb."""
+        mi = self.mi
+        if self.variant.startswith("scalar"):
+            raise RenderError("labels need a JIT Mitsuba variant (llvm_ad_rgb or cuda_ad_rgb), not scalar_rgb")
+        import drjit as dr
+
+        w, h = self.options.width, self.options.height
+        index = dr.arange(mi.UInt32, w * h)
+        position = mi.Point2f((mi.Float(index % w) + 0.5) / w, (mi.Float(index // w) + 0.5) / h)
+        sensor = self.scene.sensors()[0]
+        rays, _ = sensor.sample_ray(mi.Float(0.0), mi.Float(0.5), position, mi.Point2f(0.5, 0.5))
+        shapes = {shape.id(): shape for shape in self.scene.shapes()}
+        first = np.full(w * h, -1, np.int64)                  # index into self.sources of the first opaque hit
+        passed = np.zeros((len(self.sources), w * h), bool)   # dielectrics on the way
+        active = mi.Bool(True)
+        for _ in range(max_layers):
+            si = self.scene.ray_intersect(rays, active)
+            valid = np.array(si.is_valid() & active, bool)
+            through = np.zeros(w * h, bool)
+            for i, source in enumerate(self.sources):
+                hit = valid & np.array(si.shape == mi.ShapePtr(shapes[source.key]), bool)
+                if source.material.is_dielectric:
+                    passed[i] |= hit
+                    through |= hit
+                else:
+                    first[hit & (first < 0)] = i
+            if not through.any():
+                break
+            rays = si.spawn_ray(rays.d)
+            active = mi.Bool(through)
+        out = {"background": first < 0, "skin": np.zeros(w * h, bool)}
+        for i, source in enumerate(self.sources):
+            mask = (first == i) | passed[i]
+            out[source.path] = mask
+            if source.material.is_skin:
+                out["skin"] |= first == i
+            parts = source.path.split("/")
+            side = next((p[-1] for p in parts if p in ("Eye_L", "Eye_R")), None)
+            if side:
+                part = parts[-1].lower()
+                out.setdefault(f"eye_{side}", np.zeros(w * h, bool))
+                out[f"eye_{side}"] |= mask
+                if part in ("sclera", "iris", "pupil", "cornea"):
+                    key = f"{part}_{side}"
+                    out[key] = out.get(key, np.zeros(w * h, bool)) | (passed[i] if source.material.is_dielectric
+                                                                      else first == i)
+        return {k: v.reshape(h, w) for k, v in out.items()}
 
     def with_options(self, **changes) -> RenderOptions:
         return replace(self.options, **changes)

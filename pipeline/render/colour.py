@@ -20,7 +20,11 @@ JSON string attribute :data:`RECIPE_ATTRIBUTE`. PNG files carry an ``sRGB`` chun
 perceptual) and the ``gAMA`` / ``cHRM`` chunks PNG 1.2 recommends beside it.
 
 :func:`equalise` matches mean luminance and RMS contrast across a stimulus set (SHINE's
-``lumMatch``, Willenbockel et al. 2010, applied to linear luminance; see its docstring).
+``lumMatch``, Willenbockel et al. 2010, applied to linear luminance; see its docstring). The
+PyPI port ``shinier`` (0.2.3, BSD-3, Charestlab) was considered and not used: it works on 8-bit
+grey levels of image files, ships as an sdist with a C++ extension, and pulls matplotlib,
+pydantic and tqdm, while the step needed here is a two-parameter linear map on float linear
+luminance inside a mask.
 """
 
 from __future__ import annotations

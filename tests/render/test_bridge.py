@@ -372,3 +372,29 @@ def test_photoreal_skin_is_a_medium_under_volpath_and_deterministic(toy_rig):
     image = renderer.render()
     assert np.isfinite(image).all() and image.mean() > 0.01
     assert StageRenderer(stage, options, Usd.TimeCode(0)).render().tobytes() == image.tobytes()
+
+
+def test_labels_mark_skin_and_the_eye_parts_seen_through_the_cornea(tmp_path, toy_rig):
+    renderer = StageRenderer(_eye_stage(tmp_path), RenderOptions(width=24, height=24, spp=1))
+    labels = renderer.labels()
+    assert labels["iris_L"][12, 12] and labels["cornea_L"][12, 12] and not labels["sclera_L"][12, 12]
+    assert labels["sclera_L"].any() and labels["background"][0, 0]
+    assert (labels["eye_L"] == ~labels["background"]).all()
+    assert not (labels["iris_L"] & labels["sclera_L"]).any()
+    face = StageRenderer(_rig_stage(toy_rig), RenderOptions(width=16, height=16, spp=1)).labels()
+    assert face["skin"][8, 8] and (face["skin"] == face["/Face/Head"]).all() and face["background"][0, 0]
+
+
+def test_options_from_render_settings_and_its_camera():
+    from pxr import UsdRender
+
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, "/Cameras/Wide", translate=(0, 0, 300))
+    scenes.add_camera(stage, "/Cameras/Close", translate=(0, 0, 100))
+    settings = UsdRender.Settings.Define(stage, "/Render/Settings")
+    settings.CreateResolutionAttr(Gf.Vec2i(40, 30))
+    settings.CreateCameraRel().SetTargets([Sdf.Path("/Cameras/Close")])
+    options = bridge.options_from_settings(stage, spp=3)
+    assert (options.width, options.height, options.spp, options.camera) == (40, 30, 3, "/Cameras/Close")
+    model = bridge.camera_model(stage, None, 40, 30)                 # the settings' camera by default
+    assert model.camera_to_world[2, 3] == pytest.approx(100)
