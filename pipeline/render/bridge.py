@@ -7,7 +7,7 @@ one identity reuses the scene (textures, BVH set-up, JIT kernels).
 
 What is read, and how (stage units are kept: the scene is in mm when metersPerUnit is 0.001):
 
-* **Meshes**: every ``UsdGeom.Mesh`` that is imageable (``ComputeVisibility`` not invisible,
+* **Meshes**: every ``UsdGeom.Mesh`` (and ``UsdGeom.Sphere``, tessellated by :func:`sphere_mesh`) that is imageable (``ComputeVisibility`` not invisible,
   purpose default or render). Polygons are fan-triangulated; ``orientation = leftHanded`` and
   world transforms with negative determinant flip the winding. The world transform
   (``UsdGeom.XformCache``) is applied to the points in numpy, so rigid parts (the eyes) and
@@ -545,12 +545,31 @@ class MeshSource:
     shapes: sp.csr_matrix | None = None
     skinning: object = None
     skeleton_query: object = None
+    local_points: np.ndarray | None = None
+
+
+#: Tessellation of implicit UsdGeom.Sphere prims (rings x segments).
+SPHERE_RINGS, SPHERE_SEGMENTS = 48, 96
+
+
+def sphere_mesh(radius: float, rings: int = SPHERE_RINGS, segments: int = SPHERE_SEGMENTS):
+    """A UsdGeom.Sphere (centred, +Y poles) as a triangle mesh: (points (n, 3) float64,
+    triangles (m, 3) int64 counter-clockwise from outside, uv (n, 2) float32 latlong, v up)."""
+    theta = np.linspace(0.0, np.pi, rings + 1)
+    phi = np.linspace(0.0, 2.0 * np.pi, segments + 1)
+    t, p = np.meshgrid(theta, phi, indexing="ij")
+    points = radius * np.stack([np.sin(t) * np.sin(p), np.cos(t), np.sin(t) * np.cos(p)], -1).reshape(-1, 3)
+    uv = np.stack([p / (2 * np.pi), 1.0 - t / np.pi], -1).reshape(-1, 2).astype(np.float32)
+    a = (np.arange(rings)[:, None] * (segments + 1) + np.arange(segments)[None, :]).ravel()
+    b = a + segments + 1
+    triangles = np.concatenate([np.stack([a, b, b + 1], 1), np.stack([a, b + 1, a + 1], 1)]).astype(np.int64)
+    return points, triangles, uv
 
 
 def _visible_meshes(stage: Usd.Stage, time) -> list[Usd.Prim]:
     out = []
     for prim in stage.Traverse():
-        if not prim.IsA(UsdGeom.Mesh):
+        if not (prim.IsA(UsdGeom.Mesh) or prim.IsA(UsdGeom.Sphere)):
             continue
         imageable = UsdGeom.Imageable(prim)
         if imageable.ComputeVisibility(time) == UsdGeom.Tokens.invisible:
@@ -674,7 +693,10 @@ def posed_points(stage: Usd.Stage, source: MeshSource, time, xform_cache: UsdGeo
     """(n, 3) float64 world-space points of the mesh at ``time``: points + blend shapes, then its
     world transform."""
     prim = stage.GetPrimAtPath(source.path)
-    points = np.asarray(UsdGeom.Mesh(prim).GetPointsAttr().Get(time), np.float64).reshape(-1, 3)
+    if source.local_points is not None:
+        points = source.local_points
+    else:
+        points = np.asarray(UsdGeom.Mesh(prim).GetPointsAttr().Get(time), np.float64).reshape(-1, 3)
     weights = blend_shape_weights(source, time)
     if weights is not None and weights.any():
         points = points + (source.shapes @ weights).reshape(-1, 3)
@@ -810,9 +832,9 @@ class StageRenderer:
         where = _where(stage)
         meshes = []
         for prim in _visible_meshes(stage, time):
-            mesh = UsdGeom.Mesh(prim)
-            meshes.append((str(prim.GetPath()), len(mesh.GetFaceVertexIndicesAttr().Get(time) or []),
-                           material_spec(prim, time, where)))
+            size = (UsdGeom.Sphere(prim).GetRadiusAttr().Get(time) if prim.IsA(UsdGeom.Sphere)
+                    else len(UsdGeom.Mesh(prim).GetFaceVertexIndicesAttr().Get(time) or []))
+            meshes.append((str(prim.GetPath()), size, material_spec(prim, time, where)))
         return tuple(meshes)
 
     def _build(self, stage: Usd.Stage, time) -> None:
@@ -843,13 +865,19 @@ class StageRenderer:
         scene.update(lights)
         self._lights_signature = _light_signature(stage, time, cache)
         for i, prim in enumerate(_visible_meshes(stage, time)):
-            n, triangles, corners = _read_topology(prim, time, where)
-            uv_faces, uv_values = _read_uv(prim, n, triangles, corners, time, where)
+            local = None
+            if prim.IsA(UsdGeom.Sphere):
+                local, triangles, uv_values = sphere_mesh(float(UsdGeom.Sphere(prim).GetRadiusAttr().Get(time)))
+                n, uv_faces = len(local), triangles
+            else:
+                n, triangles, corners = _read_topology(prim, time, where)
+                uv_faces, uv_values = _read_uv(prim, n, triangles, corners, time, where)
             split, faces, uv = _split_vertices(triangles, uv_faces, uv_values)
             material = material_spec(prim, time, where)
-            shapes, skinning, skel_query = _blend_shapes(stage, prim, n, skel_cache, where)
+            shapes, skinning, skel_query = (None, None, None) if local is not None else \
+                _blend_shapes(stage, prim, n, skel_cache, where)
             source = MeshSource(str(prim.GetPath()), f"mesh_{i}", triangles, split, faces, uv, material, shapes,
-                                skinning, skel_query)
+                                skinning, skel_query, local)
             scene[source.key] = self._mitsuba_mesh(stage, source, time, cache)
             self.sources.append(source)
         self._signature_value = self._signature(stage, time)

@@ -32,17 +32,10 @@ def add_camera(stage, path="/Camera", translate=(0.0, 0.0, 500.0), rotate=(0.0, 
 
 def uv_sphere(radius=1.0, rings=12, segments=24, centre=(0.0, 0.0, 0.0)):
     """(points (n, 3), triangles (m, 3) counter-clockwise seen from outside, uv (n, 2))."""
-    theta = np.linspace(0, np.pi, rings + 1)
-    phi = np.linspace(0, 2 * np.pi, segments + 1)
-    t, p = np.meshgrid(theta, phi, indexing="ij")
-    points = np.stack([np.sin(t) * np.sin(p), np.cos(t), np.sin(t) * np.cos(p)], -1).reshape(-1, 3) * radius
-    uv = np.stack([p / (2 * np.pi), 1 - t / np.pi], -1).reshape(-1, 2)
-    faces = []
-    for r in range(rings):
-        for s in range(segments):
-            a, b = r * (segments + 1) + s, (r + 1) * (segments + 1) + s
-            faces += [[a, b, b + 1], [a, b + 1, a + 1]]
-    return points + np.asarray(centre), np.asarray(faces), uv
+    from pipeline.render.bridge import sphere_mesh
+
+    points, faces, uv = sphere_mesh(radius, rings, segments)
+    return points + np.asarray(centre), faces, uv
 
 
 def quad(width, height, z=0.0):

@@ -398,3 +398,20 @@ def test_options_from_render_settings_and_its_camera():
     assert (options.width, options.height, options.spp, options.camera) == (40, 30, 3, "/Cameras/Close")
     model = bridge.camera_model(stage, None, 40, 30)                 # the settings' camera by default
     assert model.camera_to_world[2, 3] == pytest.approx(100)
+
+
+def test_implicit_spheres_render_as_meshes_with_their_material():
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 300), focal=50, aperture=(36, 36))
+    glow = scenes.add_material(stage, "/Looks/Glow", diffuse=(0, 0, 0), emissive=(0.5, 0.25, 0.125))
+    ball = UsdGeom.Sphere.Define(stage, "/Ball")
+    ball.CreateRadiusAttr(60.0)
+    UsdShade.MaterialBindingAPI.Apply(ball.GetPrim()).Bind(glow)
+    renderer = StageRenderer(stage, RenderOptions(width=16, height=16, spp=2))
+    assert [s.path for s in renderer.sources] == ["/Ball"]
+    image = renderer.render()
+    assert np.allclose(image[8, 8], (0.5, 0.25, 0.125), rtol=1e-6) and (image[0, 0] == 0).all()
+    labels = renderer.labels()
+    # the disc's radius in pixels: 60 mm at 300 mm, tan = 60 / sqrt(300^2 - 60^2), over tan(fov/2) = 18/50
+    radius_px = 60 / math.sqrt(300 ** 2 - 60 ** 2) / (18 / 50) * 8
+    assert labels["/Ball"].sum() == pytest.approx(math.pi * radius_px ** 2, rel=0.15)
