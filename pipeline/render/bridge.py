@@ -50,8 +50,8 @@ What is read, and how (stage units are kept: the scene is in mm when metersPerUn
   (RenderError), as is an unreadable environment map. The ``diffuse`` / ``specular`` multipliers
   and light filters are not supported (ignored, logged).
 * **Materials** (UsdPreviewSurface through ``UsdShade.MaterialBindingAPI``): ``diffuseColor``
-  from a ``UsdUVTexture`` (file read with Pillow, decoded with IEC 61966-2-1 unless
-  ``sourceColorSpace = raw``, 16-bit PNGs keep their precision) or a constant; ``roughness``,
+  from a ``UsdUVTexture`` (file read by :func:`load_texture`, decoded with IEC 61966-2-1 unless
+  ``sourceColorSpace = raw``; 16-bit PNGs keep their precision) or a constant; ``roughness``,
   ``metallic``; ``ior`` gives the principled ``specular`` (F0 = ((n - 1) / (n + 1))**2, Mitsuba's
   specular = F0 / 0.08). ``opacity < 1`` -> ``dielectric`` (``roughdielectric`` when roughness >
   0.01) with ``int_ior = ior`` (the cornea). ``emissiveColor`` > 0 adds an area emitter of that
@@ -463,34 +463,33 @@ def material_spec(prim: Usd.Prim, time, where: str) -> MaterialSpec:
 
 @functools.lru_cache(maxsize=32)
 def load_texture(file: str, colour_space: str = "auto") -> np.ndarray:
-    """(h, w, 3) float32 linear texture of an image file (row 0 = the image's top row). 8/16-bit
-    PNG/JPEG via Pillow, decoded with IEC 61966-2-1 unless ``colour_space`` is 'raw'; EXR/HDR
-    through Mitsuba (already linear). RenderError naming the file when it cannot be read."""
+    """(h, w, 3) float32 linear texture of an image file (row 0 = the image's top row), read by
+    Mitsuba's Bitmap (PNG 8/16 bit, JPEG, EXR, HDR, PFM; grey images are repeated to RGB, alpha
+    is dropped). Integer images are decoded with IEC 61966-2-1 unless ``colour_space`` is 'raw';
+    float images (EXR/HDR) are taken as linear. RenderError naming the file when it cannot be read."""
+    import mitsuba as mi
+
+    if mi.variant() is None:
+        _mitsuba(choose_variant())
     path = Path(file)
-    suffix = path.suffix.lower()
     try:
-        if suffix in (".exr", ".hdr", ".pfm"):
-            import mitsuba as mi
+        raw = np.array(mi.Bitmap(str(path)))
+    except Exception as exc:  # Mitsuba raises RuntimeError / ValueError for a bad file
+        raise RenderError(f"cannot read the texture: {str(exc).splitlines()[0] if str(exc) else exc}", path) from None
+    if raw.ndim == 2:
+        raw = raw[..., None]
+    channels = raw.shape[2]
+    raw = raw[..., :1] if channels in (1, 2) else raw[..., :3]
+    if raw.dtype.kind in "ui":
+        data = raw.astype(np.float64) / float(np.iinfo(raw.dtype).max)
+        if colour_space != "raw":
+            from pipeline.render.colour import srgb_decode
 
-            array = np.array(mi.Bitmap(str(path)).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32,
-                                                          srgb_gamma=False), np.float32)
-            return np.ascontiguousarray(array[..., :3])
-        from PIL import Image
-
-        with Image.open(path) as image:
-            mode = image.mode
-            if mode in ("I;16", "I;16B", "I"):
-                data = np.asarray(image, np.float64) / 65535.0
-                data = np.repeat(data[..., None], 3, -1)
-            else:
-                raw = np.asarray(image.convert("RGB") if mode not in ("RGB",) else image)
-                data = raw.astype(np.float64) / (65535.0 if raw.dtype == np.uint16 else 255.0)
-    except Exception as exc:  # Pillow / Mitsuba raise many types for a bad file
-        raise RenderError(f"cannot read the texture: {exc}", path) from None
-    if colour_space != "raw":
-        from pipeline.render.colour import srgb_decode
-
-        data = srgb_decode(np.clip(data, 0.0, 1.0))
+            data = srgb_decode(data)
+    else:
+        data = raw.astype(np.float64)
+    if data.shape[2] == 1:
+        data = np.repeat(data, 3, axis=2)
     return np.ascontiguousarray(data, np.float32)
 
 

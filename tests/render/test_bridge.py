@@ -280,6 +280,13 @@ def test_texture_srgb_decoding_and_raw(tmp_path):
     decoded = bridge.load_texture(str(path), "sRGB")
     assert np.allclose(decoded[0, 0], colour.srgb_decode(np.array([128, 64, 255]) / 255.0), atol=1e-7)
     assert np.allclose(bridge.load_texture(str(path), "raw")[0, 0], np.array([128, 64, 255]) / 255.0, atol=1e-7)
+    deep = tmp_path / "t16.png"                       # 16-bit: the precision is kept
+    linear = np.full((4, 4, 3), [0.2, 0.40001, 0.6], np.float32)
+    deep.write_bytes(colour.encode_png(linear, bits=16))
+    codes = np.round(colour.srgb_encode(linear[0, 0].astype(np.float64)) * 65535) / 65535
+    assert np.allclose(bridge.load_texture(str(deep), "sRGB")[0, 0], colour.srgb_decode(codes), atol=1e-7)
+    exr = colour.write_exr(tmp_path / "t.exr", linear * 3)
+    assert np.allclose(bridge.load_texture(str(exr)), linear * 3)    # float files are linear
 
 
 # --------------------------------------------------------------------------- variant and bad input
