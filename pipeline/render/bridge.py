@@ -719,7 +719,8 @@ def _light_dicts(mi, stage: Usd.Stage, time, cache: UsdGeom.XformCache) -> dict[
     """Mitsuba emitter / emitting-shape dicts of every visible UsdLux light (module docstring)."""
     where = _where(stage)
     out = {}
-    supported = (UsdLux.RectLight, UsdLux.SphereLight, UsdLux.DistantLight, UsdLux.DomeLight, UsdLux.DiskLight)
+    supported = (UsdLux.RectLight, UsdLux.SphereLight, UsdLux.DistantLight, UsdLux.DomeLight, UsdLux.DomeLight_1,
+                 UsdLux.DiskLight)
     for prim in stage.Traverse():
         if not prim.HasAPI(UsdLux.LightAPI):
             continue
@@ -727,7 +728,7 @@ def _light_dicts(mi, stage: Usd.Stage, time, cache: UsdGeom.XformCache) -> dict[
             continue
         if not any(prim.IsA(kind) for kind in supported):
             raise RenderError(f"light {prim.GetPath()} is a {prim.GetTypeName() or 'light API'} (supported: RectLight, "
-                              "DiskLight, SphereLight, DistantLight, DomeLight)", where)
+                              "DiskLight, SphereLight, DistantLight, DomeLight, DomeLight_1)", where)
         light = UsdLux.LightAPI(prim)
         radiance = _light_radiance(light, time)
         normalize = bool(light.GetNormalizeAttr().Get(time))
@@ -771,8 +772,15 @@ def _light_dicts(mi, stage: Usd.Stage, time, cache: UsdGeom.XformCache) -> dict[
             E = radiance if normalize else radiance * 2.0 * math.pi * (1.0 - math.cos(angle / 2.0))
             out[key] = {"type": "directional", "direction": direction.tolist(),
                         "irradiance": {"type": "rgb", "value": E.tolist()}}
-        else:  # DomeLight
-            dome = UsdLux.DomeLight(prim)
+        else:  # DomeLight, DomeLight_1 (its poleAxis must be the stage's +Y)
+            if prim.IsA(UsdLux.DomeLight_1):
+                pole = UsdLux.DomeLight_1(prim).GetPoleAxisAttr().Get(time)
+                if pole not in (None, "scene", "Y") or UsdGeom.GetStageUpAxis(stage) != UsdGeom.Tokens.y:
+                    raise RenderError(f"DomeLight_1 {prim.GetPath()}: poleAxis {pole!r} on a "
+                                      f"{UsdGeom.GetStageUpAxis(stage)}-up stage (supported: the +Y pole)", where)
+                dome = UsdLux.DomeLight_1(prim)
+            else:
+                dome = UsdLux.DomeLight(prim)
             asset = dome.GetTextureFileAttr().Get(time)
             rotation = np.eye(4)
             u, _, vt = np.linalg.svd(m[:3, :3])

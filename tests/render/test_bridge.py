@@ -42,6 +42,7 @@ def _png(rgb, size=16) -> bytes:
 @pytest.mark.parametrize("width, height, aperture, offset, rotate", [
     (64, 48, (36.0, 24.0), (0.0, 0.0), (0.0, 0.0, 0.0)),       # image narrower than the aperture
     (48, 64, (24.0, 24.0), (1.5, -2.0), (-6.0, 9.0, 4.0)),     # taller image, shifted lens, turned camera
+    (64, 32, (24.0, 24.0), (0.0, 0.0), (3.0, -4.0, 0.0)),      # wider image: the horizontal aperture grows
 ])
 def test_a_known_point_renders_where_the_camera_model_projects_it(width, height, aperture, offset, rotate):
     stage = scenes.new_stage()
@@ -128,6 +129,10 @@ def test_dome_light_constant_and_environment_map_orientation(tmp_path):
     stage = scenes.new_stage()
     scenes.add_camera(stage)
     UsdLux.DomeLight.Define(stage, "/Lights/Sky").CreateIntensityAttr(0.25)
+    assert np.allclose(render_stage(stage, RenderOptions(width=8, height=8, spp=2)), 0.25, rtol=1e-6)
+    stage = scenes.new_stage()
+    scenes.add_camera(stage)
+    UsdLux.DomeLight_1.Define(stage, "/Lights/Sky").CreateExposureAttr(-2.0)   # intensity 1 * 2**-2
     assert np.allclose(render_stage(stage, RenderOptions(width=8, height=8, spp=2)), 0.25, rtol=1e-6)
 
 
