@@ -49,7 +49,8 @@ What is read, and how (stage units are kept: the scene is in mm when metersPerUn
   rotation is applied) or ``constant`` without a texture. Other light types are refused
   (RenderError), as is an unreadable environment map. The ``diffuse`` / ``specular`` multipliers
   and light filters are not supported (ignored, logged).
-* **Materials** (UsdPreviewSurface through ``UsdShade.MaterialBindingAPI``): ``diffuseColor``
+* **Materials** (UsdPreviewSurface through ``UsdShade.MaterialBindingAPI``; a mesh without one
+  takes its ``primvars:displayColor``, constant or per vertex, linear): ``diffuseColor``
   from a ``UsdUVTexture`` (file read by :func:`load_texture`, decoded with IEC 61966-2-1 unless
   ``sourceColorSpace = raw``; 16-bit PNGs keep their precision) or a constant; ``roughness``,
   ``metallic``; ``ior`` gives the principled ``specular`` (F0 = ((n - 1) / (n + 1))**2, Mitsuba's
@@ -97,6 +98,8 @@ PREVIEW_MAX_DEPTH = 12
 SMOOTH_ROUGHNESS = 0.01
 #: The material name that marks skin (contracts: the material bound to /Rig/Head).
 SKIN_MATERIAL = "Skin"
+#: Mitsuba mesh attribute (and MaterialSpec.diffuse marker) of per-vertex displayColor.
+VERTEX_COLOUR = "vertex_color"
 #: UsdPreviewSurface fallbacks (UsdPreviewSurface specification).
 PREVIEW_SURFACE_DEFAULTS = {"diffuseColor": (0.18, 0.18, 0.18), "roughness": 0.5, "metallic": 0.0,
                             "opacity": 1.0, "ior": 1.5, "emissiveColor": (0.0, 0.0, 0.0),
@@ -442,7 +445,7 @@ def material_spec(prim: Usd.Prim, time, where: str) -> MaterialSpec:
     material is bound); RenderError for a surface shader that is not a UsdPreviewSurface."""
     material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
     if not material:
-        return MaterialSpec(name="")
+        return MaterialSpec(name="", diffuse=_display_colour(prim, time))
     shader = material.ComputeSurfaceSource()[0]
     if not shader or shader.GetShaderId() != "UsdPreviewSurface":
         raise RenderError(f"material {material.GetPath()} (bound to {prim.GetPath()}) has no UsdPreviewSurface "
@@ -493,7 +496,36 @@ def load_texture(file: str, colour_space: str = "auto") -> np.ndarray:
     return np.ascontiguousarray(data, np.float32)
 
 
+def _display_colour(prim: Usd.Prim, time):
+    """The diffuse colour of a mesh without a material: a constant ``primvars:displayColor`` as a
+    tuple, a vertex / varying one as :data:`VERTEX_COLOUR` (per-vertex, linear), else the
+    UsdPreviewSurface fallback."""
+    primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
+    if not primvar or not primvar.HasAuthoredValue():
+        return PREVIEW_SURFACE_DEFAULTS["diffuseColor"]
+    values = primvar.ComputeFlattened(time)
+    if values is None or len(values) == 0:
+        return PREVIEW_SURFACE_DEFAULTS["diffuseColor"]
+    interpolation = primvar.GetInterpolation()
+    if interpolation in (UsdGeom.Tokens.constant, UsdGeom.Tokens.uniform) and len(values) >= 1:
+        if interpolation == UsdGeom.Tokens.uniform and len(values) > 1:
+            logger.info("%s: uniform displayColor uses its first value", prim.GetPath())
+        return tuple(float(v) for v in values[0])
+    if interpolation in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
+        return VERTEX_COLOUR
+    logger.info("%s: %s displayColor is not supported (grey)", prim.GetPath(), interpolation)
+    return PREVIEW_SURFACE_DEFAULTS["diffuseColor"]
+
+
+def vertex_colours(prim: Usd.Prim, time) -> np.ndarray:
+    """(n, 3) float32 linear per-point ``primvars:displayColor`` of a mesh."""
+    return np.asarray(UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor").ComputeFlattened(time),
+                      np.float32).reshape(-1, 3)
+
+
 def _colour_texture(mi, value, scale: float = 1.0):
+    if isinstance(value, str) and value == VERTEX_COLOUR:
+        return {"type": "mesh_attribute", "name": VERTEX_COLOUR, "scale": scale}
     if isinstance(value, TextureRef):
         data = load_texture(value.file, value.colour_space)
         if value.channel in ("r", "g", "b"):
@@ -938,6 +970,14 @@ class StageRenderer:
         mesh = mi.Mesh(source.key, k, m, has_vertex_normals=True, has_vertex_texcoords=source.uv is not None,
                        props=props)
         params = mi.traverse(mesh)
+        if source.material.diffuse == VERTEX_COLOUR:
+            colours = vertex_colours(stage.GetPrimAtPath(source.path), time)
+            points = int(source.split.max()) + 1
+            if len(colours) < points:
+                raise RenderError(f"{source.path}: {len(colours)} displayColor values for {points} points",
+                                  _where(stage))
+            mesh.add_attribute(VERTEX_COLOUR, 3, _buffer(params["vertex_positions"], colours[source.split]))
+            params = mi.traverse(mesh)
         positions, normals = self._geometry(stage, source, time, cache)
         for name, value in (("vertex_positions", positions), ("vertex_normals", normals),
                             ("faces", source.mitsuba_faces), ("vertex_texcoords", source.uv)):

@@ -427,3 +427,22 @@ def test_implicit_spheres_render_as_meshes_with_their_material():
     # the disc's radius in pixels: 60 mm at 300 mm, tan = 60 / sqrt(300^2 - 60^2), over tan(fov/2) = 18/50
     radius_px = 60 / math.sqrt(300 ** 2 - 60 ** 2) / (18 / 50) * 8
     assert labels["/Ball"].sum() == pytest.approx(math.pi * radius_px ** 2, rel=0.15)
+
+
+def test_meshes_without_a_material_use_their_display_colour():
+    """Per-vertex displayColor (the model figures' per-vertex albedo) and a constant one."""
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 300), focal=50, aperture=(36, 36))
+    UsdLux.DomeLight.Define(stage, "/Sky").CreateIntensityAttr(1.0)
+    points, faces, _ = scenes.quad(216, 216)                       # just fills the view
+    mesh = scenes.add_mesh(stage, "/Wall", points, faces)
+    colours = np.array([[0.8, 0.1, 0.1], [0.1, 0.8, 0.1], [0.1, 0.8, 0.1], [0.8, 0.1, 0.1]], np.float32)
+    mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex).Set(Vt.Vec3fArray.FromNumpy(colours))
+    renderer = StageRenderer(stage, RenderOptions(width=16, height=16, spp=16))
+    assert renderer.sources[0].material.diffuse == bridge.VERTEX_COLOUR
+    image = renderer.render()
+    left, right = image[6:10, 1:4].mean((0, 1)), image[6:10, 12:15].mean((0, 1))
+    assert left[0] > 2 * left[1] and right[1] > 2 * right[0]       # red on the left (x < 0), green on the right
+    mesh.GetDisplayColorPrimvar().SetInterpolation(UsdGeom.Tokens.constant)
+    mesh.GetDisplayColorPrimvar().Set(Vt.Vec3fArray([Gf.Vec3f(0.1, 0.2, 0.7)]))
+    assert bridge.material_spec(mesh.GetPrim(), Usd.TimeCode.Default(), "").diffuse == pytest.approx((0.1, 0.2, 0.7))
