@@ -383,11 +383,14 @@ def _sensor_dict(mi, model: CameraModel, spp: int) -> dict:
 
 @dataclass(frozen=True)
 class TextureRef:
-    """A UsdUVTexture input: resolved file, colour space ('sRGB' | 'raw' | 'auto'), channel."""
+    """A UsdUVTexture input: resolved file, colour space ('sRGB' | 'raw' | 'auto'), channel, and
+    the texture's ``inputs:scale`` / ``inputs:bias`` (RGBA, applied after decoding: UsdUVTexture)."""
 
     file: str
     colour_space: str = "auto"
     channel: str = "rgb"
+    scale: tuple = (1.0, 1.0, 1.0, 1.0)
+    bias: tuple = (0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -430,7 +433,12 @@ def _input_value(shader: UsdShade.Shader, name: str, time, where: str):
                                       where)
                 space = upstream.GetInput("sourceColorSpace")
                 space = str(space.Get(time)) if space and space.Get(time) else "auto"
-                return TextureRef(asset.resolvedPath, space, str(output))
+                extra = {}
+                for name in ("scale", "bias"):
+                    value = upstream.GetInput(name).Get(time) if upstream.GetInput(name) else None
+                    if value is not None:
+                        extra[name] = tuple(float(v) for v in value)
+                return TextureRef(asset.resolvedPath, space, str(output), **extra)
             raise RenderError(f"{shader.GetPath()}.inputs:{name} is connected to {upstream.GetPath()} "
                               f"({upstream.GetShaderId() if upstream else 'not a shader'}); only UsdUVTexture "
                               "sources are supported", where)
@@ -528,6 +536,8 @@ def _colour_texture(mi, value, scale: float = 1.0):
         return {"type": "mesh_attribute", "name": VERTEX_COLOUR, "scale": scale}
     if isinstance(value, TextureRef):
         data = load_texture(value.file, value.colour_space)
+        if value.scale[:3] != (1.0, 1.0, 1.0) or value.bias[:3] != (0.0, 0.0, 0.0):
+            data = data * np.asarray(value.scale[:3], np.float32) + np.asarray(value.bias[:3], np.float32)
         if value.channel in ("r", "g", "b"):
             data = np.repeat(data[..., "rgb".index(value.channel)][..., None], 3, -1)
         return {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(data * scale, np.float32)), "raw": True,

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -446,3 +447,54 @@ def test_meshes_without_a_material_use_their_display_colour():
     mesh.GetDisplayColorPrimvar().SetInterpolation(UsdGeom.Tokens.constant)
     mesh.GetDisplayColorPrimvar().Set(Vt.Vec3fArray([Gf.Vec3f(0.1, 0.2, 0.7)]))
     assert bridge.material_spec(mesh.GetPrim(), Usd.TimeCode.Default(), "").diffuse == pytest.approx((0.1, 0.2, 0.7))
+
+
+def test_texture_scale_and_bias_and_rigid_animation_through_update(tmp_path):
+    """UsdUVTexture scale / bias apply after decoding; a time-sampled xform moves a mesh on update."""
+    texture = tmp_path / "white.png"
+    texture.write_bytes(_png((255, 255, 255), size=4))
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 300), focal=50, aperture=(36, 36))
+    glow = scenes.add_material(stage, "/Looks/Lit", texture=texture)
+    shader = UsdShade.Shader(stage.GetPrimAtPath("/Looks/Lit/Texture"))
+    shader.CreateInput("scale", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(0.5, 0.25, 0.0, 1.0))
+    shader.CreateInput("bias", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(0.0, 0.0, 0.125, 0.0))
+    points, faces, uv = scenes.uv_sphere(20.0, 12, 24)
+    ball = scenes.add_mesh(stage, "/Ball", points, faces, uv, material=glow)
+    move = ball.AddTranslateOp(opSuffix="anim")
+    move.Set(Gf.Vec3d(-40, 0, 0), Usd.TimeCode(0))
+    move.Set(Gf.Vec3d(40, 0, 0), Usd.TimeCode(1))
+    (source,) = StageRenderer(stage, RenderOptions(width=8, height=8, spp=1), Usd.TimeCode(0)).sources
+    assert source.material.diffuse.scale == (0.5, 0.25, 0.0, 1.0)
+    texture_dict = bridge._colour_texture(__import__("mitsuba"), source.material.diffuse)
+    assert np.allclose(np.array(texture_dict["bitmap"])[0, 0], (0.5, 0.25, 0.125))
+    renderer = StageRenderer(stage, RenderOptions(width=32, height=32, spp=1), Usd.TimeCode(0))
+    cols = np.mgrid[0:32, 0:32][1] + 0.5
+    before = cols[renderer.labels()["/Ball"]].mean()
+    renderer.update(stage, Usd.TimeCode(1))
+    after = cols[renderer.labels()["/Ball"]].mean()
+    project = camera_projection(stage, None, 32, 32)
+    expected = project([[-40, 0, 0], [40, 0, 0]])[:, 0]
+    assert before == pytest.approx(expected[0], abs=0.5) and after == pytest.approx(expected[1], abs=0.5)
+
+
+def test_same_seed_same_bytes_in_another_process(toy_rig, tmp_path):
+    """Batch executors render in other processes: the image must not depend on the process."""
+    import subprocess
+    import sys
+
+    script = f"""
+import sys; sys.path.insert(0, {str(Path(__file__).resolve().parents[2])!r})
+import pipeline.usd, numpy as np
+from tests.render.test_bridge import _rig_stage
+from pipeline.render.bridge import StageRenderer, RenderOptions
+from pxr import Usd
+image = StageRenderer(_rig_stage({str(toy_rig)!r}), RenderOptions(width=24, height=24, spp=4, seed=9),
+                      Usd.TimeCode(2)).render()
+np.save({str(tmp_path / 'other.npy')!r}, image)
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    here = StageRenderer(_rig_stage(toy_rig), RenderOptions(width=24, height=24, spp=4, seed=9),
+                         Usd.TimeCode(2)).render()
+    assert np.load(tmp_path / "other.npy").tobytes() == here.tobytes()
