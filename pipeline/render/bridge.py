@@ -184,6 +184,10 @@ class RenderOptions:
     variant : Mitsuba variant (None: :func:`choose_variant`)
     max_depth : path depth (None: PREVIEW_MAX_DEPTH for preview, the skin module's for photoreal)
     skin : photoreal skin parameters, a name in :data:`pipeline.render.skin.SKIN_MEDIA`
+    skin_boundary : photoreal skin boundary, 'index_matched' (default: lights are sampled from
+        inside the medium, relative RMSE over the face 0.14 at 64 spp; no refraction) or
+        'dielectric' (issue 10's rough dielectric: 1.4 at 64 spp, 0.8 at 256 -- it needs
+        thousands of spp); both calibrated to the albedo texture (:mod:`pipeline.render.skin`)
     """
 
     width: int = 512
@@ -195,6 +199,7 @@ class RenderOptions:
     variant: str | None = None
     max_depth: int | None = None
     skin: str = "jensen_skin1"
+    skin_boundary: str = "index_matched"
 
     def __post_init__(self):
         for name in ("width", "height", "spp"):
@@ -207,10 +212,12 @@ class RenderOptions:
             raise RenderError(f"render quality must be one of {', '.join(QUALITIES)}, got {self.quality!r}")
         if self.max_depth is not None and (not isinstance(self.max_depth, (int, np.integer)) or self.max_depth < 1):
             raise RenderError(f"render max_depth must be a positive integer or None, got {self.max_depth!r}")
-        from pipeline.render.skin import SKIN_MEDIA
+        from pipeline.render.skin import BOUNDARIES, SKIN_MEDIA
 
         if self.skin not in SKIN_MEDIA:
             raise RenderError(f"unknown skin medium {self.skin!r} (known: {', '.join(SKIN_MEDIA)})")
+        if self.skin_boundary not in BOUNDARIES:
+            raise RenderError(f"unknown skin boundary {self.skin_boundary!r} (known: {', '.join(BOUNDARIES)})")
 
 
 def options_from_settings(stage: Usd.Stage, settings: str | None = None, **overrides) -> RenderOptions:
@@ -959,7 +966,7 @@ class StageRenderer:
 
             texture = load_texture(spec.diffuse.file, spec.diffuse.colour_space) \
                 if isinstance(spec.diffuse, TextureRef) else np.asarray(spec.diffuse, np.float32).reshape(1, 1, 3)
-            return photoreal_skin(mi, texture, spec, self.options.skin, self.mm_per_unit)
+            return photoreal_skin(mi, texture, self.options.skin, self.mm_per_unit, self.options.skin_boundary)
         return mi.load_dict(preview_bsdf(mi, spec)), None
 
     @property

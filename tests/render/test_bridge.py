@@ -310,6 +310,7 @@ def test_choose_variant_prefers_a_jit_variant_and_names_bad_requests():
     ({"width": -4}, "render width must be a positive integer, got -4"),
     ({"quality": "best"}, "render quality must be one of preview, photoreal, got 'best'"),
     ({"skin": "skin9"}, "unknown skin medium 'skin9'"),
+    ({"skin_boundary": "wax"}, "unknown skin boundary 'wax' \\(known: dielectric, index_matched\\)"),
 ])
 def test_bad_options(kwargs, message):
     with pytest.raises(RenderError, match=message):
@@ -356,32 +357,57 @@ def test_update_reads_the_animation_of_the_stage_it_is_given(toy_rig):
     assert np.allclose(positions, ours[source.split], atol=1e-4)
 
 
-def test_skin_medium_inverts_the_dipole_and_filters_the_texture():
+def test_skin_texture_filter_keeps_every_texel_albedo():
     from pipeline.render import skin
 
     alpha = np.array([0.5, 0.9, 0.99])
-    rd = skin.diffuse_reflectance(alpha, 1.4)
-    assert np.allclose(skin.albedo_for_reflectance(rd, 1.4), alpha, atol=1e-9)
+    for boundary in skin.BOUNDARIES:
+        reflectance = skin.slab_reflectance(alpha, boundary)
+        assert np.allclose(skin.albedo_for_reflectance(reflectance, boundary), alpha, atol=1e-9)
     texture = np.random.default_rng(0).uniform(0.1, 0.6, (16, 16, 3)).astype(np.float32)
     sigma_t, albedo, transmittance = skin.skin_parameters(texture)
     assert np.allclose(sigma_t, np.mean(np.array(skin.SKIN_MEDIA["jensen_skin1"].sigma_s_prime)
                                         + np.array(skin.SKIN_MEDIA["jensen_skin1"].sigma_a)))
     bright = np.percentile(texture.reshape(-1, 3), skin.TEXTURE_PERCENTILE, axis=0)
-    assert np.allclose(skin.diffuse_reflectance(albedo, skin.SKIN_IOR), bright, rtol=1e-6)
+    assert np.allclose(skin.slab_reflectance(albedo), bright, rtol=1e-6)
     assert transmittance.max() <= 1.0
-    # below the bright end every texel's t**2 R_d is its albedo (light crosses the boundary twice)
+    # below the bright end every texel's t**2 R is its albedo (light crosses the boundary twice)
     inside = (texture <= bright).all(-1)
-    assert np.allclose((transmittance ** 2 * skin.diffuse_reflectance(albedo, skin.SKIN_IOR))[inside],
-                       texture[inside], rtol=1e-5)
+    assert np.allclose((transmittance ** 2 * skin.slab_reflectance(albedo))[inside], texture[inside], rtol=1e-5)
 
 
-def test_photoreal_skin_is_a_medium_under_volpath_and_deterministic(toy_rig):
+@pytest.mark.parametrize("boundary", ["dielectric", "index_matched"])
+def test_a_photoreal_skin_slab_renders_to_its_texture_albedo(tmp_path, boundary):
+    """Colour validity of the SSS skin: a thick slab whose albedo texture is uniform (linear a)
+    renders, face-on under a dome of radiance 1, to a + the boundary's own reflection (the
+    calibration's first entry), within 3 % (1.5 % measured; sampling of the walks at 512 spp)."""
+    from pipeline.render import skin
+
+    a = np.array([0.45, 0.3, 0.2])
+    png = tmp_path / "albedo.png"
+    png.write_bytes(colour.encode_png(np.broadcast_to(a, (4, 4, 3)).astype(np.float32), bits=16))
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 400), focal=400, aperture=(10, 10))
+    UsdLux.DomeLight.Define(stage, "/Sky").CreateIntensityAttr(1.0)
+    material = scenes.add_material(stage, "/Looks/Skin", texture=png)
+    corners = np.array([[x, y, z] for z in (-200, 0) for y in (-1000, 1000) for x in (-1000, 1000)], float)
+    box = [[4, 5, 7], [4, 7, 6], [0, 2, 3], [0, 3, 1], [0, 1, 5], [0, 5, 4], [2, 6, 7], [2, 7, 3],
+           [0, 4, 6], [0, 6, 2], [1, 3, 7], [1, 7, 5]]
+    scenes.add_mesh(stage, "/Slab", corners, box, uv=np.full((8, 2), 0.5), material=material)
+    image = render_stage(stage, RenderOptions(width=8, height=8, spp=512, quality="photoreal",
+                                              skin_boundary=boundary))
+    expected = a + skin.SLAB_REFLECTANCE[boundary][0]
+    assert np.allclose(image.mean((0, 1)), expected, rtol=0.03), (image.mean((0, 1)), expected)
+
+
+@pytest.mark.parametrize("boundary, bsdf", [("dielectric", "RoughDielectric"), ("index_matched", "BlendBSDF")])
+def test_photoreal_skin_is_a_medium_under_volpath_and_deterministic(toy_rig, boundary, bsdf):
     stage = _rig_stage(toy_rig)
-    options = RenderOptions(width=16, height=16, spp=4, quality="photoreal")
+    options = RenderOptions(width=16, height=16, spp=4, quality="photoreal", skin_boundary=boundary)
     renderer = StageRenderer(stage, options, Usd.TimeCode(0))
     assert renderer.scene.integrator().class_name() == "VolumetricPathIntegrator"
     (shape,) = [s for s in renderer.scene.shapes() if s.id() == renderer.sources[0].key]
-    assert shape.bsdf().class_name() == "RoughDielectric" and shape.interior_medium() is not None
+    assert shape.bsdf().class_name() == bsdf and shape.interior_medium() is not None
     image = renderer.render()
     assert np.isfinite(image).all() and image.mean() > 0.01
     assert StageRenderer(stage, options, Usd.TimeCode(0)).render().tobytes() == image.tobytes()
