@@ -18,7 +18,8 @@ Figures (preview quality, ``--size``\\ :sup:`2`, ``--spp``):
   (float32, recipe header); overhead = pipeline / render - 1 (target <= 5 %);
 * batch of ``--batch`` expressions of one identity through one StageRenderer: per-image cost /
   one mi.render (target <= 1.15);
-* photoreal: per-image cost at the same size and spp (build excluded), and the build.
+* photoreal: per-image cost at the same size and spp for each skin boundary (build excluded),
+  and the build; ``--photoreal-only`` measures just these against mi.render.
 """
 
 from __future__ import annotations
@@ -89,10 +90,12 @@ def rows(argv=None) -> list[Row]:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--rig", type=Path, help="a rig.usdc to use (default: the CC0 default head)")
     parser.add_argument("--no-photoreal", action="store_true")
+    parser.add_argument("--photoreal-only", action="store_true", help="mi.render preview vs photoreal only")
     args = parser.parse_args(argv)
 
     from pipeline.render.bridge import RenderOptions, StageRenderer
     from pipeline.render.colour import write_exr, write_png
+    from pipeline.render.skin import BOUNDARIES
 
     out: list[Row] = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -109,53 +112,57 @@ def rows(argv=None) -> list[Row]:
         n_vertices = sum(len(s.split) for s in renderer.sources)
         render_alone = time_it(renderer.render, args.repeat)      # after a warm-up (kernel compilation)
 
-        def pipeline_image(index: int, open_stage: bool) -> None:
-            nonlocal stage
-            if open_stage:
-                stage = Usd.Stage.Open(str(stimulus))                # USD compose
-            renderer.update(stage, Usd.TimeCode(times[index % len(times)]))  # skel eval + scene update
-            image = renderer.render()
-            write_png(folder / f"image_{index}.png", image)
-            write_exr(folder / f"image_{index}.exr", image, {"time": times[index % len(times)], "seed": 0})
-
-        per_image = time_it(lambda: pipeline_image(1, True), args.repeat)
-        start = time.perf_counter()
-        for i in range(args.batch):
-            pipeline_image(i, False)
-        batch_per_image = (time.perf_counter() - start) / args.batch
-        # the split of one pipeline image, outside the render
-        start = time.perf_counter()
-        stage = Usd.Stage.Open(str(stimulus))
-        t_open = time.perf_counter() - start
-        start = time.perf_counter()
-        renderer.update(stage, Usd.TimeCode(times[-1]))
-        t_update = time.perf_counter() - start
-        image = renderer.render()
-        start = time.perf_counter()
-        write_png(folder / "split.png", image)
-        write_exr(folder / "split.exr", image, {})
-        t_write = time.perf_counter() - start
-
         label = f"{args.size}², {args.spp} spp, preview, {renderer.variant}"
-        out += [Row("render", "scene build (first image)", f"{build:.2f} s ({n_vertices} vertices)"),
-                Row("render", f"mi.render alone ({label})", f"{render_alone:.3f} s"),
-                Row("render", "whole per-image pipeline (open + update + render + PNG + EXR)", f"{per_image:.3f} s"),
-                Row("render", "  split: compose / skel eval + scene update / write",
-                    f"{t_open * 1e3:.0f} / {t_update * 1e3:.0f} / {t_write * 1e3:.0f} ms"),
-                Row("render", "per-image overhead over mi.render", f"{(per_image / render_alone - 1) * 100:+.1f} %",
-                    f"<= {TARGET_OVERHEAD:.0%}"),
-                Row("render", "  the same from the split ((compose + update + write) / mi.render; steady under load)",
-                    f"{(t_open + t_update + t_write) / render_alone * 100:.1f} %", f"<= {TARGET_OVERHEAD:.0%}"),
-                Row("render", f"batch of {args.batch} expressions, one identity: per image / mi.render",
-                    f"{batch_per_image:.3f} s = {batch_per_image / render_alone:.3f} x", f"<= {TARGET_BATCH_RATIO}")]
-        if not args.no_photoreal:
-            photo = RenderOptions(width=args.size, height=args.size, spp=args.spp, seed=0, quality="photoreal")
+        out.append(Row("render", f"mi.render alone ({label})", f"{render_alone:.3f} s"))
+        if not args.photoreal_only:
+            def pipeline_image(index: int, open_stage: bool) -> None:
+                nonlocal stage
+                if open_stage:
+                    stage = Usd.Stage.Open(str(stimulus))                # USD compose
+                renderer.update(stage, Usd.TimeCode(times[index % len(times)]))  # skel eval + scene update
+                image = renderer.render()
+                write_png(folder / f"image_{index}.png", image)
+                write_exr(folder / f"image_{index}.exr", image, {"time": times[index % len(times)], "seed": 0})
+
+            per_image = time_it(lambda: pipeline_image(1, True), args.repeat)
             start = time.perf_counter()
-            real = StageRenderer(stage, photo, Usd.TimeCode(times[-1]))
-            photo_build = time.perf_counter() - start
-            photo_render = time_it(real.render, max(1, args.repeat - 1))
-            out += [Row("render", f"photoreal per image ({args.size}², {args.spp} spp, volpath SSS)",
-                        f"{photo_render:.2f} s = {photo_render / render_alone:.1f} x preview (build {photo_build:.2f} s)")]
+            for i in range(args.batch):
+                pipeline_image(i, False)
+            batch_per_image = (time.perf_counter() - start) / args.batch
+            # the split of one pipeline image, outside the render
+            start = time.perf_counter()
+            stage = Usd.Stage.Open(str(stimulus))
+            t_open = time.perf_counter() - start
+            start = time.perf_counter()
+            renderer.update(stage, Usd.TimeCode(times[-1]))
+            t_update = time.perf_counter() - start
+            image = renderer.render()
+            start = time.perf_counter()
+            write_png(folder / "split.png", image)
+            write_exr(folder / "split.exr", image, {})
+            t_write = time.perf_counter() - start
+
+            out += [Row("render", "scene build (first image)", f"{build:.2f} s ({n_vertices} vertices)"),
+                    Row("render", "whole per-image pipeline (open + update + render + PNG + EXR)", f"{per_image:.3f} s"),
+                    Row("render", "  split: compose / skel eval + scene update / write",
+                        f"{t_open * 1e3:.0f} / {t_update * 1e3:.0f} / {t_write * 1e3:.0f} ms"),
+                    Row("render", "per-image overhead over mi.render", f"{(per_image / render_alone - 1) * 100:+.1f} %",
+                        f"<= {TARGET_OVERHEAD:.0%}"),
+                    Row("render", "  the same from the split ((compose + update + write) / mi.render; steady under load)",
+                        f"{(t_open + t_update + t_write) / render_alone * 100:.1f} %", f"<= {TARGET_OVERHEAD:.0%}"),
+                    Row("render", f"batch of {args.batch} expressions, one identity: per image / mi.render",
+                        f"{batch_per_image:.3f} s = {batch_per_image / render_alone:.3f} x", f"<= {TARGET_BATCH_RATIO}")]
+        if not args.no_photoreal:
+            for boundary in BOUNDARIES:
+                photo = RenderOptions(width=args.size, height=args.size, spp=args.spp, seed=0, quality="photoreal",
+                                      skin_boundary=boundary)
+                start = time.perf_counter()
+                real = StageRenderer(stage, photo, Usd.TimeCode(times[-1]))
+                photo_build = time.perf_counter() - start
+                photo_render = time_it(real.render, max(1, args.repeat - 2))
+                out.append(Row("render", f"photoreal per image ({args.size}², {args.spp} spp, volpath SSS, {boundary})",
+                               f"{photo_render:.2f} s = {photo_render / render_alone:.1f} x preview "
+                               f"(build {photo_build:.2f} s)"))
     return out
 
 
