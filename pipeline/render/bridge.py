@@ -7,7 +7,7 @@ one identity reuses the scene (textures, BVH set-up, JIT kernels).
 
 What is read, and how (stage units are kept: the scene is in mm when metersPerUnit is 0.001):
 
-* **Meshes**: every ``UsdGeom.Mesh`` that is imageable (``ComputeVisibility`` not invisible,
+* **Meshes**: every ``UsdGeom.Mesh`` (and ``UsdGeom.Sphere``, tessellated by :func:`sphere_mesh`) that is imageable (``ComputeVisibility`` not invisible,
   purpose default or render). Polygons are fan-triangulated; ``orientation = leftHanded`` and
   world transforms with negative determinant flip the winding. The world transform
   (``UsdGeom.XformCache``) is applied to the points in numpy, so rigid parts (the eyes) and
@@ -49,9 +49,10 @@ What is read, and how (stage units are kept: the scene is in mm when metersPerUn
   rotation is applied) or ``constant`` without a texture. Other light types are refused
   (RenderError), as is an unreadable environment map. The ``diffuse`` / ``specular`` multipliers
   and light filters are not supported (ignored, logged).
-* **Materials** (UsdPreviewSurface through ``UsdShade.MaterialBindingAPI``): ``diffuseColor``
-  from a ``UsdUVTexture`` (file read with Pillow, decoded with IEC 61966-2-1 unless
-  ``sourceColorSpace = raw``, 16-bit PNGs keep their precision) or a constant; ``roughness``,
+* **Materials** (UsdPreviewSurface through ``UsdShade.MaterialBindingAPI``; a mesh without one
+  takes its ``primvars:displayColor``, constant or per vertex, linear): ``diffuseColor``
+  from a ``UsdUVTexture`` (file read by :func:`load_texture`, decoded with IEC 61966-2-1 unless
+  ``sourceColorSpace = raw``; 16-bit PNGs keep their precision) or a constant; ``roughness``,
   ``metallic``; ``ior`` gives the principled ``specular`` (F0 = ((n - 1) / (n + 1))**2, Mitsuba's
   specular = F0 / 0.08). ``opacity < 1`` -> ``dielectric`` (``roughdielectric`` when roughness >
   0.01) with ``int_ior = ior`` (the cornea). ``emissiveColor`` > 0 adds an area emitter of that
@@ -97,6 +98,8 @@ PREVIEW_MAX_DEPTH = 12
 SMOOTH_ROUGHNESS = 0.01
 #: The material name that marks skin (contracts: the material bound to /Rig/Head).
 SKIN_MATERIAL = "Skin"
+#: Mitsuba mesh attribute (and MaterialSpec.diffuse marker) of per-vertex displayColor.
+VERTEX_COLOUR = "vertex_color"
 #: UsdPreviewSurface fallbacks (UsdPreviewSurface specification).
 PREVIEW_SURFACE_DEFAULTS = {"diffuseColor": (0.18, 0.18, 0.18), "roughness": 0.5, "metallic": 0.0,
                             "opacity": 1.0, "ior": 1.5, "emissiveColor": (0.0, 0.0, 0.0),
@@ -181,6 +184,10 @@ class RenderOptions:
     variant : Mitsuba variant (None: :func:`choose_variant`)
     max_depth : path depth (None: PREVIEW_MAX_DEPTH for preview, the skin module's for photoreal)
     skin : photoreal skin parameters, a name in :data:`pipeline.render.skin.SKIN_MEDIA`
+    skin_boundary : photoreal skin boundary, 'index_matched' (default: lights are sampled from
+        inside the medium, relative RMSE over the face 0.14 at 64 spp; no refraction) or
+        'dielectric' (issue 10's rough dielectric: 1.4 at 64 spp, 0.8 at 256 -- it needs
+        thousands of spp); both calibrated to the albedo texture (:mod:`pipeline.render.skin`)
     """
 
     width: int = 512
@@ -192,6 +199,7 @@ class RenderOptions:
     variant: str | None = None
     max_depth: int | None = None
     skin: str = "jensen_skin1"
+    skin_boundary: str = "index_matched"
 
     def __post_init__(self):
         for name in ("width", "height", "spp"):
@@ -204,10 +212,12 @@ class RenderOptions:
             raise RenderError(f"render quality must be one of {', '.join(QUALITIES)}, got {self.quality!r}")
         if self.max_depth is not None and (not isinstance(self.max_depth, (int, np.integer)) or self.max_depth < 1):
             raise RenderError(f"render max_depth must be a positive integer or None, got {self.max_depth!r}")
-        from pipeline.render.skin import SKIN_MEDIA
+        from pipeline.render.skin import BOUNDARIES, SKIN_MEDIA
 
         if self.skin not in SKIN_MEDIA:
             raise RenderError(f"unknown skin medium {self.skin!r} (known: {', '.join(SKIN_MEDIA)})")
+        if self.skin_boundary not in BOUNDARIES:
+            raise RenderError(f"unknown skin boundary {self.skin_boundary!r} (known: {', '.join(BOUNDARIES)})")
 
 
 def options_from_settings(stage: Usd.Stage, settings: str | None = None, **overrides) -> RenderOptions:
@@ -380,11 +390,14 @@ def _sensor_dict(mi, model: CameraModel, spp: int) -> dict:
 
 @dataclass(frozen=True)
 class TextureRef:
-    """A UsdUVTexture input: resolved file, colour space ('sRGB' | 'raw' | 'auto'), channel."""
+    """A UsdUVTexture input: resolved file, colour space ('sRGB' | 'raw' | 'auto'), channel, and
+    the texture's ``inputs:scale`` / ``inputs:bias`` (RGBA, applied after decoding: UsdUVTexture)."""
 
     file: str
     colour_space: str = "auto"
     channel: str = "rgb"
+    scale: tuple = (1.0, 1.0, 1.0, 1.0)
+    bias: tuple = (0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -427,7 +440,12 @@ def _input_value(shader: UsdShade.Shader, name: str, time, where: str):
                                       where)
                 space = upstream.GetInput("sourceColorSpace")
                 space = str(space.Get(time)) if space and space.Get(time) else "auto"
-                return TextureRef(asset.resolvedPath, space, str(output))
+                extra = {}
+                for name in ("scale", "bias"):
+                    value = upstream.GetInput(name).Get(time) if upstream.GetInput(name) else None
+                    if value is not None:
+                        extra[name] = tuple(float(v) for v in value)
+                return TextureRef(asset.resolvedPath, space, str(output), **extra)
             raise RenderError(f"{shader.GetPath()}.inputs:{name} is connected to {upstream.GetPath()} "
                               f"({upstream.GetShaderId() if upstream else 'not a shader'}); only UsdUVTexture "
                               "sources are supported", where)
@@ -442,7 +460,7 @@ def material_spec(prim: Usd.Prim, time, where: str) -> MaterialSpec:
     material is bound); RenderError for a surface shader that is not a UsdPreviewSurface."""
     material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
     if not material:
-        return MaterialSpec(name="")
+        return MaterialSpec(name="", diffuse=_display_colour(prim, time))
     shader = material.ComputeSurfaceSource()[0]
     if not shader or shader.GetShaderId() != "UsdPreviewSurface":
         raise RenderError(f"material {material.GetPath()} (bound to {prim.GetPath()}) has no UsdPreviewSurface "
@@ -463,40 +481,70 @@ def material_spec(prim: Usd.Prim, time, where: str) -> MaterialSpec:
 
 @functools.lru_cache(maxsize=32)
 def load_texture(file: str, colour_space: str = "auto") -> np.ndarray:
-    """(h, w, 3) float32 linear texture of an image file (row 0 = the image's top row). 8/16-bit
-    PNG/JPEG via Pillow, decoded with IEC 61966-2-1 unless ``colour_space`` is 'raw'; EXR/HDR
-    through Mitsuba (already linear). RenderError naming the file when it cannot be read."""
+    """(h, w, 3) float32 linear texture of an image file (row 0 = the image's top row), read by
+    Mitsuba's Bitmap (PNG 8/16 bit, JPEG, EXR, HDR, PFM; grey images are repeated to RGB, alpha
+    is dropped). Integer images are decoded with IEC 61966-2-1 unless ``colour_space`` is 'raw';
+    float images (EXR/HDR) are taken as linear. RenderError naming the file when it cannot be read."""
+    import mitsuba as mi
+
+    if mi.variant() is None:
+        _mitsuba(choose_variant())
     path = Path(file)
-    suffix = path.suffix.lower()
     try:
-        if suffix in (".exr", ".hdr", ".pfm"):
-            import mitsuba as mi
+        raw = np.array(mi.Bitmap(str(path)))
+    except Exception as exc:  # Mitsuba raises RuntimeError / ValueError for a bad file
+        raise RenderError(f"cannot read the texture: {str(exc).splitlines()[0] if str(exc) else exc}", path) from None
+    if raw.ndim == 2:
+        raw = raw[..., None]
+    channels = raw.shape[2]
+    raw = raw[..., :1] if channels in (1, 2) else raw[..., :3]
+    if raw.dtype.kind in "ui":
+        data = raw.astype(np.float64) / float(np.iinfo(raw.dtype).max)
+        if colour_space != "raw":
+            from pipeline.render.colour import srgb_decode
 
-            array = np.array(mi.Bitmap(str(path)).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32,
-                                                          srgb_gamma=False), np.float32)
-            return np.ascontiguousarray(array[..., :3])
-        from PIL import Image
-
-        with Image.open(path) as image:
-            mode = image.mode
-            if mode in ("I;16", "I;16B", "I"):
-                data = np.asarray(image, np.float64) / 65535.0
-                data = np.repeat(data[..., None], 3, -1)
-            else:
-                raw = np.asarray(image.convert("RGB") if mode not in ("RGB",) else image)
-                data = raw.astype(np.float64) / (65535.0 if raw.dtype == np.uint16 else 255.0)
-    except Exception as exc:  # Pillow / Mitsuba raise many types for a bad file
-        raise RenderError(f"cannot read the texture: {exc}", path) from None
-    if colour_space != "raw":
-        from pipeline.render.colour import srgb_decode
-
-        data = srgb_decode(np.clip(data, 0.0, 1.0))
+            data = srgb_decode(data)
+    else:
+        data = raw.astype(np.float64)
+    if data.shape[2] == 1:
+        data = np.repeat(data, 3, axis=2)
     return np.ascontiguousarray(data, np.float32)
 
 
+def _display_colour(prim: Usd.Prim, time):
+    """The diffuse colour of a mesh without a material: a constant ``primvars:displayColor`` as a
+    tuple, a vertex / varying one as :data:`VERTEX_COLOUR` (per-vertex, linear), else the
+    UsdPreviewSurface fallback."""
+    primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
+    if not primvar or not primvar.HasAuthoredValue():
+        return PREVIEW_SURFACE_DEFAULTS["diffuseColor"]
+    values = primvar.ComputeFlattened(time)
+    if values is None or len(values) == 0:
+        return PREVIEW_SURFACE_DEFAULTS["diffuseColor"]
+    interpolation = primvar.GetInterpolation()
+    if interpolation in (UsdGeom.Tokens.constant, UsdGeom.Tokens.uniform) and len(values) >= 1:
+        if interpolation == UsdGeom.Tokens.uniform and len(values) > 1:
+            logger.info("%s: uniform displayColor uses its first value", prim.GetPath())
+        return tuple(float(v) for v in values[0])
+    if interpolation in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
+        return VERTEX_COLOUR
+    logger.info("%s: %s displayColor is not supported (grey)", prim.GetPath(), interpolation)
+    return PREVIEW_SURFACE_DEFAULTS["diffuseColor"]
+
+
+def vertex_colours(prim: Usd.Prim, time) -> np.ndarray:
+    """(n, 3) float32 linear per-point ``primvars:displayColor`` of a mesh."""
+    return np.asarray(UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor").ComputeFlattened(time),
+                      np.float32).reshape(-1, 3)
+
+
 def _colour_texture(mi, value, scale: float = 1.0):
+    if isinstance(value, str) and value == VERTEX_COLOUR:
+        return {"type": "mesh_attribute", "name": VERTEX_COLOUR, "scale": scale}
     if isinstance(value, TextureRef):
         data = load_texture(value.file, value.colour_space)
+        if value.scale[:3] != (1.0, 1.0, 1.0) or value.bias[:3] != (0.0, 0.0, 0.0):
+            data = data * np.asarray(value.scale[:3], np.float32) + np.asarray(value.bias[:3], np.float32)
         if value.channel in ("r", "g", "b"):
             data = np.repeat(data[..., "rgb".index(value.channel)][..., None], 3, -1)
         return {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(data * scale, np.float32)), "raw": True,
@@ -545,12 +593,31 @@ class MeshSource:
     shapes: sp.csr_matrix | None = None
     skinning: object = None
     skeleton_query: object = None
+    local_points: np.ndarray | None = None
+
+
+#: Tessellation of implicit UsdGeom.Sphere prims (rings x segments).
+SPHERE_RINGS, SPHERE_SEGMENTS = 48, 96
+
+
+def sphere_mesh(radius: float, rings: int = SPHERE_RINGS, segments: int = SPHERE_SEGMENTS):
+    """A UsdGeom.Sphere (centred, +Y poles) as a triangle mesh: (points (n, 3) float64,
+    triangles (m, 3) int64 counter-clockwise from outside, uv (n, 2) float32 latlong, v up)."""
+    theta = np.linspace(0.0, np.pi, rings + 1)
+    phi = np.linspace(0.0, 2.0 * np.pi, segments + 1)
+    t, p = np.meshgrid(theta, phi, indexing="ij")
+    points = radius * np.stack([np.sin(t) * np.sin(p), np.cos(t), np.sin(t) * np.cos(p)], -1).reshape(-1, 3)
+    uv = np.stack([p / (2 * np.pi), 1.0 - t / np.pi], -1).reshape(-1, 2).astype(np.float32)
+    a = (np.arange(rings)[:, None] * (segments + 1) + np.arange(segments)[None, :]).ravel()
+    b = a + segments + 1
+    triangles = np.concatenate([np.stack([a, b, b + 1], 1), np.stack([a, b + 1, a + 1], 1)]).astype(np.int64)
+    return points, triangles, uv
 
 
 def _visible_meshes(stage: Usd.Stage, time) -> list[Usd.Prim]:
     out = []
     for prim in stage.Traverse():
-        if not prim.IsA(UsdGeom.Mesh):
+        if not (prim.IsA(UsdGeom.Mesh) or prim.IsA(UsdGeom.Sphere)):
             continue
         imageable = UsdGeom.Imageable(prim)
         if imageable.ComputeVisibility(time) == UsdGeom.Tokens.invisible:
@@ -674,7 +741,10 @@ def posed_points(stage: Usd.Stage, source: MeshSource, time, xform_cache: UsdGeo
     """(n, 3) float64 world-space points of the mesh at ``time``: points + blend shapes, then its
     world transform."""
     prim = stage.GetPrimAtPath(source.path)
-    points = np.asarray(UsdGeom.Mesh(prim).GetPointsAttr().Get(time), np.float64).reshape(-1, 3)
+    if source.local_points is not None:
+        points = source.local_points
+    else:
+        points = np.asarray(UsdGeom.Mesh(prim).GetPointsAttr().Get(time), np.float64).reshape(-1, 3)
     weights = blend_shape_weights(source, time)
     if weights is not None and weights.any():
         points = points + (source.shapes @ weights).reshape(-1, 3)
@@ -698,7 +768,8 @@ def _light_dicts(mi, stage: Usd.Stage, time, cache: UsdGeom.XformCache) -> dict[
     """Mitsuba emitter / emitting-shape dicts of every visible UsdLux light (module docstring)."""
     where = _where(stage)
     out = {}
-    supported = (UsdLux.RectLight, UsdLux.SphereLight, UsdLux.DistantLight, UsdLux.DomeLight, UsdLux.DiskLight)
+    supported = (UsdLux.RectLight, UsdLux.SphereLight, UsdLux.DistantLight, UsdLux.DomeLight, UsdLux.DomeLight_1,
+                 UsdLux.DiskLight)
     for prim in stage.Traverse():
         if not prim.HasAPI(UsdLux.LightAPI):
             continue
@@ -706,7 +777,7 @@ def _light_dicts(mi, stage: Usd.Stage, time, cache: UsdGeom.XformCache) -> dict[
             continue
         if not any(prim.IsA(kind) for kind in supported):
             raise RenderError(f"light {prim.GetPath()} is a {prim.GetTypeName() or 'light API'} (supported: RectLight, "
-                              "DiskLight, SphereLight, DistantLight, DomeLight)", where)
+                              "DiskLight, SphereLight, DistantLight, DomeLight, DomeLight_1)", where)
         light = UsdLux.LightAPI(prim)
         radiance = _light_radiance(light, time)
         normalize = bool(light.GetNormalizeAttr().Get(time))
@@ -750,8 +821,15 @@ def _light_dicts(mi, stage: Usd.Stage, time, cache: UsdGeom.XformCache) -> dict[
             E = radiance if normalize else radiance * 2.0 * math.pi * (1.0 - math.cos(angle / 2.0))
             out[key] = {"type": "directional", "direction": direction.tolist(),
                         "irradiance": {"type": "rgb", "value": E.tolist()}}
-        else:  # DomeLight
-            dome = UsdLux.DomeLight(prim)
+        else:  # DomeLight, DomeLight_1 (its poleAxis must be the stage's +Y)
+            if prim.IsA(UsdLux.DomeLight_1):
+                pole = UsdLux.DomeLight_1(prim).GetPoleAxisAttr().Get(time)
+                if pole not in (None, "scene", "Y") or UsdGeom.GetStageUpAxis(stage) != UsdGeom.Tokens.y:
+                    raise RenderError(f"DomeLight_1 {prim.GetPath()}: poleAxis {pole!r} on a "
+                                      f"{UsdGeom.GetStageUpAxis(stage)}-up stage (supported: the +Y pole)", where)
+                dome = UsdLux.DomeLight_1(prim)
+            else:
+                dome = UsdLux.DomeLight(prim)
             asset = dome.GetTextureFileAttr().Get(time)
             rotation = np.eye(4)
             u, _, vt = np.linalg.svd(m[:3, :3])
@@ -770,6 +848,20 @@ def _light_dicts(mi, stage: Usd.Stage, time, cache: UsdGeom.XformCache) -> dict[
             else:
                 out[key] = {"type": "constant", "radiance": {"type": "rgb", "value": radiance.tolist()}}
     return out
+
+
+def _light_signature(stage: Usd.Stage, time, cache: UsdGeom.XformCache) -> tuple:
+    """What the lights of ``stage`` are at ``time`` (type, inputs, visibility, world transform),
+    cheap to compare: a change rebuilds the scene."""
+    out = []
+    for prim in stage.Traverse():
+        if prim.HasAPI(UsdLux.LightAPI):
+            inputs = tuple((a.GetName(), repr(a.Get(time))) for a in prim.GetAttributes()
+                           if a.GetName().startswith("inputs:"))
+            visible = UsdGeom.Imageable(prim).ComputeVisibility(time) if UsdGeom.Imageable(prim) else ""
+            out.append((str(prim.GetPath()), prim.GetTypeName(), inputs, str(visible),
+                        tuple(np.array(cache.GetLocalToWorldTransform(prim)).ravel())))
+    return tuple(out)
 
 
 # --------------------------------------------------------------------------- renderer
@@ -796,9 +888,9 @@ class StageRenderer:
         where = _where(stage)
         meshes = []
         for prim in _visible_meshes(stage, time):
-            mesh = UsdGeom.Mesh(prim)
-            meshes.append((str(prim.GetPath()), len(mesh.GetFaceVertexIndicesAttr().Get(time) or []),
-                           material_spec(prim, time, where)))
+            size = (UsdGeom.Sphere(prim).GetRadiusAttr().Get(time) if prim.IsA(UsdGeom.Sphere)
+                    else len(UsdGeom.Mesh(prim).GetFaceVertexIndicesAttr().Get(time) or []))
+            meshes.append((str(prim.GetPath()), size, material_spec(prim, time, where)))
         return tuple(meshes)
 
     def _build(self, stage: Usd.Stage, time) -> None:
@@ -827,15 +919,21 @@ class StageRenderer:
         if not lights:
             logger.warning("%s: the stage has no UsdLux lights; the image will be black", where)
         scene.update(lights)
-        self._lights_signature = repr(sorted((k, repr(v)) for k, v in lights.items()))
+        self._lights_signature = _light_signature(stage, time, cache)
         for i, prim in enumerate(_visible_meshes(stage, time)):
-            n, triangles, corners = _read_topology(prim, time, where)
-            uv_faces, uv_values = _read_uv(prim, n, triangles, corners, time, where)
+            local = None
+            if prim.IsA(UsdGeom.Sphere):
+                local, triangles, uv_values = sphere_mesh(float(UsdGeom.Sphere(prim).GetRadiusAttr().Get(time)))
+                n, uv_faces = len(local), triangles
+            else:
+                n, triangles, corners = _read_topology(prim, time, where)
+                uv_faces, uv_values = _read_uv(prim, n, triangles, corners, time, where)
             split, faces, uv = _split_vertices(triangles, uv_faces, uv_values)
             material = material_spec(prim, time, where)
-            shapes, skinning, skel_query = _blend_shapes(stage, prim, n, skel_cache, where)
+            shapes, skinning, skel_query = (None, None, None) if local is not None else \
+                _blend_shapes(stage, prim, n, skel_cache, where)
             source = MeshSource(str(prim.GetPath()), f"mesh_{i}", triangles, split, faces, uv, material, shapes,
-                                skinning, skel_query)
+                                skinning, skel_query, local)
             scene[source.key] = self._mitsuba_mesh(stage, source, time, cache)
             self.sources.append(source)
         self._signature_value = self._signature(stage, time)
@@ -868,7 +966,7 @@ class StageRenderer:
 
             texture = load_texture(spec.diffuse.file, spec.diffuse.colour_space) \
                 if isinstance(spec.diffuse, TextureRef) else np.asarray(spec.diffuse, np.float32).reshape(1, 1, 3)
-            return photoreal_skin(mi, texture, spec, self.options.skin, self.mm_per_unit)
+            return photoreal_skin(mi, texture, self.options.skin, self.mm_per_unit, self.options.skin_boundary)
         return mi.load_dict(preview_bsdf(mi, spec)), None
 
     @property
@@ -889,6 +987,14 @@ class StageRenderer:
         mesh = mi.Mesh(source.key, k, m, has_vertex_normals=True, has_vertex_texcoords=source.uv is not None,
                        props=props)
         params = mi.traverse(mesh)
+        if source.material.diffuse == VERTEX_COLOUR:
+            colours = vertex_colours(stage.GetPrimAtPath(source.path), time)
+            points = int(source.split.max()) + 1
+            if len(colours) < points:
+                raise RenderError(f"{source.path}: {len(colours)} displayColor values for {points} points",
+                                  _where(stage))
+            mesh.add_attribute(VERTEX_COLOUR, 3, _buffer(params["vertex_positions"], colours[source.split]))
+            params = mi.traverse(mesh)
         positions, normals = self._geometry(stage, source, time, cache)
         for name, value in (("vertex_positions", positions), ("vertex_normals", normals),
                             ("faces", source.mitsuba_faces), ("vertex_texcoords", source.uv)):
@@ -916,8 +1022,8 @@ class StageRenderer:
         meshes, their materials or the lights differ from the built scene (another identity,
         another light set-up), the scene is rebuilt instead (logged)."""
         cache = UsdGeom.XformCache(time)
-        lights = repr(sorted((k, repr(v)) for k, v in _light_dicts(self.mi, stage, time, cache).items()))
-        if self._signature(stage, time) != self._signature_value or lights != self._lights_signature:
+        if (self._signature(stage, time) != self._signature_value
+                or _light_signature(stage, time, cache) != self._lights_signature):
             logger.info("the stage's meshes, materials or lights changed: rebuilding the Mitsuba scene")
             self._build(stage, time)
             return
@@ -945,6 +1051,65 @@ class StageRenderer:
         image = self.mi.render(self.scene, seed=self.options.seed if seed is None else int(seed),
                                spp=self.options.spp if spp is None else int(spp))
         return np.array(image, np.float32)[..., :3]
+
+    def labels(self, max_layers: int = 4) -> dict[str, np.ndarray]:
+        """Per-pixel label masks, (h, w) bool each, of what the camera ray through each pixel
+        centre meets first, looking through dielectric surfaces (the cornea) without refracting:
+
+        * ``background``: nothing (or a light);
+        * ``skin``: a mesh whose material is Skin (the face-region mask);
+        * one mask per mesh, keyed by its prim path (``/Stimulus/Face/Head``, ...);
+        * per eye, for meshes below a prim named ``Eye_L`` / ``Eye_R``: ``eye_L`` (any part),
+          ``sclera_L``, ``iris_L``, ``pupil_L`` (by the mesh's prim name) and ``cornea_L``
+          (a dielectric part of that eye on the ray's way).
+
+        Needs a JIT variant (llvm / cuda): RenderError with scalar_rgb."""
+        mi = self.mi
+        if self.variant.startswith("scalar"):
+            raise RenderError("labels need a JIT Mitsuba variant (llvm_ad_rgb or cuda_ad_rgb), not scalar_rgb")
+        import drjit as dr
+
+        w, h = self.options.width, self.options.height
+        index = dr.arange(mi.UInt32, w * h)
+        position = mi.Point2f((mi.Float(index % w) + 0.5) / w, (mi.Float(index // w) + 0.5) / h)
+        sensor = self.scene.sensors()[0]
+        rays, _ = sensor.sample_ray(mi.Float(0.0), mi.Float(0.5), position, mi.Point2f(0.5, 0.5))
+        shapes = {shape.id(): shape for shape in self.scene.shapes()}
+        first = np.full(w * h, -1, np.int64)                  # index into self.sources of the first opaque hit
+        passed = np.zeros((len(self.sources), w * h), bool)   # dielectrics on the way
+        active = mi.Bool(True)
+        for _ in range(max_layers):
+            si = self.scene.ray_intersect(rays, active)
+            valid = np.array(si.is_valid() & active, bool)
+            through = np.zeros(w * h, bool)
+            for i, source in enumerate(self.sources):
+                hit = valid & np.array(si.shape == mi.ShapePtr(shapes[source.key]), bool)
+                if source.material.is_dielectric:
+                    passed[i] |= hit
+                    through |= hit
+                else:
+                    first[hit & (first < 0)] = i
+            if not through.any():
+                break
+            rays = si.spawn_ray(rays.d)
+            active = mi.Bool(through)
+        out = {"background": first < 0, "skin": np.zeros(w * h, bool)}
+        for i, source in enumerate(self.sources):
+            mask = (first == i) | passed[i]
+            out[source.path] = mask
+            if source.material.is_skin:
+                out["skin"] |= first == i
+            parts = source.path.split("/")
+            side = next((p[-1] for p in parts if p in ("Eye_L", "Eye_R")), None)
+            if side:
+                part = parts[-1].lower()
+                out.setdefault(f"eye_{side}", np.zeros(w * h, bool))
+                out[f"eye_{side}"] |= mask
+                if part in ("sclera", "iris", "pupil", "cornea"):
+                    key = f"{part}_{side}"
+                    out[key] = out.get(key, np.zeros(w * h, bool)) | (passed[i] if source.material.is_dielectric
+                                                                      else first == i)
+        return {k: v.reshape(h, w) for k, v in out.items()}
 
     def with_options(self, **changes) -> RenderOptions:
         return replace(self.options, **changes)

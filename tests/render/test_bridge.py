@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -42,6 +43,7 @@ def _png(rgb, size=16) -> bytes:
 @pytest.mark.parametrize("width, height, aperture, offset, rotate", [
     (64, 48, (36.0, 24.0), (0.0, 0.0), (0.0, 0.0, 0.0)),       # image narrower than the aperture
     (48, 64, (24.0, 24.0), (1.5, -2.0), (-6.0, 9.0, 4.0)),     # taller image, shifted lens, turned camera
+    (64, 32, (24.0, 24.0), (0.0, 0.0), (3.0, -4.0, 0.0)),      # wider image: the horizontal aperture grows
 ])
 def test_a_known_point_renders_where_the_camera_model_projects_it(width, height, aperture, offset, rotate):
     stage = scenes.new_stage()
@@ -128,6 +130,10 @@ def test_dome_light_constant_and_environment_map_orientation(tmp_path):
     stage = scenes.new_stage()
     scenes.add_camera(stage)
     UsdLux.DomeLight.Define(stage, "/Lights/Sky").CreateIntensityAttr(0.25)
+    assert np.allclose(render_stage(stage, RenderOptions(width=8, height=8, spp=2)), 0.25, rtol=1e-6)
+    stage = scenes.new_stage()
+    scenes.add_camera(stage)
+    UsdLux.DomeLight_1.Define(stage, "/Lights/Sky").CreateExposureAttr(-2.0)   # intensity 1 * 2**-2
     assert np.allclose(render_stage(stage, RenderOptions(width=8, height=8, spp=2)), 0.25, rtol=1e-6)
 
 
@@ -280,6 +286,13 @@ def test_texture_srgb_decoding_and_raw(tmp_path):
     decoded = bridge.load_texture(str(path), "sRGB")
     assert np.allclose(decoded[0, 0], colour.srgb_decode(np.array([128, 64, 255]) / 255.0), atol=1e-7)
     assert np.allclose(bridge.load_texture(str(path), "raw")[0, 0], np.array([128, 64, 255]) / 255.0, atol=1e-7)
+    deep = tmp_path / "t16.png"                       # 16-bit: the precision is kept
+    linear = np.full((4, 4, 3), [0.2, 0.40001, 0.6], np.float32)
+    deep.write_bytes(colour.encode_png(linear, bits=16))
+    codes = np.round(colour.srgb_encode(linear[0, 0].astype(np.float64)) * 65535) / 65535
+    assert np.allclose(bridge.load_texture(str(deep), "sRGB")[0, 0], colour.srgb_decode(codes), atol=1e-7)
+    exr = colour.write_exr(tmp_path / "t.exr", linear * 3)
+    assert np.allclose(bridge.load_texture(str(exr)), linear * 3)    # float files are linear
 
 
 # --------------------------------------------------------------------------- variant and bad input
@@ -297,6 +310,7 @@ def test_choose_variant_prefers_a_jit_variant_and_names_bad_requests():
     ({"width": -4}, "render width must be a positive integer, got -4"),
     ({"quality": "best"}, "render quality must be one of preview, photoreal, got 'best'"),
     ({"skin": "skin9"}, "unknown skin medium 'skin9'"),
+    ({"skin_boundary": "wax"}, "unknown skin boundary 'wax' \\(known: dielectric, index_matched\\)"),
 ])
 def test_bad_options(kwargs, message):
     with pytest.raises(RenderError, match=message):
@@ -343,32 +357,170 @@ def test_update_reads_the_animation_of_the_stage_it_is_given(toy_rig):
     assert np.allclose(positions, ours[source.split], atol=1e-4)
 
 
-def test_skin_medium_inverts_the_dipole_and_filters_the_texture():
+def test_skin_texture_filter_keeps_every_texel_albedo():
     from pipeline.render import skin
 
     alpha = np.array([0.5, 0.9, 0.99])
-    rd = skin.diffuse_reflectance(alpha, 1.4)
-    assert np.allclose(skin.albedo_for_reflectance(rd, 1.4), alpha, atol=1e-9)
+    for boundary in skin.BOUNDARIES:
+        reflectance = skin.slab_reflectance(alpha, boundary)
+        assert np.allclose(skin.albedo_for_reflectance(reflectance, boundary), alpha, atol=1e-9)
     texture = np.random.default_rng(0).uniform(0.1, 0.6, (16, 16, 3)).astype(np.float32)
     sigma_t, albedo, transmittance = skin.skin_parameters(texture)
     assert np.allclose(sigma_t, np.mean(np.array(skin.SKIN_MEDIA["jensen_skin1"].sigma_s_prime)
                                         + np.array(skin.SKIN_MEDIA["jensen_skin1"].sigma_a)))
     bright = np.percentile(texture.reshape(-1, 3), skin.TEXTURE_PERCENTILE, axis=0)
-    assert np.allclose(skin.diffuse_reflectance(albedo, skin.SKIN_IOR), bright, rtol=1e-6)
+    assert np.allclose(skin.slab_reflectance(albedo), bright, rtol=1e-6)
     assert transmittance.max() <= 1.0
-    # below the bright end every texel's t**2 R_d is its albedo (light crosses the boundary twice)
+    # below the bright end every texel's t**2 R is its albedo (light crosses the boundary twice)
     inside = (texture <= bright).all(-1)
-    assert np.allclose((transmittance ** 2 * skin.diffuse_reflectance(albedo, skin.SKIN_IOR))[inside],
-                       texture[inside], rtol=1e-5)
+    assert np.allclose((transmittance ** 2 * skin.slab_reflectance(albedo))[inside], texture[inside], rtol=1e-5)
 
 
-def test_photoreal_skin_is_a_medium_under_volpath_and_deterministic(toy_rig):
+@pytest.mark.parametrize("boundary", ["dielectric", "index_matched"])
+def test_a_photoreal_skin_slab_renders_to_its_texture_albedo(tmp_path, boundary):
+    """Colour validity of the SSS skin: a thick slab whose albedo texture is uniform (linear a)
+    renders, face-on under a dome of radiance 1, to a + the boundary's own reflection (the
+    calibration's first entry), within 3 % (1.5 % measured; sampling of the walks at 512 spp)."""
+    from pipeline.render import skin
+
+    a = np.array([0.45, 0.3, 0.2])
+    png = tmp_path / "albedo.png"
+    png.write_bytes(colour.encode_png(np.broadcast_to(a, (4, 4, 3)).astype(np.float32), bits=16))
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 400), focal=400, aperture=(10, 10))
+    UsdLux.DomeLight.Define(stage, "/Sky").CreateIntensityAttr(1.0)
+    material = scenes.add_material(stage, "/Looks/Skin", texture=png)
+    corners = np.array([[x, y, z] for z in (-200, 0) for y in (-1000, 1000) for x in (-1000, 1000)], float)
+    box = [[4, 5, 7], [4, 7, 6], [0, 2, 3], [0, 3, 1], [0, 1, 5], [0, 5, 4], [2, 6, 7], [2, 7, 3],
+           [0, 4, 6], [0, 6, 2], [1, 3, 7], [1, 7, 5]]
+    scenes.add_mesh(stage, "/Slab", corners, box, uv=np.full((8, 2), 0.5), material=material)
+    image = render_stage(stage, RenderOptions(width=8, height=8, spp=512, quality="photoreal",
+                                              skin_boundary=boundary))
+    expected = a + skin.SLAB_REFLECTANCE[boundary][0]
+    assert np.allclose(image.mean((0, 1)), expected, rtol=0.03), (image.mean((0, 1)), expected)
+
+
+@pytest.mark.parametrize("boundary, bsdf", [("dielectric", "RoughDielectric"), ("index_matched", "BlendBSDF")])
+def test_photoreal_skin_is_a_medium_under_volpath_and_deterministic(toy_rig, boundary, bsdf):
     stage = _rig_stage(toy_rig)
-    options = RenderOptions(width=16, height=16, spp=4, quality="photoreal")
+    options = RenderOptions(width=16, height=16, spp=4, quality="photoreal", skin_boundary=boundary)
     renderer = StageRenderer(stage, options, Usd.TimeCode(0))
     assert renderer.scene.integrator().class_name() == "VolumetricPathIntegrator"
     (shape,) = [s for s in renderer.scene.shapes() if s.id() == renderer.sources[0].key]
-    assert shape.bsdf().class_name() == "RoughDielectric" and shape.interior_medium() is not None
+    assert shape.bsdf().class_name() == bsdf and shape.interior_medium() is not None
     image = renderer.render()
     assert np.isfinite(image).all() and image.mean() > 0.01
     assert StageRenderer(stage, options, Usd.TimeCode(0)).render().tobytes() == image.tobytes()
+
+
+def test_labels_mark_skin_and_the_eye_parts_seen_through_the_cornea(tmp_path, toy_rig):
+    renderer = StageRenderer(_eye_stage(tmp_path), RenderOptions(width=24, height=24, spp=1))
+    labels = renderer.labels()
+    assert labels["iris_L"][12, 12] and labels["cornea_L"][12, 12] and not labels["sclera_L"][12, 12]
+    assert labels["sclera_L"].any() and labels["background"][0, 0]
+    assert (labels["eye_L"] == ~labels["background"]).all()
+    assert not (labels["iris_L"] & labels["sclera_L"]).any()
+    face = StageRenderer(_rig_stage(toy_rig), RenderOptions(width=16, height=16, spp=1)).labels()
+    assert face["skin"][8, 8] and (face["skin"] == face["/Face/Head"]).all() and face["background"][0, 0]
+
+
+def test_options_from_render_settings_and_its_camera():
+    from pxr import UsdRender
+
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, "/Cameras/Wide", translate=(0, 0, 300))
+    scenes.add_camera(stage, "/Cameras/Close", translate=(0, 0, 100))
+    settings = UsdRender.Settings.Define(stage, "/Render/Settings")
+    settings.CreateResolutionAttr(Gf.Vec2i(40, 30))
+    settings.CreateCameraRel().SetTargets([Sdf.Path("/Cameras/Close")])
+    options = bridge.options_from_settings(stage, spp=3)
+    assert (options.width, options.height, options.spp, options.camera) == (40, 30, 3, "/Cameras/Close")
+    model = bridge.camera_model(stage, None, 40, 30)                 # the settings' camera by default
+    assert model.camera_to_world[2, 3] == pytest.approx(100)
+
+
+def test_implicit_spheres_render_as_meshes_with_their_material():
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 300), focal=50, aperture=(36, 36))
+    glow = scenes.add_material(stage, "/Looks/Glow", diffuse=(0, 0, 0), emissive=(0.5, 0.25, 0.125))
+    ball = UsdGeom.Sphere.Define(stage, "/Ball")
+    ball.CreateRadiusAttr(60.0)
+    UsdShade.MaterialBindingAPI.Apply(ball.GetPrim()).Bind(glow)
+    renderer = StageRenderer(stage, RenderOptions(width=16, height=16, spp=2))
+    assert [s.path for s in renderer.sources] == ["/Ball"]
+    image = renderer.render()
+    assert np.allclose(image[8, 8], (0.5, 0.25, 0.125), rtol=1e-6) and (image[0, 0] == 0).all()
+    labels = renderer.labels()
+    # the disc's radius in pixels: 60 mm at 300 mm, tan = 60 / sqrt(300^2 - 60^2), over tan(fov/2) = 18/50
+    radius_px = 60 / math.sqrt(300 ** 2 - 60 ** 2) / (18 / 50) * 8
+    assert labels["/Ball"].sum() == pytest.approx(math.pi * radius_px ** 2, rel=0.15)
+
+
+def test_meshes_without_a_material_use_their_display_colour():
+    """Per-vertex displayColor (the model figures' per-vertex albedo) and a constant one."""
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 300), focal=50, aperture=(36, 36))
+    UsdLux.DomeLight.Define(stage, "/Sky").CreateIntensityAttr(1.0)
+    points, faces, _ = scenes.quad(216, 216)                       # just fills the view
+    mesh = scenes.add_mesh(stage, "/Wall", points, faces)
+    colours = np.array([[0.8, 0.1, 0.1], [0.1, 0.8, 0.1], [0.1, 0.8, 0.1], [0.8, 0.1, 0.1]], np.float32)
+    mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex).Set(Vt.Vec3fArray.FromNumpy(colours))
+    renderer = StageRenderer(stage, RenderOptions(width=16, height=16, spp=16))
+    assert renderer.sources[0].material.diffuse == bridge.VERTEX_COLOUR
+    image = renderer.render()
+    left, right = image[6:10, 1:4].mean((0, 1)), image[6:10, 12:15].mean((0, 1))
+    assert left[0] > 2 * left[1] and right[1] > 2 * right[0]       # red on the left (x < 0), green on the right
+    mesh.GetDisplayColorPrimvar().SetInterpolation(UsdGeom.Tokens.constant)
+    mesh.GetDisplayColorPrimvar().Set(Vt.Vec3fArray([Gf.Vec3f(0.1, 0.2, 0.7)]))
+    assert bridge.material_spec(mesh.GetPrim(), Usd.TimeCode.Default(), "").diffuse == pytest.approx((0.1, 0.2, 0.7))
+
+
+def test_texture_scale_and_bias_and_rigid_animation_through_update(tmp_path):
+    """UsdUVTexture scale / bias apply after decoding; a time-sampled xform moves a mesh on update."""
+    texture = tmp_path / "white.png"
+    texture.write_bytes(_png((255, 255, 255), size=4))
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 300), focal=50, aperture=(36, 36))
+    glow = scenes.add_material(stage, "/Looks/Lit", texture=texture)
+    shader = UsdShade.Shader(stage.GetPrimAtPath("/Looks/Lit/Texture"))
+    shader.CreateInput("scale", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(0.5, 0.25, 0.0, 1.0))
+    shader.CreateInput("bias", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(0.0, 0.0, 0.125, 0.0))
+    points, faces, uv = scenes.uv_sphere(20.0, 12, 24)
+    ball = scenes.add_mesh(stage, "/Ball", points, faces, uv, material=glow)
+    move = ball.AddTranslateOp(opSuffix="anim")
+    move.Set(Gf.Vec3d(-40, 0, 0), Usd.TimeCode(0))
+    move.Set(Gf.Vec3d(40, 0, 0), Usd.TimeCode(1))
+    (source,) = StageRenderer(stage, RenderOptions(width=8, height=8, spp=1), Usd.TimeCode(0)).sources
+    assert source.material.diffuse.scale == (0.5, 0.25, 0.0, 1.0)
+    texture_dict = bridge._colour_texture(__import__("mitsuba"), source.material.diffuse)
+    assert np.allclose(np.array(texture_dict["bitmap"])[0, 0], (0.5, 0.25, 0.125))
+    renderer = StageRenderer(stage, RenderOptions(width=32, height=32, spp=1), Usd.TimeCode(0))
+    cols = np.mgrid[0:32, 0:32][1] + 0.5
+    before = cols[renderer.labels()["/Ball"]].mean()
+    renderer.update(stage, Usd.TimeCode(1))
+    after = cols[renderer.labels()["/Ball"]].mean()
+    project = camera_projection(stage, None, 32, 32)
+    expected = project([[-40, 0, 0], [40, 0, 0]])[:, 0]
+    assert before == pytest.approx(expected[0], abs=0.5) and after == pytest.approx(expected[1], abs=0.5)
+
+
+def test_same_seed_same_bytes_in_another_process(toy_rig, tmp_path):
+    """Batch executors render in other processes: the image must not depend on the process."""
+    import subprocess
+    import sys
+
+    script = f"""
+import sys; sys.path.insert(0, {str(Path(__file__).resolve().parents[2])!r})
+import pipeline.usd, numpy as np
+from tests.render.test_bridge import _rig_stage
+from pipeline.render.bridge import StageRenderer, RenderOptions
+from pxr import Usd
+image = StageRenderer(_rig_stage({str(toy_rig)!r}), RenderOptions(width=24, height=24, spp=4, seed=9),
+                      Usd.TimeCode(2)).render()
+np.save({str(tmp_path / 'other.npy')!r}, image)
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    here = StageRenderer(_rig_stage(toy_rig), RenderOptions(width=24, height=24, spp=4, seed=9),
+                         Usd.TimeCode(2)).render()
+    assert np.load(tmp_path / "other.npy").tobytes() == here.tobytes()
