@@ -122,6 +122,10 @@ TEXTURE_PUPIL_FRACTION = 0.35
 #: Width of the darkened limbal ring at the edge of the procedural iris texture, in iris radii:
 #: the default limbus width (1 mm) over the iris radius (5.85 mm), rounded.
 LIMBAL_RING_FRACTION = 0.17
+#: The rotation centre may lie at most this share of the sclera radius from the sclera's centre
+#: (3 mm for the default eye; the default anatomy puts it 0.38 mm behind): measured centres of
+#: rotation lie near the eyeball's geometric centre (Fry & Hill 1962).
+ROTATION_CENTRE_OFFSET_LIMIT = 0.25
 #: Pupil disc: this far behind the iris plane (mm) and this much wider than the pupil (mm radius).
 PUPIL_DISC_DEPTH_MM = 0.1
 PUPIL_DISC_OVERLAP_MM = 0.5
@@ -196,10 +200,10 @@ class EyeAnatomy:
         if self.sclera_radius ** 2 - back ** 2 <= self.iris_radius ** 2 or back <= -self.sclera_radius:
             raise EyeError(f"chamber_back_mm {self.chamber_back_mm:g} puts the cornea's back face outside the "
                            "sclera")
-        if self.sclera_centre_z + self.sclera_radius >= self.apex_to_rotation_centre_mm:
-            raise EyeError("the cornea does not protrude from the sclera (sclera centre "
-                           f"{self.sclera_centre_z:.2f} mm + radius {self.sclera_radius:g} mm >= apex "
-                           f"{self.apex_to_rotation_centre_mm:g} mm)")
+        if abs(self.sclera_centre_z) > ROTATION_CENTRE_OFFSET_LIMIT * self.sclera_radius:
+            raise EyeError(f"apex_to_rotation_centre_mm {self.apex_to_rotation_centre_mm:g} puts the rotation centre "
+                           f"{-self.sclera_centre_z:+.2f} mm from the eyeball's centre (limit "
+                           f"{ROTATION_CENTRE_OFFSET_LIMIT * self.sclera_radius:.1f} mm)")
 
     # ---- derived profile (eye-local frame, mm; module docstring)
     @property
