@@ -323,7 +323,7 @@ def _clamp_angles(az: np.ndarray, el: np.ndarray, side: str, rules: GazeRules, w
     if warn and np.any(clamped):
         parts = []
         if np.any(np.abs(az) > h):
-            worst = float(az[np.argmax(np.abs(az))])
+            worst = float(np.ravel(az)[np.argmax(np.abs(np.ravel(az)))])
             parts.append(f"azimuth {worst:+.1f} deg beyond the horizontal limit +-{h:g} deg")
         if np.any(el > up):
             parts.append(f"elevation {float(np.max(el)):+.1f} deg beyond the upward limit +{up:g} deg")
