@@ -271,6 +271,36 @@ class EyeAnatomy:
         return replace(self, **{name: getattr(self, name) * f for name in lengths})
 
 
+@dataclass(frozen=True)
+class EntrancePupil:
+    """The pupil as seen from outside through the cornea (eye-local frame, mm): its centre on the
+    optical axis at ``z``, its ``diameter``, and ``magnification`` = apparent / real diameter."""
+
+    z: float
+    diameter: float
+    magnification: float
+
+
+def entrance_pupil(anatomy: EyeAnatomy | None = None) -> EntrancePupil:
+    """The image of the pupil formed by the cornea (paraxial, one refracting surface).
+
+    The model's cornea and aqueous are one medium of index ``n = cornea_ior`` behind the front
+    surface of radius ``R = cornea_radius_mm`` (module docstring), so the pupil (the iris's inner
+    edge, ``d = apex - z_pupil`` behind the apex) is imaged by that surface alone. Light leaving the
+    eye (toward +Z), with the surface's centre of curvature on the incoming side:
+    ``n / d + 1 / s' = (n - 1) / R``; ``s' < 0`` is a virtual image ``|s'|`` behind the apex, of
+    lateral magnification ``m = n |s'| / d``. Default eye: d = 2.641 mm -> 2.115 mm behind the apex
+    (z = 11.385 mm), m = 1.102 (the real eye's entrance pupil: ~3.05 mm behind the apex, ~1.13x,
+    Atchison & Smith 2000). This is what a camera on (or near) the optical axis sees as the pupil:
+    the analytic pupil centre to compare with a render is this point, not the real pupil's."""
+    a = EyeAnatomy() if anatomy is None else anatomy
+    n, r = a.cornea_ior, a.cornea_radius_mm
+    d = a.apex_to_rotation_centre_mm - (a.limbus_z + a.iris_cone_mm)
+    image = 1.0 / ((n - 1.0) / r - n / d)  # < 0: virtual, behind the apex
+    m = n * -image / d
+    return EntrancePupil(a.apex_to_rotation_centre_mm + image, m * a.pupil_diameter_mm, m)
+
+
 # ============================================================================ meshes
 
 @dataclass(frozen=True, eq=False)

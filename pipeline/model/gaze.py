@@ -61,6 +61,9 @@ from pipeline.model.eye import KAPPA_DEG, finite_fields
 from pipeline.model.facs import ExpressionError, frame_times, parse_au, parse_fps, parse_token, token_of
 
 SIDES = ("L", "R")
+#: Gaze angles this little beyond a limit (deg) are put on it without a warning or ``clamped``
+#: (a target built from angles at the limit reads back a few ulps beyond it).
+LIMIT_SLACK_DEG = 1e-9
 
 
 class GazeError(InputError):
@@ -106,6 +109,12 @@ def _axis_quat(axis: int, angle_rad: np.ndarray) -> np.ndarray:
     q[..., 0] = np.cos(angle_rad / 2)
     q[..., 1 + axis] = np.sin(angle_rad / 2)
     return q
+
+
+def to_head(points_local, centre, quaternion) -> np.ndarray:
+    """Eye-local points (..., 3) mm (e.g. the :func:`pipeline.model.eye.entrance_pupil` centre
+    ``(0, 0, z)``) into the head frame: ``centre + q p q^-1`` (the rig's translate-then-orient)."""
+    return np.asarray(centre, np.float64) + quat_rotate(quaternion, points_local)
 
 
 # ============================================================================ rules
@@ -318,16 +327,17 @@ def _checked_target(centre: np.ndarray, target: np.ndarray, side: str, rules: Ga
 def _clamp_angles(az: np.ndarray, el: np.ndarray, side: str, rules: GazeRules, warn: bool = True):
     """Gaze angles clamped to the rules' limits; (az, el, clamped bool array). Warns once per call."""
     h, up, down = rules.limits
+    slack = LIMIT_SLACK_DEG  # a direction built at the limit comes back a few ulps beyond it
+    clamped = (np.abs(az) > h + slack) | (el > up + slack) | (el < -down - slack)
     az_c, el_c = np.clip(az, -h, h), np.clip(el, -down, up)
-    clamped = (az_c != az) | (el_c != el)
     if warn and np.any(clamped):
         parts = []
-        if np.any(np.abs(az) > h):
+        if np.any(np.abs(az) > h + slack):
             worst = float(np.ravel(az)[np.argmax(np.abs(np.ravel(az)))])
             parts.append(f"azimuth {worst:+.1f} deg beyond the horizontal limit +-{h:g} deg")
-        if np.any(el > up):
+        if np.any(el > up + slack):
             parts.append(f"elevation {float(np.max(el)):+.1f} deg beyond the upward limit +{up:g} deg")
-        if np.any(el < -down):
+        if np.any(el < -down - slack):
             parts.append(f"elevation {float(np.min(el)):+.1f} deg beyond the downward limit -{down:g} deg")
         warnings.warn(f"eye {side}: gaze " + " and ".join(parts) + "; clamped to the limit", GazeWarning, stacklevel=3)
     return az_c, el_c, clamped

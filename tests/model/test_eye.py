@@ -11,7 +11,8 @@ from PIL import Image
 
 from pipeline.errors import InputError
 from pipeline.model.eye import (EYE_PARTS, IRIS_COLOURS, EyeAnatomy, EyeError, EyeWarning, IrisImageError,
-                                eye_meshes, load_iris_image, procedural_iris, pupil_from_luminance)
+                                entrance_pupil, eye_meshes, load_iris_image, procedural_iris,
+                                pupil_from_luminance)
 
 A = EyeAnatomy()
 
@@ -44,6 +45,16 @@ def test_profile_of_the_default_eye_written_out():
     assert A.sclera_centre_z == pytest.approx(zs) and zs == pytest.approx(0.3817, abs=1e-4)
     assert A.corneal_sag == pytest.approx(13.5 - zl)
     assert A.axial_length == pytest.approx(13.5 - (zs - 12.0))
+
+
+def test_entrance_pupil_single_surface_refraction_written_out():
+    n, r, d = 1.376, 7.8, A.corneal_sag  # pupil plane = limbus plane, 2.641 mm behind the apex
+    image = 1 / ((n - 1) / r - n / d)  # n/d + 1/s' = (n - 1)/R
+    ep = entrance_pupil(A)
+    assert image == pytest.approx(-2.1148, abs=1e-4)
+    assert ep.z == pytest.approx(13.5 + image) and ep.magnification == pytest.approx(n * -image / d)
+    assert ep.magnification == pytest.approx(1.102, abs=1e-3) and ep.diameter == pytest.approx(4.0 * ep.magnification)
+    assert A.limbus_z < ep.z < 13.5  # virtual, in front of the real pupil
 
 
 def test_scaled_scales_lengths_not_the_pupil_index_or_kappa():

@@ -13,7 +13,7 @@ from pipeline.model.facs import Samples
 from pipeline.model.gaze import (GazeError, GazeRules, GazeWarning, MainSequence, angles_of, combine_lids,
                                  cyclopean, eye_rotation, fixation_sequence, gaze, interpupillary_distance,
                                  lid_weights, quat_multiply, saccade_duration_ms, saccade_peak_velocity,
-                                 saccade_position, target_from_angles)
+                                 saccade_position, target_from_angles, to_head)
 
 #: Rotation centres of a typical adult (IPD 63 mm), head frame, mm: above and behind the origin.
 CENTRES = {"L": np.array([31.5, 32.0, -12.0]), "R": np.array([-31.5, 32.0, -12.0])}
@@ -172,6 +172,20 @@ def test_beyond_the_physiological_limits_gaze_is_clamped_with_a_warning(az, el, 
     if clamped_to[1] is not None:
         assert r.elevation_deg == pytest.approx(clamped_to[1])
     assert r.torsion_deg == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_target_built_at_the_limit_is_not_clamped(recwarn):
+    for az, el in ((45.0, 0.0), (-45.0, 35.0), (45.0, -50.0)):
+        r = eye_rotation(CENTRES["L"], CENTRES["L"] + 1e5 * np.array(target_from_angles(az, el, 1.0)), "L")
+        assert not r.clamped and (r.azimuth_deg, r.elevation_deg) == (pytest.approx(az), pytest.approx(el))
+    assert not [w for w in recwarn if issubclass(w.category, GazeWarning)]
+
+
+def test_to_head_places_eye_points_through_the_rig_transform():
+    target = target_from_angles(15.0, -10.0, 700.0, CENTRES)
+    r = eye_rotation(CENTRES["L"], target, "L", KAPPA_OFF)
+    pupil = to_head([0.0, 0.0, 11.385], CENTRES["L"], r.quaternion)
+    assert np.allclose(pupil, CENTRES["L"] + 11.385 * (target - CENTRES["L"]) / np.linalg.norm(target - CENTRES["L"]))
 
 
 def test_custom_limits_are_named_in_the_warning():
