@@ -58,7 +58,8 @@ import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.model.eye import KAPPA_DEG, finite_fields
-from pipeline.model.facs import ExpressionError, frame_times, parse_au, parse_fps, parse_token, token_of
+from pipeline.model.expression import au_sort_key
+from pipeline.model.facs import ExpressionError, Samples, frame_times, parse_au, parse_fps, parse_token, token_of
 
 SIDES = ("L", "R")
 #: Gaze angles this little beyond a limit (deg) are put on it without a warning or ``clamped``
@@ -637,11 +638,32 @@ class GazeSamples:
         d = {s: direction_from_angles(self.azimuth_deg[s], self.elevation_deg[s]) for s in SIDES}
         return _vergence(d["L"], d["R"])
 
-    def lid_samples(self):
-        """The lid weights as :class:`pipeline.model.facs.Samples` (to merge with AU time curves)."""
-        from pipeline.model.facs import Samples
-
+    def lid_samples(self) -> Samples:
+        """The lid weights as :class:`pipeline.model.facs.Samples`."""
         return Samples(self.fps, self.tokens, self.lid_weights)
+
+    def with_expression(self, expression: Samples | None = None, closing: Sequence[str] = CLOSING_AUS) -> Samples:
+        """The lid weights combined with an expression's AU time curves (e.g. blinks) into one
+        :class:`~pipeline.model.facs.Samples` for the rig's SkelAnimation, frame by frame with
+        :func:`combine_lids`; columns sorted by AU number, bilateral before sides.
+
+        Both must share the frame rate; when one is shorter it holds its last frame (the gaze its
+        last fixation, the expression its last weights)."""
+        if expression is None:
+            return self.lid_samples()
+        if expression.fps != self.fps:
+            raise GazeError(f"the expression is sampled at {expression.fps} fps, the gaze at {self.fps} fps")
+        n = max(len(self.times), len(expression.weights))
+
+        def held(weights: np.ndarray) -> np.ndarray:
+            pad = n - len(weights)
+            return np.concatenate([weights, np.repeat(weights[-1:], pad, axis=0)]) if pad else weights
+
+        lids, expr = held(self.lid_weights), held(np.asarray(expression.weights, np.float64))
+        out = combine_lids({t: lids[:, i] for i, t in enumerate(self.tokens)},
+                           {t: expr[:, i] for i, t in enumerate(expression.tokens)}, closing)
+        tokens = tuple(sorted(out, key=au_sort_key))
+        return Samples(self.fps, tokens, np.column_stack([np.broadcast_to(out[t], (n,)) for t in tokens]))
 
 
 def _fixations(fixations) -> tuple[np.ndarray, np.ndarray]:

@@ -346,6 +346,25 @@ def test_fixation_sequence_frames_holds_and_saccade_profile():
     assert isinstance(samples, Samples) and samples.tokens == s.tokens
 
 
+def test_gaze_lids_combine_with_an_expression_timeline():
+    from pipeline.model.facs import Envelope, Timeline
+
+    fix = [(0.0, target_from_angles(0.0, -30.0, 800.0, CENTRES))]
+    s = fixation_sequence(fix, 30, None, CENTRES, duration=1.0)
+    blink = Timeline.from_expression("AU45 + AU12:0.5", Envelope(0.2, 0.3, 0.35, 0.5)).sample(30, 1.5, ["AU45", "AU12"])
+    both = s.with_expression(blink)
+    assert both.tokens == ("AU12", "AU45", "AU63_L", "AU63_R", "AU64_L", "AU64_R")
+    assert len(both.weights) == len(blink.weights) == 46  # the gaze holds its last frame
+    col = {t: both.weights[:, i] for i, t in enumerate(both.tokens)}
+    gaze_lid = s.lid_weights[0, s.tokens.index("AU64_L")]
+    assert gaze_lid > 0.6
+    blink45 = blink.weights[:, blink.tokens.index("AU45")]
+    assert np.allclose(col["AU64_L"], gaze_lid * (1 - blink45)) and np.array_equal(col["AU45"], blink45)
+    assert col["AU64_L"][blink45 == 1.0].max() == 0.0  # closed exactly by the blink
+    with pytest.raises(GazeError, match=r"the expression is sampled at 25 fps, the gaze at 30 fps"):
+        s.with_expression(Samples(Fraction(25), ("AU45",), np.zeros((3, 1))))
+
+
 def test_fixation_sequence_default_duration_ends_after_the_last_saccade():
     fix = [(0.0, (0.0, 32.0, 1000.0)), (0.25, target_from_angles(-10.0, 5.0, 1000.0, CENTRES))]
     s = fixation_sequence(fix, 60, GazeRules(), CENTRES)
