@@ -495,7 +495,7 @@ def eye_meshes(anatomy: EyeAnatomy | None = None, segments: int = 64,
 #: not measured) and a second colour for the zone around the collarette (hazel irises are
 #: brown there and green outside).
 IRIS_COLOURS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
-    "brown": ((0.125, 0.052, 0.018), (0.20, 0.10, 0.035)),
+    "brown": ((0.085, 0.036, 0.013), (0.15, 0.075, 0.028)),
     "dark": ((0.045, 0.020, 0.010), (0.08, 0.035, 0.015)),
     "blue": ((0.16, 0.25, 0.36), (0.30, 0.32, 0.30)),
     "grey": ((0.22, 0.24, 0.25), (0.30, 0.29, 0.26)),
@@ -520,6 +520,25 @@ def _iris_colours(colour) -> tuple[np.ndarray, np.ndarray]:
     return rgb, np.clip(rgb * 1.5 + 0.02, 0, 1)
 
 
+def _periodic_noise(rng: np.random.Generator, samples: int, lo: int, hi: int, slope: float = 0.5) -> np.ndarray:
+    """(samples,) float64 periodic noise over one turn, zero mean, unit peak: random phases on the
+    harmonics lo ... hi with amplitudes f^-slope (an inverse FFT)."""
+    spectrum = np.zeros(samples // 2 + 1, complex)
+    f = np.arange(lo, min(hi, samples // 2) + 1)
+    spectrum[f] = f ** -slope * np.exp(2j * np.pi * rng.uniform(size=len(f))) * rng.uniform(0.5, 1.0, len(f))
+    out = np.fft.irfft(spectrum, samples)
+    return out / np.abs(out).max()
+
+
+def _lookup(table: np.ndarray, turns: np.ndarray) -> np.ndarray:
+    """Periodic linear interpolation of ``table`` (one turn) at ``turns`` (any real, 1 = a turn)."""
+    n = len(table)
+    x = np.mod(turns, 1.0) * n
+    i = np.floor(x).astype(np.int64)
+    f = x - i
+    return table[i % n] * (1 - f) + table[(i + 1) % n] * f
+
+
 def procedural_iris(size: int = 512, colour="brown", seed: int = 0,
                     pupil_fraction: float = TEXTURE_PUPIL_FRACTION,
                     limbal_ring: float = LIMBAL_RING_FRACTION) -> np.ndarray:
@@ -530,13 +549,15 @@ def procedural_iris(size: int = 512, colour="brown", seed: int = 0,
     pupil_fraction : the pupil radius in iris radii (black inside, a dark pupillary ruff at its rim).
     limbal_ring : width of the darkened outer ring, in iris radii (the limbus blend).
 
-    Structure, from the pupil outward (radius rho in iris radii): the pupillary ruff; the
-    pupillary zone, lighter, with fine radial fibres; the **collarette**, a wavy ridge at about
-    a third of the way to the limbus, in the second colour; the ciliary zone with coarser radial
-    fibres (radial streaks: smooth noise in the azimuth, stretched along the radius), Fuchs
-    **crypts** (dark radially elongated spots) near the collarette and faint contraction furrows
-    (concentric); the **limbal ring** darkening to the edge. Outside the disc the image repeats
-    the limbal colour (no black fringe under bilinear filtering).
+    Structure, with ``t`` running from 0 at the pupil to 1 at the limbus: the dark pupillary ruff;
+    the pupillary zone inside the **collarette**, a zigzag ridge at t ~ 0.3 (its radius wanders with
+    the azimuth), in the second colour; the ciliary zone outside it. **Radial fibres** (trabeculae):
+    eight layers of periodic angular noise (harmonics 20-400 of the azimuth, f^-0.5 spectrum) each
+    strongest in its own band of t (overlapping, so fibres fade in and out along the radius) and
+    each bent by a slow azimuthal wobble, so the streaks are long, radial and slightly curved.
+    Fuchs **crypts** (dark radially elongated spots) around the collarette, faint concentric
+    contraction furrows in the outer ciliary zone, and the **limbal ring** darkening to the edge.
+    Outside the disc the image repeats the limbal colour (no dark fringe under bilinear filtering).
     """
     if isinstance(size, bool) or not isinstance(size, int) or not 16 <= size <= 8192:
         raise EyeError(f"iris texture size {size!r} must be an integer in 16-8192")
@@ -549,54 +570,52 @@ def procedural_iris(size: int = 512, colour="brown", seed: int = 0,
     centres = (np.arange(size) + 0.5) / size * 2 - 1
     x, y = np.meshgrid(centres, -centres)  # row 0 at the top (+Y)
     rho = np.hypot(x, y)
-    phi = np.arctan2(y, x)
+    turns = np.arctan2(y, x) / (2 * np.pi)
     p = pupil_fraction
     t = np.clip((rho - p) / (1 - p), 0.0, 1.0)  # 0 at the pupil, 1 at the limbus
+    table = 2048
 
-    def angular_noise(terms: int, lo: int, hi: int, radial: float) -> np.ndarray:
-        """Sum of azimuthal harmonics whose phase drifts slowly with the radius (radial streaks)."""
-        out = np.zeros_like(rho)
-        freqs = rng.integers(lo, hi, terms)
-        phases = rng.uniform(0, 2 * np.pi, terms)
-        drift = rng.normal(0, radial, terms)
-        amps = rng.uniform(0.5, 1.0, terms) / np.sqrt(freqs)
-        for f, ph, d, am in zip(freqs, phases, drift, amps):
-            out += am * np.sin(f * phi + ph + d * t)
-        return out / np.abs(out).max()
-
-    fine = angular_noise(48, 60, 240, 1.5)
-    coarse = angular_noise(24, 12, 60, 3.0)
-    collarette_r = 0.33 + 0.03 * angular_noise(6, 5, 14, 0.0)
-    collar_w = np.exp(-((t - collarette_r) / 0.06) ** 2)
-    inner = t < collarette_r
-    shade = 1.0 + 0.35 * np.where(inner, fine, 0.6 * fine + 0.8 * coarse)
-    shade *= 1.0 + 0.18 * inner  # the pupillary zone is lighter
-    shade *= 1.0 - 0.12 * np.cos(2 * np.pi * 5 * t + 2 * coarse) * (t > collarette_r)  # contraction furrows
-    # Fuchs crypts: dark radially elongated blobs just outside the collarette
-    for _ in range(int(rng.integers(6, 14))):
-        cp, ct = rng.uniform(-np.pi, np.pi), rng.uniform(0.35, 0.7)
-        dphi = np.angle(np.exp(1j * (phi - cp)))
-        blob = np.exp(-((t - ct) / rng.uniform(0.04, 0.09)) ** 2 - (dphi / rng.uniform(0.04, 0.1)) ** 2)
-        shade *= 1.0 - 0.55 * blob
-    colour_map = base[None, None, :] * (1 - collar_w[..., None]) + collar[None, None, :] * collar_w[..., None]
-    if isinstance(colour, str) and colour.strip().lower() == "hazel":
-        colour_map = np.where(inner[..., None], collar * 0.9 + 0.1 * colour_map, colour_map)
-    image = colour_map * np.clip(shade, 0.05, None)[..., None]
-    # limbal ring (0 = none at the inner edge of the ring, 1 at the limbus), a dark grey-brown
+    # radial fibres: layers of angular noise, each in its own radial band, each slightly bent
+    layers = 8
+    fibres = np.zeros_like(rho)
+    total = np.zeros_like(rho)
+    for k in range(layers):
+        noise = _periodic_noise(rng, table, 20, 400)
+        wobble = rng.uniform(0.002, 0.008) * np.sin(2 * np.pi * (rng.uniform(0.5, 2.0) * t + rng.uniform()))
+        weight = np.exp(-((t - k / (layers - 1)) * (layers - 1) / 1.2) ** 2)
+        fibres += weight * _lookup(noise, turns + wobble)
+        total += weight
+    fibres /= total
+    # collarette: a zigzag ridge
+    collarette_t = 0.3 + 0.05 * _lookup(_periodic_noise(rng, table, 6, 24, slope=1.0), turns)
+    ridge = np.exp(-((t - collarette_t) / 0.045) ** 2)
+    inner = np.clip((collarette_t - t) / 0.03 + 0.5, 0.0, 1.0)  # 1 in the pupillary zone, soft edge
+    shade = 1.0 + 0.45 * fibres
+    shade *= 1.0 + 0.12 * inner + 0.25 * ridge
+    furrows = np.clip((t - 0.55) / 0.1, 0, 1) * (0.5 + 0.5 * _lookup(_periodic_noise(rng, table, 3, 12), turns))
+    shade *= 1.0 - 0.1 * furrows * np.cos(2 * np.pi * 7 * t) ** 8
+    # Fuchs crypts around the collarette
+    for _ in range(int(rng.integers(8, 16))):
+        cp, ct = rng.uniform(), rng.uniform(0.25, 0.6)
+        dphi = np.mod(turns - cp + 0.5, 1.0) - 0.5
+        blob = np.exp(-((t - ct) / rng.uniform(0.04, 0.08)) ** 2 - (dphi / rng.uniform(0.006, 0.015)) ** 2)
+        shade *= 1.0 - 0.6 * blob
+    mix = np.clip(0.85 * inner + 0.6 * ridge, 0.0, 1.0)[..., None]
+    if not (isinstance(colour, str) and colour.strip().lower() == "hazel"):
+        mix = mix * 0.5  # hazel: the pupillary zone fully in the second colour
+    image = (base * (1 - mix) + collar * mix) * np.clip(shade, 0.05, None)[..., None]
+    # limbal ring (0 inside it, 1 at the limbus), a dark grey-brown
     if limbal_ring > 0:
         ring = np.clip((rho - (1 - limbal_ring)) / limbal_ring, 0.0, 1.0)
-        ring = ring * ring * (3 - 2 * ring)
-        limbal = base * 0.35 + 0.01
-        image = image * (1 - 0.85 * ring[..., None]) + limbal * 0.85 * ring[..., None]
+        ring = (ring * ring * (3 - 2 * ring))[..., None]
+        image = image * (1 - 0.8 * ring) + (base * 0.3 + 0.008) * 0.8 * ring
     # pupillary ruff and pupil
-    ruff = np.exp(-((rho - p) / 0.02) ** 2)
-    image *= (1 - 0.6 * ruff)[..., None]
-    pupil = np.clip((p - rho) / 0.01 + 0.5, 0.0, 1.0)
-    image = image * (1 - pupil[..., None]) + 0.004 * pupil[..., None]
+    image *= (1 - 0.6 * np.exp(-((rho - p) / 0.02) ** 2))[..., None]
+    pupil = np.clip((p - rho) / 0.01 + 0.5, 0.0, 1.0)[..., None]
+    image = image * (1 - pupil) + 0.004 * pupil
     outside = rho > 1
     if outside.any():
-        edge = np.clip(image[(rho > 0.97) & (rho <= 1)].mean(axis=0), 0, 1)
-        image[outside] = edge
+        image[outside] = np.clip(image[(rho > 0.97) & (rho <= 1)].mean(axis=0), 0, 1)
     return np.clip(image, 0.0, 1.0).astype(np.float32)
 
 
