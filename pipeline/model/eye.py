@@ -146,8 +146,9 @@ class EyeAnatomy:
     pupil_diameter_mm : 4.0, within 2-8 mm (:data:`PUPIL_DIAMETER_LIMITS_MM`; set it from the
         adapting luminance with :func:`pupil_from_luminance`).
     apex_to_rotation_centre_mm : 13.5, the centre of rotation behind the corneal apex (the classical
-        value used in schematic eyes and gaze models; Fry & Hill 1962, Am. J. Optom. 39:581-595,
-        measured about 13-15 mm, varying with axial length).
+        figure of schematic eyes and gaze models, and the issue's; measured centres of rotation vary
+        between eyes and with axial length: Fry & Hill 1962, "The center of rotation of the eye",
+        Am. J. Optom. 39:581-595).
     kappa_deg : 5.0, angle between the visual and the optical axis, visual axis nasal
         (:data:`KAPPA_DEG`); the gaze code applies :attr:`pipeline.model.gaze.GazeRules.kappa_deg`.
     limbus_width_mm : 1.0, width of the limbal blend onto the sclera (the corneoscleral limbus is a

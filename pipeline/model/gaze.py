@@ -14,11 +14,12 @@ Conventions (stated once; every public function here follows them):
   the eye-local frame is the optical axis turned by **angle kappa** nasally in the eye's horizontal
   (x-z) plane, and by ``kappa_vertical_deg`` upward:
   ``v = (n sin(k_h) cos(k_v), sin(k_v), cos(k_h) cos(k_v))`` with ``n = -1`` for the left eye (nasal
-  is -X) and ``+1`` for the right. Physiologically the visual axis joins the fovea, the nodal points
-  and the fixated point; the rotation centre stands in for the nodal points here (they are ~7 mm
-  in front of it), which changes the direction to a target by at most ~0.4 deg at 1 m for a
-  20 deg offset and nothing for a target on the axis. The aim is exact: :func:`eye_rotation`
-  turns ``v`` onto the direction from the centre to the target, so the visual axis passes through
+  is -X) and ``+1`` for the right. Physiologically the visual axis joins the fixated point, the
+  nodal points and the fovea; the nodal points lie ~6.3 mm in front of the rotation centre on the
+  optical axis (Gullstrand's eye: ~7.2 mm behind the apex), so the true line of sight is parallel
+  to this one, offset by ~6.3 sin(kappa) = 0.55 mm: an aiming difference of 0.55 mm / distance
+  (0.03 deg at 1 m, 0.16 deg at 20 cm). :func:`eye_rotation` turns ``v`` onto the direction from
+  the centre to the target, so the visual axis as defined here passes through
   the target (to rounding). With ``kappa_deg = 0`` the visual axis is the optical axis.
 * **Primary position and Listing's law, stated for the visual axis**: the primary position is the
   orientation ``K`` in which the visual axis looks straight ahead, along the head's +Z: ``K`` is
@@ -139,7 +140,7 @@ class GazeRules:
     lid_down_gain, lid_up_gain : the upper lid's rotation per degree of downward / upward gaze
         (1.0: the lid follows downward gaze about 1:1; 0.6: less upward; e.g. Becker & Fuchs 1988,
         "Lid-eye coordination during vertical gaze changes in man and monkey", J. Neurophysiol.
-        59:1227-1240, lid and eye move together with similar amplitudes in downgaze).
+        60:1227-1252: the upper lid follows the eye with similar amplitudes in downgaze).
     lid_down_token, lid_up_token : the AU blend shapes that move the lids with gaze; per eye the
         sided tokens (``AU64_L``, ``AU64_R``) get the weights. Default AU64 / AU63 ("eyes down / up"):
         in ICT-FaceKit the ARKit eyeLookDown/Up shapes move the lids only (its eyeballs are
