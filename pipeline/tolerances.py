@@ -91,3 +91,7 @@ EXPRESSION_FRAME_TOLERANCE_DEG = 0.01
 #: beyond the resampled patches).
 FIT_MAX_RESIDUAL_MM = 1.0
 FIT_MIN_COVERAGE = 0.25
+#: Gaze (pipeline.model.gaze): gaze angles this little beyond a physiological limit (deg) are put
+#: on it without a warning or ``clamped`` (a target built from angles at the limit reads back a few
+#: ulps beyond it).
+GAZE_LIMIT_SLACK_DEG = 1e-9

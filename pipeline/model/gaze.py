@@ -61,11 +61,9 @@ from pipeline.errors import InputError
 from pipeline.model.eye import KAPPA_DEG, finite_fields
 from pipeline.model.expression import au_sort_key
 from pipeline.model.facs import ExpressionError, Samples, frame_times, parse_au, parse_fps, parse_token, token_of
+from pipeline.tolerances import GAZE_LIMIT_SLACK_DEG
 
 SIDES = ("L", "R")
-#: Gaze angles this little beyond a limit (deg) are put on it without a warning or ``clamped``
-#: (a target built from angles at the limit reads back a few ulps beyond it).
-LIMIT_SLACK_DEG = 1e-9
 
 
 class GazeError(InputError):
@@ -329,7 +327,7 @@ def _checked_target(centre: np.ndarray, target: np.ndarray, side: str, rules: Ga
 def _clamp_angles(az: np.ndarray, el: np.ndarray, side: str, rules: GazeRules, warn: bool = True):
     """Gaze angles clamped to the rules' limits; (az, el, clamped bool array). Warns once per call."""
     h, up, down = rules.limits
-    slack = LIMIT_SLACK_DEG  # a direction built at the limit comes back a few ulps beyond it
+    slack = GAZE_LIMIT_SLACK_DEG  # a direction built at the limit comes back a few ulps beyond it
     clamped = (np.abs(az) > h + slack) | (el > up + slack) | (el < -down - slack)
     az_c, el_c = np.clip(az, -h, h), np.clip(el, -down, up)
     if warn and np.any(clamped):

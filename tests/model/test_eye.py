@@ -200,6 +200,14 @@ def test_iris_cone_moves_the_pupil_margin_forward():
     assert (m.normals[:, 2] > 0.9).all() and (m.normals[:, 2] < 1).all()
 
 
+def test_meshes_are_deterministic():
+    a, b = eye_meshes(A, segments=32), eye_meshes(A, segments=32)
+    for name in EYE_PARTS:
+        for field in ("vertices", "faces", "normals", "uv", "limbus"):
+            x, y = getattr(a[name], field), getattr(b[name], field)
+            assert (x is None and y is None) or x.tobytes() == y.tobytes(), (name, field)
+
+
 def test_mesh_arguments_are_checked():
     with pytest.raises(EyeError, match=r"eye mesh segments 4 must be an integer >= 8"):
         eye_meshes(A, segments=4)
