@@ -400,8 +400,8 @@ def _cornea(a: EyeAnatomy, segments: int) -> EyeMesh:
 
     # front cap: apex, then rings at polar angles alpha k / rings (k = 1 ... rings, the last the limbus)
     t = alpha * np.arange(1, rings + 1) / rings
-    cap_n = np.stack([np.sin(t)[:, None] * c, np.sin(t)[:, None] * s, np.broadcast_to(np.cos(t)[:, None], (rings, segments))],
-                     axis=-1).reshape(-1, 3)
+    st, ct = np.sin(t)[:, None], np.broadcast_to(np.cos(t)[:, None], (rings, segments))
+    cap_n = np.stack([st * c, st * s, ct], axis=-1).reshape(-1, 3)
     cap_v = cap_n * rc + (0.0, 0.0, zc)
     cap_v[-segments:] = _limbus_ring(a, segments)
     parts_v += [np.array([[0.0, 0.0, a.apex_to_rotation_centre_mm]]), cap_v]
@@ -423,13 +423,15 @@ def _cornea(a: EyeAnatomy, segments: int) -> EyeMesh:
     # back face at zb, normal -Z: rings from r_L inward, then the centre
     back_rings = max(segments // 16, 2)
     radii = rl * (1 - np.arange(back_rings) / back_rings)
-    back_v = np.stack([radii[:, None] * c, radii[:, None] * s, np.full((back_rings, segments), zb)], axis=-1).reshape(-1, 3)
+    back_v = np.stack([radii[:, None] * c, radii[:, None] * s, np.full((back_rings, segments), zb)], axis=-1)
+    back_v = back_v.reshape(-1, 3)
     back_v[:segments] = bottom
     parts_v += [back_v, np.array([[0.0, 0.0, zb]])]
     parts_n += [np.tile((0.0, 0.0, -1.0), (back_rings * segments + 1, 1))]
     # rows run from the rim inward, facing -Z (the iris's rows run the same way, facing +Z: reversed)
-    parts_f += [_band_faces(back_rings, segments, start=base), _fan_faces(base + back_rings * segments, base + (back_rings - 1) * segments, segments,
-                                          False)]
+    centre = base + back_rings * segments
+    parts_f += [_band_faces(back_rings, segments, start=base),
+                _fan_faces(centre, centre - segments, segments, False)]
     return _mesh(np.vstack(parts_v), np.vstack(parts_f), None, np.vstack(parts_n))
 
 
@@ -510,7 +512,8 @@ def _iris_colours(colour) -> tuple[np.ndarray, np.ndarray]:
         try:
             base, collar = IRIS_COLOURS[colour.strip().lower()]
         except KeyError:
-            raise EyeError(f"unknown iris colour {colour!r} (known: {', '.join(IRIS_COLOURS)}, or linear r,g,b)") from None
+            raise EyeError(f"unknown iris colour {colour!r} (known: {', '.join(IRIS_COLOURS)}, "
+                           "or linear r,g,b)") from None
         return np.array(base), np.array(collar)
     try:
         rgb = np.asarray(colour, np.float64)

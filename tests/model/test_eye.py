@@ -69,7 +69,8 @@ def test_scaled_clamps_to_the_anthropometric_limits_with_a_warning():
         big = A.scaled(1.3)
     assert [str(w.message) for w in record] == [
         "eye scale 1.3 would make the sclera diameter 31.20 mm, above the anthropometric limit 27 mm; clamped to 1.125",
-        "eye scale 1.125 would make the iris diameter 13.16 mm, above the anthropometric limit 12.97 mm; clamped to 1.109"]
+        "eye scale 1.125 would make the iris diameter 13.16 mm, above the anthropometric limit 12.97 mm; "
+        "clamped to 1.109"]
     assert big.sclera_diameter_mm <= 27.0 + 1e-9 and big.iris_diameter_mm == pytest.approx(12.97)
     with pytest.warns(EyeWarning) as record:
         small = A.scaled(0.5)
@@ -86,7 +87,8 @@ def test_scaled_clamps_to_the_anthropometric_limits_with_a_warning():
     ({"iris_diameter_mm": 16.0}, r"iris radius 8 mm must be smaller than the cornea radius 7.8 mm"),
     ({"cornea_ior": 1.0}, r"cornea_ior 1 must be > 1"),
     ({"sclera_diameter_mm": -1.0}, r"sclera_diameter_mm = -1 must be > 0"),
-    ({"apex_to_rotation_centre_mm": 8.0}, r"apex_to_rotation_centre_mm 8 puts the rotation centre \+5.12 mm from the eyeball's centre \(limit 3.0 mm\)"),
+    ({"apex_to_rotation_centre_mm": 8.0},
+     r"apex_to_rotation_centre_mm 8 puts the rotation centre \+5.12 mm from the eyeball's centre \(limit 3.0 mm\)"),
 ])
 def test_bad_anatomy_is_refused_with_the_value(kwargs, message):
     with pytest.raises(EyeError, match=message):
@@ -150,7 +152,8 @@ def test_cornea_is_a_closed_outward_volume(meshes):
     cornea = meshes["cornea"]
     assert boundary_edges(cornea.faces, cornea.vertices) == []
     p = as64(cornea)
-    volume = np.einsum("ij,ij->i", p[cornea.faces[:, 0]], np.cross(p[cornea.faces[:, 1]], p[cornea.faces[:, 2]])).sum() / 6
+    a, b, c = (p[cornea.faces[:, i]] for i in range(3))
+    volume = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6
     h = A.corneal_sag
     analytic = math.pi * h * h * (3 * 7.8 - h) / 3 + math.pi * A.iris_radius ** 2 * A.chamber_back_mm
     assert volume == pytest.approx(analytic, rel=0.01)
@@ -188,7 +191,8 @@ def test_sclera_uv_and_limbus_blend(meshes):
     assert np.allclose(uv[:, 1], 1 - theta / np.pi, atol=1e-5)
     assert uv[:, 0].min() == 0.0 and uv[:, 0].max() == 1.0
     arc = 12.0 * (theta - theta.min())
-    assert np.allclose(sclera.limbus[arc < 1e-6], 0.0) and np.allclose(sclera.limbus[arc > A.limbus_width_mm + 1e-3], 1.0)
+    assert np.allclose(sclera.limbus[arc < 1e-6], 0.0)
+    assert np.allclose(sclera.limbus[arc > A.limbus_width_mm + 1e-3], 1.0)
     assert (np.diff(sclera.limbus[np.argsort(arc)]) >= -1e-6).all()
 
 

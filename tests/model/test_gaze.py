@@ -83,7 +83,8 @@ def test_kappa_on_the_optical_axis_is_turned_temporally():
     g = gaze(CENTRES, target_from_angles(0, 0, 1e6, CENTRES))
     for side, temporal in (("L", 1.0), ("R", -1.0)):
         optical = rotation_matrix(g.rotations[side].quaternion) @ [0.0, 0.0, 1.0]
-        assert math.degrees(math.atan2(optical[0], optical[2])) == pytest.approx(temporal * 5.0, abs=0.01)  # 0.002 deg convergence
+        azimuth = math.degrees(math.atan2(optical[0], optical[2]))
+        assert azimuth == pytest.approx(temporal * 5.0, abs=0.01)  # less the 0.002 deg convergence
 
 
 @pytest.mark.parametrize("distance", [200.0, 350.0, 500.0, 1000.0, 3000.0, 1e5])
@@ -210,7 +211,8 @@ def test_with_clamp_a_refused_target_is_moved_with_a_warning():
     rules = GazeRules(clamp=True)
     with pytest.warns(GazeWarning) as record:
         g = gaze(CENTRES, [0.0, 32.0, -100.0], rules)
-    assert "-88.0 mm in front of eye L's rotation centre (min_depth_mm 20); clamped to z = 8.0 mm" in str(record[0].message)
+    first = str(record[0].message)
+    assert "-88.0 mm in front of eye L's rotation centre (min_depth_mm 20); clamped to z = 8.0 mm" in first
     assert "37.3 mm from eye L's rotation centre (min_distance_mm 50); clamped to" in str(record[1].message)
     assert g.target[2] >= 8.0 - 1e-9
     for side in ("L", "R"):
