@@ -623,6 +623,14 @@ def procedural_iris(size: int = 512, colour="brown", seed: int = 0,
     return np.clip(image, 0.0, 1.0).astype(np.float32)
 
 
+#: The iris in FACSHuman's eyeball textures (``facshuman/eyes/diffuse_*.png``, 1024 x 1024 RGBA
+#: atlases): crop ``(cx, cy, r)`` pixels for :func:`load_iris_image`, measured on the five images
+#: (the pupil, luminance < 0.012, centred within 1-4 px of (725, 295); the luminance crosses 0.3,
+#: from iris to sclera, 108-112 px out); their pupil is 0.33-0.37 iris radii, close to
+#: :data:`TEXTURE_PUPIL_FRACTION`. Their limbus carries a painted shadow.
+FACSHUMAN_IRIS_CROP = (725.0, 295.0, 110.0)
+
+
 def load_iris_image(path: str | os.PathLike, crop: tuple[float, float, float] | None = None) -> np.ndarray:
     """An iris image file as ``(s, s, 3) float32`` linear RGB (sRGB decoded, IEC 61966-2-1).
 
@@ -631,7 +639,7 @@ def load_iris_image(path: str | os.PathLike, crop: tuple[float, float, float] | 
     pupil at the centre). ``crop = (cx, cy, r)``, pixels (x right, y down from the top-left corner),
     first cuts the square ``[cx - r, cx + r) x [cy - r, cy + r)`` out of a larger picture (e.g. the
     iris of an eyeball texture such as FACSHuman's ``eyes/diffuse_*.png``, which are whole-eyeball
-    atlases). Raises :class:`IrisImageError` naming the file: missing or unreadable, not RGB (grey,
+    atlases: :data:`FACSHUMAN_IRIS_CROP`). Raises :class:`IrisImageError` naming the file: missing or unreadable, not RGB (grey,
     CMYK, ...), not square, a crop outside the image.
     """
     path = Path(path)

@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from pipeline.errors import InputError
-from pipeline.model.eye import (EYE_PARTS, IRIS_COLOURS, EyeAnatomy, EyeError, EyeWarning, IrisImageError,
+from pipeline.model.eye import (EYE_PARTS, FACSHUMAN_IRIS_CROP, IRIS_COLOURS, EyeAnatomy, EyeError, EyeWarning, IrisImageError,
                                 entrance_pupil, eye_meshes, load_iris_image, procedural_iris,
                                 pupil_from_luminance)
 
@@ -267,8 +267,10 @@ def test_load_iris_image_decodes_srgb_and_drops_alpha(shared_data):
     c = raw[300, 700, :3] / 255.0
     expected = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)  # IEC 61966-2-1
     assert np.allclose(im[300, 700], expected, atol=1e-6)
-    crop = load_iris_image(path, crop=(720, 300, 112))
-    assert crop.shape == (224, 224, 3) and np.array_equal(crop[0, 0], im[300 - 112, 720 - 112])
+    crop = load_iris_image(path, crop=FACSHUMAN_IRIS_CROP)
+    assert crop.shape == (220, 220, 3) and np.array_equal(crop[0, 0], im[295 - 110, 725 - 110])
+    lum = crop.astype(np.float64) @ [0.2126, 0.7152, 0.0722]
+    assert lum[110, 110] < 0.01 and lum[110, 110 + 60] > 5 * lum[110, 110]  # the pupil at the centre, iris around
 
 
 def test_load_iris_image_errors_name_the_file(tmp_path, shared_data):
