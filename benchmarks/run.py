@@ -33,7 +33,7 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     "bake": ("bench_bake", [], ["--sizes", "256", "--repeat", "1"]),
     "fit": ("bench_fit", [], ["--count", "4", "--samples", "1", "--no-known"]),
     "ict_expressions": ("bench_ict_expressions", [], ["--n", "3", "--rigs", "1"]),
-    "gaze": ("bench_gaze", [], ["--repeat", "200", "--seconds", "2"]),
+    "gaze": ("bench_gaze", [], ["--repeat", "200", "--seconds", "2", "--fixations", "5"]),
 }
 
 
