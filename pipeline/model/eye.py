@@ -122,6 +122,10 @@ TEXTURE_PUPIL_FRACTION = 0.35
 #: Width of the darkened limbal ring at the edge of the procedural iris texture, in iris radii:
 #: the default limbus width (1 mm) over the iris radius (5.85 mm), rounded.
 LIMBAL_RING_FRACTION = 0.17
+#: The rotation centre may lie at most this share of the sclera radius from the sclera's centre
+#: (3 mm for the default eye; the default anatomy puts it 0.38 mm behind): measured centres of
+#: rotation lie near the eyeball's geometric centre (Fry & Hill 1962).
+ROTATION_CENTRE_OFFSET_LIMIT = 0.25
 #: Pupil disc: this far behind the iris plane (mm) and this much wider than the pupil (mm radius).
 PUPIL_DISC_DEPTH_MM = 0.1
 PUPIL_DISC_OVERLAP_MM = 0.5
@@ -142,8 +146,9 @@ class EyeAnatomy:
     pupil_diameter_mm : 4.0, within 2-8 mm (:data:`PUPIL_DIAMETER_LIMITS_MM`; set it from the
         adapting luminance with :func:`pupil_from_luminance`).
     apex_to_rotation_centre_mm : 13.5, the centre of rotation behind the corneal apex (the classical
-        value used in schematic eyes and gaze models; Fry & Hill 1962, Am. J. Optom. 39:581-595,
-        measured about 13-15 mm, varying with axial length).
+        figure of schematic eyes and gaze models, and the issue's; measured centres of rotation vary
+        between eyes and with axial length: Fry & Hill 1962, "The center of rotation of the eye",
+        Am. J. Optom. 39:581-595).
     kappa_deg : 5.0, angle between the visual and the optical axis, visual axis nasal
         (:data:`KAPPA_DEG`); the gaze code applies :attr:`pipeline.model.gaze.GazeRules.kappa_deg`.
     limbus_width_mm : 1.0, width of the limbal blend onto the sclera (the corneoscleral limbus is a
@@ -196,10 +201,10 @@ class EyeAnatomy:
         if self.sclera_radius ** 2 - back ** 2 <= self.iris_radius ** 2 or back <= -self.sclera_radius:
             raise EyeError(f"chamber_back_mm {self.chamber_back_mm:g} puts the cornea's back face outside the "
                            "sclera")
-        if self.sclera_centre_z + self.sclera_radius >= self.apex_to_rotation_centre_mm:
-            raise EyeError("the cornea does not protrude from the sclera (sclera centre "
-                           f"{self.sclera_centre_z:.2f} mm + radius {self.sclera_radius:g} mm >= apex "
-                           f"{self.apex_to_rotation_centre_mm:g} mm)")
+        if abs(self.sclera_centre_z) > ROTATION_CENTRE_OFFSET_LIMIT * self.sclera_radius:
+            raise EyeError(f"apex_to_rotation_centre_mm {self.apex_to_rotation_centre_mm:g} puts the rotation centre "
+                           f"{-self.sclera_centre_z:+.2f} mm from the eyeball's centre (limit "
+                           f"{ROTATION_CENTRE_OFFSET_LIMIT * self.sclera_radius:.1f} mm)")
 
     # ---- derived profile (eye-local frame, mm; module docstring)
     @property
@@ -265,6 +270,36 @@ class EyeAnatomy:
         lengths = ("sclera_diameter_mm", "cornea_radius_mm", "iris_diameter_mm", "apex_to_rotation_centre_mm",
                    "limbus_width_mm", "chamber_back_mm", "iris_cone_mm")
         return replace(self, **{name: getattr(self, name) * f for name in lengths})
+
+
+@dataclass(frozen=True)
+class EntrancePupil:
+    """The pupil as seen from outside through the cornea (eye-local frame, mm): its centre on the
+    optical axis at ``z``, its ``diameter``, and ``magnification`` = apparent / real diameter."""
+
+    z: float
+    diameter: float
+    magnification: float
+
+
+def entrance_pupil(anatomy: EyeAnatomy | None = None) -> EntrancePupil:
+    """The image of the pupil formed by the cornea (paraxial, one refracting surface).
+
+    The model's cornea and aqueous are one medium of index ``n = cornea_ior`` behind the front
+    surface of radius ``R = cornea_radius_mm`` (module docstring), so the pupil (the iris's inner
+    edge, ``d = apex - z_pupil`` behind the apex) is imaged by that surface alone. Light leaving the
+    eye (toward +Z), with the surface's centre of curvature on the incoming side:
+    ``n / d + 1 / s' = (n - 1) / R``; ``s' < 0`` is a virtual image ``|s'|`` behind the apex, of
+    lateral magnification ``m = n |s'| / d``. Default eye: d = 2.641 mm -> 2.115 mm behind the apex
+    (z = 11.385 mm), m = 1.102 (the real eye's entrance pupil: ~3.05 mm behind the apex, ~1.13x,
+    Atchison & Smith 2000). This is what a camera on (or near) the optical axis sees as the pupil:
+    the analytic pupil centre to compare with a render is this point, not the real pupil's."""
+    a = EyeAnatomy() if anatomy is None else anatomy
+    n, r = a.cornea_ior, a.cornea_radius_mm
+    d = a.apex_to_rotation_centre_mm - (a.limbus_z + a.iris_cone_mm)
+    image = 1.0 / ((n - 1.0) / r - n / d)  # < 0: virtual, behind the apex
+    m = n * -image / d
+    return EntrancePupil(a.apex_to_rotation_centre_mm + image, m * a.pupil_diameter_mm, m)
 
 
 # ============================================================================ meshes
@@ -365,8 +400,8 @@ def _cornea(a: EyeAnatomy, segments: int) -> EyeMesh:
 
     # front cap: apex, then rings at polar angles alpha k / rings (k = 1 ... rings, the last the limbus)
     t = alpha * np.arange(1, rings + 1) / rings
-    cap_n = np.stack([np.sin(t)[:, None] * c, np.sin(t)[:, None] * s, np.broadcast_to(np.cos(t)[:, None], (rings, segments))],
-                     axis=-1).reshape(-1, 3)
+    st, ct = np.sin(t)[:, None], np.broadcast_to(np.cos(t)[:, None], (rings, segments))
+    cap_n = np.stack([st * c, st * s, ct], axis=-1).reshape(-1, 3)
     cap_v = cap_n * rc + (0.0, 0.0, zc)
     cap_v[-segments:] = _limbus_ring(a, segments)
     parts_v += [np.array([[0.0, 0.0, a.apex_to_rotation_centre_mm]]), cap_v]
@@ -388,13 +423,15 @@ def _cornea(a: EyeAnatomy, segments: int) -> EyeMesh:
     # back face at zb, normal -Z: rings from r_L inward, then the centre
     back_rings = max(segments // 16, 2)
     radii = rl * (1 - np.arange(back_rings) / back_rings)
-    back_v = np.stack([radii[:, None] * c, radii[:, None] * s, np.full((back_rings, segments), zb)], axis=-1).reshape(-1, 3)
+    back_v = np.stack([radii[:, None] * c, radii[:, None] * s, np.full((back_rings, segments), zb)], axis=-1)
+    back_v = back_v.reshape(-1, 3)
     back_v[:segments] = bottom
     parts_v += [back_v, np.array([[0.0, 0.0, zb]])]
     parts_n += [np.tile((0.0, 0.0, -1.0), (back_rings * segments + 1, 1))]
     # rows run from the rim inward, facing -Z (the iris's rows run the same way, facing +Z: reversed)
-    parts_f += [_band_faces(back_rings, segments, start=base), _fan_faces(base + back_rings * segments, base + (back_rings - 1) * segments, segments,
-                                          False)]
+    centre = base + back_rings * segments
+    parts_f += [_band_faces(back_rings, segments, start=base),
+                _fan_faces(centre, centre - segments, segments, False)]
     return _mesh(np.vstack(parts_v), np.vstack(parts_f), None, np.vstack(parts_n))
 
 
@@ -461,7 +498,7 @@ def eye_meshes(anatomy: EyeAnatomy | None = None, segments: int = 64,
 #: not measured) and a second colour for the zone around the collarette (hazel irises are
 #: brown there and green outside).
 IRIS_COLOURS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
-    "brown": ((0.125, 0.052, 0.018), (0.20, 0.10, 0.035)),
+    "brown": ((0.085, 0.036, 0.013), (0.15, 0.075, 0.028)),
     "dark": ((0.045, 0.020, 0.010), (0.08, 0.035, 0.015)),
     "blue": ((0.16, 0.25, 0.36), (0.30, 0.32, 0.30)),
     "grey": ((0.22, 0.24, 0.25), (0.30, 0.29, 0.26)),
@@ -475,7 +512,8 @@ def _iris_colours(colour) -> tuple[np.ndarray, np.ndarray]:
         try:
             base, collar = IRIS_COLOURS[colour.strip().lower()]
         except KeyError:
-            raise EyeError(f"unknown iris colour {colour!r} (known: {', '.join(IRIS_COLOURS)}, or linear r,g,b)") from None
+            raise EyeError(f"unknown iris colour {colour!r} (known: {', '.join(IRIS_COLOURS)}, "
+                           "or linear r,g,b)") from None
         return np.array(base), np.array(collar)
     try:
         rgb = np.asarray(colour, np.float64)
@@ -484,6 +522,25 @@ def _iris_colours(colour) -> tuple[np.ndarray, np.ndarray]:
     if rgb is None or rgb.shape != (3,) or not np.isfinite(rgb).all() or (rgb < 0).any() or (rgb > 1).any():
         raise EyeError(f"iris colour {colour!r} is not a name ({', '.join(IRIS_COLOURS)}) or linear r,g,b in 0-1")
     return rgb, np.clip(rgb * 1.5 + 0.02, 0, 1)
+
+
+def _periodic_noise(rng: np.random.Generator, samples: int, lo: int, hi: int, slope: float = 0.5) -> np.ndarray:
+    """(samples,) float64 periodic noise over one turn, zero mean, unit peak: random phases on the
+    harmonics lo ... hi with amplitudes f^-slope (an inverse FFT)."""
+    spectrum = np.zeros(samples // 2 + 1, complex)
+    f = np.arange(lo, min(hi, samples // 2) + 1)
+    spectrum[f] = f ** -slope * np.exp(2j * np.pi * rng.uniform(size=len(f))) * rng.uniform(0.5, 1.0, len(f))
+    out = np.fft.irfft(spectrum, samples)
+    return out / np.abs(out).max()
+
+
+def _lookup(table: np.ndarray, turns: np.ndarray) -> np.ndarray:
+    """Periodic linear interpolation of ``table`` (one turn) at ``turns`` (any real, 1 = a turn)."""
+    n = len(table)
+    x = np.mod(turns, 1.0) * n
+    i = np.floor(x).astype(np.int64)
+    f = x - i
+    return table[i % n] * (1 - f) + table[(i + 1) % n] * f
 
 
 def procedural_iris(size: int = 512, colour="brown", seed: int = 0,
@@ -496,13 +553,15 @@ def procedural_iris(size: int = 512, colour="brown", seed: int = 0,
     pupil_fraction : the pupil radius in iris radii (black inside, a dark pupillary ruff at its rim).
     limbal_ring : width of the darkened outer ring, in iris radii (the limbus blend).
 
-    Structure, from the pupil outward (radius rho in iris radii): the pupillary ruff; the
-    pupillary zone, lighter, with fine radial fibres; the **collarette**, a wavy ridge at about
-    a third of the way to the limbus, in the second colour; the ciliary zone with coarser radial
-    fibres (radial streaks: smooth noise in the azimuth, stretched along the radius), Fuchs
-    **crypts** (dark radially elongated spots) near the collarette and faint contraction furrows
-    (concentric); the **limbal ring** darkening to the edge. Outside the disc the image repeats
-    the limbal colour (no black fringe under bilinear filtering).
+    Structure, with ``t`` running from 0 at the pupil to 1 at the limbus: the dark pupillary ruff;
+    the pupillary zone inside the **collarette**, a zigzag ridge at t ~ 0.3 (its radius wanders with
+    the azimuth), in the second colour; the ciliary zone outside it. **Radial fibres** (trabeculae):
+    eight layers of periodic angular noise (harmonics 20-400 of the azimuth, f^-0.5 spectrum) each
+    strongest in its own band of t (overlapping, so fibres fade in and out along the radius) and
+    each bent by a slow azimuthal wobble, so the streaks are long, radial and slightly curved.
+    Fuchs **crypts** (dark radially elongated spots) around the collarette, faint concentric
+    contraction furrows in the outer ciliary zone, and the **limbal ring** darkening to the edge.
+    Outside the disc the image repeats the limbal colour (no dark fringe under bilinear filtering).
     """
     if isinstance(size, bool) or not isinstance(size, int) or not 16 <= size <= 8192:
         raise EyeError(f"iris texture size {size!r} must be an integer in 16-8192")
@@ -515,55 +574,61 @@ def procedural_iris(size: int = 512, colour="brown", seed: int = 0,
     centres = (np.arange(size) + 0.5) / size * 2 - 1
     x, y = np.meshgrid(centres, -centres)  # row 0 at the top (+Y)
     rho = np.hypot(x, y)
-    phi = np.arctan2(y, x)
+    turns = np.arctan2(y, x) / (2 * np.pi)
     p = pupil_fraction
     t = np.clip((rho - p) / (1 - p), 0.0, 1.0)  # 0 at the pupil, 1 at the limbus
+    table = 2048
 
-    def angular_noise(terms: int, lo: int, hi: int, radial: float) -> np.ndarray:
-        """Sum of azimuthal harmonics whose phase drifts slowly with the radius (radial streaks)."""
-        out = np.zeros_like(rho)
-        freqs = rng.integers(lo, hi, terms)
-        phases = rng.uniform(0, 2 * np.pi, terms)
-        drift = rng.normal(0, radial, terms)
-        amps = rng.uniform(0.5, 1.0, terms) / np.sqrt(freqs)
-        for f, ph, d, am in zip(freqs, phases, drift, amps):
-            out += am * np.sin(f * phi + ph + d * t)
-        return out / np.abs(out).max()
-
-    fine = angular_noise(48, 60, 240, 1.5)
-    coarse = angular_noise(24, 12, 60, 3.0)
-    collarette_r = 0.33 + 0.03 * angular_noise(6, 5, 14, 0.0)
-    collar_w = np.exp(-((t - collarette_r) / 0.06) ** 2)
-    inner = t < collarette_r
-    shade = 1.0 + 0.35 * np.where(inner, fine, 0.6 * fine + 0.8 * coarse)
-    shade *= 1.0 + 0.18 * inner  # the pupillary zone is lighter
-    shade *= 1.0 - 0.12 * np.cos(2 * np.pi * 5 * t + 2 * coarse) * (t > collarette_r)  # contraction furrows
-    # Fuchs crypts: dark radially elongated blobs just outside the collarette
-    for _ in range(int(rng.integers(6, 14))):
-        cp, ct = rng.uniform(-np.pi, np.pi), rng.uniform(0.35, 0.7)
-        dphi = np.angle(np.exp(1j * (phi - cp)))
-        blob = np.exp(-((t - ct) / rng.uniform(0.04, 0.09)) ** 2 - (dphi / rng.uniform(0.04, 0.1)) ** 2)
-        shade *= 1.0 - 0.55 * blob
-    colour_map = base[None, None, :] * (1 - collar_w[..., None]) + collar[None, None, :] * collar_w[..., None]
-    if isinstance(colour, str) and colour.strip().lower() == "hazel":
-        colour_map = np.where(inner[..., None], collar * 0.9 + 0.1 * colour_map, colour_map)
-    image = colour_map * np.clip(shade, 0.05, None)[..., None]
-    # limbal ring (0 = none at the inner edge of the ring, 1 at the limbus), a dark grey-brown
+    # radial fibres: layers of angular noise, each in its own radial band, each slightly bent
+    layers = 8
+    fibres = np.zeros_like(rho)
+    total = np.zeros_like(rho)
+    for k in range(layers):
+        noise = _periodic_noise(rng, table, 20, 400)
+        wobble = rng.uniform(0.002, 0.008) * np.sin(2 * np.pi * (rng.uniform(0.5, 2.0) * t + rng.uniform()))
+        weight = np.exp(-((t - k / (layers - 1)) * (layers - 1) / 1.2) ** 2)
+        fibres += weight * _lookup(noise, turns + wobble)
+        total += weight
+    fibres /= total
+    # collarette: a zigzag ridge
+    collarette_t = 0.3 + 0.05 * _lookup(_periodic_noise(rng, table, 6, 24, slope=1.0), turns)
+    ridge = np.exp(-((t - collarette_t) / 0.045) ** 2)
+    inner = np.clip((collarette_t - t) / 0.03 + 0.5, 0.0, 1.0)  # 1 in the pupillary zone, soft edge
+    shade = 1.0 + 0.45 * fibres
+    shade *= 1.0 + 0.12 * inner + 0.25 * ridge
+    furrows = np.clip((t - 0.55) / 0.1, 0, 1) * (0.5 + 0.5 * _lookup(_periodic_noise(rng, table, 3, 12), turns))
+    shade *= 1.0 - 0.1 * furrows * np.cos(2 * np.pi * 7 * t) ** 8
+    # Fuchs crypts around the collarette
+    for _ in range(int(rng.integers(8, 16))):
+        cp, ct = rng.uniform(), rng.uniform(0.25, 0.6)
+        dphi = np.mod(turns - cp + 0.5, 1.0) - 0.5
+        blob = np.exp(-((t - ct) / rng.uniform(0.04, 0.08)) ** 2 - (dphi / rng.uniform(0.006, 0.015)) ** 2)
+        shade *= 1.0 - 0.6 * blob
+    mix = np.clip(0.85 * inner + 0.6 * ridge, 0.0, 1.0)[..., None]
+    if not (isinstance(colour, str) and colour.strip().lower() == "hazel"):
+        mix = mix * 0.5  # hazel: the pupillary zone fully in the second colour
+    image = (base * (1 - mix) + collar * mix) * np.clip(shade, 0.05, None)[..., None]
+    # limbal ring (0 inside it, 1 at the limbus), a dark grey-brown
     if limbal_ring > 0:
         ring = np.clip((rho - (1 - limbal_ring)) / limbal_ring, 0.0, 1.0)
-        ring = ring * ring * (3 - 2 * ring)
-        limbal = base * 0.35 + 0.01
-        image = image * (1 - 0.85 * ring[..., None]) + limbal * 0.85 * ring[..., None]
+        ring = (ring * ring * (3 - 2 * ring))[..., None]
+        image = image * (1 - 0.8 * ring) + (base * 0.3 + 0.008) * 0.8 * ring
     # pupillary ruff and pupil
-    ruff = np.exp(-((rho - p) / 0.02) ** 2)
-    image *= (1 - 0.6 * ruff)[..., None]
-    pupil = np.clip((p - rho) / 0.01 + 0.5, 0.0, 1.0)
-    image = image * (1 - pupil[..., None]) + 0.004 * pupil[..., None]
+    image *= (1 - 0.6 * np.exp(-((rho - p) / 0.02) ** 2))[..., None]
+    pupil = np.clip((p - rho) / 0.01 + 0.5, 0.0, 1.0)[..., None]
+    image = image * (1 - pupil) + 0.004 * pupil
     outside = rho > 1
     if outside.any():
-        edge = np.clip(image[(rho > 0.97) & (rho <= 1)].mean(axis=0), 0, 1)
-        image[outside] = edge
+        image[outside] = np.clip(image[(rho > 0.97) & (rho <= 1)].mean(axis=0), 0, 1)
     return np.clip(image, 0.0, 1.0).astype(np.float32)
+
+
+#: The iris in FACSHuman's eyeball textures (``facshuman/eyes/diffuse_*.png``, 1024 x 1024 RGBA
+#: atlases): crop ``(cx, cy, r)`` pixels for :func:`load_iris_image`, measured on the five images
+#: (the pupil, luminance < 0.012, centred within 1-4 px of (725, 295); the luminance crosses 0.3,
+#: from iris to sclera, 108-112 px out); their pupil is 0.33-0.37 iris radii, close to
+#: :data:`TEXTURE_PUPIL_FRACTION`. Their limbus carries a painted shadow.
+FACSHUMAN_IRIS_CROP = (725.0, 295.0, 110.0)
 
 
 def load_iris_image(path: str | os.PathLike, crop: tuple[float, float, float] | None = None) -> np.ndarray:
@@ -574,7 +639,7 @@ def load_iris_image(path: str | os.PathLike, crop: tuple[float, float, float] | 
     pupil at the centre). ``crop = (cx, cy, r)``, pixels (x right, y down from the top-left corner),
     first cuts the square ``[cx - r, cx + r) x [cy - r, cy + r)`` out of a larger picture (e.g. the
     iris of an eyeball texture such as FACSHuman's ``eyes/diffuse_*.png``, which are whole-eyeball
-    atlases). Raises :class:`IrisImageError` naming the file: missing or unreadable, not RGB (grey,
+    atlases: :data:`FACSHUMAN_IRIS_CROP`). Raises :class:`IrisImageError` naming the file: missing or unreadable, not RGB (grey,
     CMYK, ...), not square, a crop outside the image.
     """
     path = Path(path)
