@@ -48,8 +48,19 @@ def project(tmp_path_factory):
     return project
 
 
-def _config():
-    return rig.Config(texture_size=SIZE)
+def _config(eyes: bool = True):
+    return rig.Config(texture_size=SIZE, eyes=eyes)
+
+
+def _rig_ids(ids: np.ndarray) -> np.ndarray:
+    """Generic-model vertex ids -> the ids in a rig with eyes (the eyeball helpers removed)."""
+    from pipeline.assets.expression import load_expression_model
+
+    keep = ~load_expression_model(None).regions["eyes"]
+    new_id = np.cumsum(keep) - 1
+    ids = np.asarray(ids)
+    assert keep[ids].all()
+    return new_id[ids]
 
 
 def test_the_rig_of_a_face_lies_on_it_and_validates(project):
@@ -65,7 +76,8 @@ def test_the_rig_of_a_face_lies_on_it_and_validates(project):
     assert head.shape_coefficients.size > 0 and np.abs(head.shape_coefficients).max() < 1e-3   # the mean face
     average = read_face_layer(project.face_layer("avg"))
     region = c.inside[c.face_region[c.inside]]
-    distance = distance_to_surface(head.vertices[region].astype(np.float64), average.points, average.layout.faces)
+    distance = distance_to_surface(head.vertices[_rig_ids(region)].astype(np.float64), average.points,
+                                   average.layout.faces)
     print(f"\nrig of the average face: {report.seconds:.1f} s, seam {details['seam_percent']:.2f} %, neutral "
           f"{distance.mean():.3f} mm mean / {distance.max():.3f} mm max from the face over {len(region)} vertices")
     assert distance.mean() <= VALIDITY_MM
@@ -84,7 +96,7 @@ def test_the_sample_face_keeps_its_generic_au12(project):
     from pipeline.assets.expression import load_expression_model
 
     c = read_fit_layer(project.fit_layer)
-    rig.run(project, c.sample, _config())           # a subject id: its resample.usdc
+    rig.run(project, c.sample, _config(eyes=False))  # a subject id: its resample.usdc
     head = read_rig_layer(project.rig_layer(c.sample)).head
     np.testing.assert_allclose(head.vertices, c.head, atol=1e-3)
     generic = load_expression_model(None)
@@ -100,8 +112,8 @@ def test_a_narrower_face_smiles_narrower(project):
 
     generic = load_expression_model(None)
     left, right = generic.landmark_ids["mouth_corner_l"], generic.landmark_ids["mouth_corner_r"]
-    rig.run(project, "avg", _config())
-    rig.run(project, "narrow", _config())
+    rig.run(project, "avg", _config(eyes=False))
+    rig.run(project, "narrow", _config(eyes=False))
     wide, narrow = (read_rig_layer(project.rig_layer(n)).head for n in ("avg", "narrow"))
 
     def width(h):
@@ -115,6 +127,28 @@ def test_a_narrower_face_smiles_narrower(project):
     print(f"\nnarrow / average: mouth width x{ratio_width:.3f}, AU12 mouth-corner pull (x) x{ratio_pull:.3f}")
     assert ratio_width < 0.9
     assert ratio_pull == pytest.approx(ratio_width, abs=0.08)
+
+
+def test_the_rig_has_eyes_looking_1_m_ahead(project):
+    """Issue 9 items 2-3 and 7: the helpers are gone, the eyes sit in the sockets with an IPD that
+    follows the face, the lids clear them, and both visual axes go through the point 1 m ahead."""
+    from pipeline.usd.gaze_layer import read_gaze
+
+    report = rig.run(project, "narrow", _config(), force=True)
+    path = project.rig_layer("narrow")
+    d = report.details[str(path)]
+    assert validation_errors(path) == []
+    assert d["vertices"] == 4286
+    assert d["min_clearance_mm"] >= 0.2 - 1e-6
+    poses = read_gaze(path, 0)
+    ipd = float(np.linalg.norm(poses["L"].centre - poses["R"].centre))
+    assert ipd == pytest.approx(d["ipd_mm"], abs=1e-4)
+    print(f"\nnarrow face's eyes: IPD {ipd:.2f} mm, scale {d['eye_scale']}, asked {d['eye_scale_requested']}, "
+          f"clearance {d['min_clearance_mm']:.3f} mm after pushes up to {d['max_lid_push_mm']:.2f} mm, "
+          f"{d['eye_seconds']:.1f} s")
+    target = 0.5 * (poses["L"].centre + poses["R"].centre) + [0.0, 0.0, 1000.0]
+    for pose in poses.values():
+        assert float(np.linalg.norm(np.cross(target - pose.centre, pose.visual_axis))) < 0.1
 
 
 def test_bad_input_gives_one_line(project, tmp_path, capsys):
@@ -150,7 +184,7 @@ def test_the_lips_do_not_pass_through_each_other_when_the_mouth_opens(project):
     from pipeline.assets.expression import load_expression_model
     from pipeline.geometry.mesh import self_intersections
 
-    rig.run(project, "avg", _config())
+    rig.run(project, "avg", _config(eyes=False))
     head = read_rig_layer(project.rig_layer("avg")).head
     ids = load_expression_model(None).landmark_ids
     corners = head.vertices[[ids["mouth_corner_r"], ids["mouth_corner_l"]]].astype(np.float64)
