@@ -305,6 +305,15 @@ def author_gaze(stage_or_path: Usd.Stage | str | os.PathLike, *, target: Sequenc
     rules : :class:`pipeline.model.gaze.GazeRules` (kappa, Listing, limits, lid coupling, clamp)
     rig : the rig's prim path when the stage holds several (default: the one set of eyes)
 
+    Gaze variants (the stimulus layer): select the variant, then author inside its edit context::
+
+        variants.SetVariantSelection("down")
+        with variants.GetVariantEditContext():
+            author_gaze(stage, angles=(0, -25, 600), times=[0])
+
+    (the lids are combined with the *composed* animation weights, so the selection must be the
+    variant being authored).
+
     Returns :class:`GazeAuthored`. GazeLayerError / GazeError (InputError, one line naming the
     file) for a bad request: no eyes, no camera, two kinds of target, a target behind the eyes.
     Nothing is written on error (a path is saved only after everything was computed).

@@ -304,3 +304,35 @@ def test_cli_bad_sequence_files(rig_file, tmp_path, text, suffix, message, capsy
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err, err
     assert rig_file.read_bytes() == before
+
+
+def test_gaze_variants_in_a_stimulus_stage(rig_master):
+    """What the design layer does: gaze variants authored in variant edit contexts of a stage that
+    references the rig; each selection composes its own orientations and lids; UsdSkel still
+    skins the head."""
+    stage = Usd.Stage.CreateInMemory()
+    face = stage.DefinePrim("/Stimulus/Face")
+    face.GetReferences().AddReference(str(rig_master))
+    variants = face.GetVariantSets().AddVariantSet("gaze")
+    asked = {"ahead": (0.0, 0.0, 1000.0), "down": (0.0, -25.0, 600.0), "left": (30.0, 0.0, 800.0)}
+    for name, angles in asked.items():
+        variants.AddVariant(name)
+        variants.SetVariantSelection(name)
+        with variants.GetVariantEditContext():
+            gl.author_gaze(stage, angles=angles, times=[0])
+    anim = UsdSkel.Animation(stage.GetPrimAtPath("/Stimulus/Face/Skeleton/Animation"))
+    tokens = [str(t) for t in anim.GetBlendShapesAttr().Get()]
+    for name, (az, el, _) in asked.items():
+        variants.SetVariantSelection(name)
+        poses = gl.read_gaze(stage, 0)
+        for pose in poses.values():
+            assert _miss(pose, pose.target) < AXIS_TOLERANCE_MM
+            assert pose.elevation_deg == pytest.approx(el, abs=0.1)
+        weights = dict(zip(tokens, anim.GetBlendShapeWeightsAttr().Get(0)))
+        assert (weights["AU64_L"] > 0.5) == (name == "down")
+    root = UsdSkel.Root(stage.GetPrimAtPath("/Stimulus/Face"))
+    cache = UsdSkel.Cache()
+    assert cache.Populate(root, Usd.TraverseInstanceProxies())
+    targets = [str(t.GetPrim().GetPath()) for b in cache.ComputeSkelBindings(root, Usd.TraverseInstanceProxies())
+               for t in b.GetSkinningTargets()]
+    assert targets == ["/Stimulus/Face/Head"]
