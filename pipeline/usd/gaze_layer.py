@@ -18,7 +18,7 @@ Layout (inside a rig, :mod:`pipeline.usd.rig_layer`; prim names are stable)::
     /Rig/Looks/Iris_L, Iris_R  UsdPreviewSurface, diffuseColor <- UsdUVTexture
                                @./textures/<layer stem>_iris_L.png@ (sRGB, written beside the layer)
     /Rig/Looks/Pupil           UsdPreviewSurface, near-black diffuse, roughness 0.5
-    /Rig/Looks/Cornea          UsdPreviewSurface: opacity 0, ior = the anatomy's (1.376),
+    /Rig/Looks/Cornea          (both eyes) UsdPreviewSurface: opacity 0, ior = the anatomy's (1.376),
                                roughness 0, useSpecularWorkflow 0 (a clear dielectric)
 
 **Frames.** The *head frame* is the local frame of the Eyes prim (= the rig's frame: /Rig/Eyes
@@ -142,6 +142,12 @@ def define_eyes(stage: Usd.Stage, root: Sdf.Path, looks: Sdf.Path, eyes, iris_as
         "diffuseColor": (t.Color3f, Gf.Vec3f(*SCLERA_COLOUR)), "roughness": (t.Float, SCLERA_ROUGHNESS)})
     pupil, _ = preview_material(stage, looks.AppendChild("Pupil"), {
         "diffuseColor": (t.Color3f, Gf.Vec3f(*PUPIL_COLOUR)), "roughness": (t.Float, 0.5)})
+    iors = {float(eyes.anatomy[s].cornea_ior) for s in SIDES}
+    if len(iors) != 1:
+        raise GazeLayerError(f"the two corneas have different refractive indices {sorted(iors)} (one Cornea material)")
+    cornea, _ = preview_material(stage, looks.AppendChild("Cornea"), {
+        "opacity": (t.Float, 0.0), "ior": (t.Float, iors.pop()), "roughness": (t.Float, CORNEA_ROUGHNESS),
+        "useSpecularWorkflow": (t.Int, 0), "diffuseColor": (t.Color3f, Gf.Vec3f(0.0, 0.0, 0.0))})
     for side in SIDES:
         anatomy = eyes.anatomy[side]
         eye = UsdGeom.Xform.Define(stage, group.GetPath().AppendChild(EYE_PRIMS[side]))
@@ -157,10 +163,6 @@ def define_eyes(stage: Usd.Stage, root: Sdf.Path, looks: Sdf.Path, eyes, iris_as
                             ("apexToRotationCentre", anatomy.apex_to_rotation_centre_mm),
                             ("scale", eyes.scale_applied[side]), ("scaleRequested", eyes.scale_requested[side])):
             set_uniform(prim, _EYE_NS + name, t.Double, float(value))
-        cornea, _ = preview_material(stage, looks.AppendChild(f"Cornea_{side}"), {
-            "opacity": (t.Float, 0.0), "ior": (t.Float, float(anatomy.cornea_ior)),
-            "roughness": (t.Float, CORNEA_ROUGHNESS), "useSpecularWorkflow": (t.Int, 0),
-            "diffuseColor": (t.Color3f, Gf.Vec3f(0.0, 0.0, 0.0))})
         iris_path = looks.AppendChild(f"Iris_{side}")
         iris, surface = preview_material(stage, iris_path, {"roughness": (t.Float, 0.4)})
         connect_texture(stage, surface, iris_path.AppendChild("Texture"), iris_path.AppendChild("StReader"),

@@ -87,6 +87,7 @@ def test_layout_materials_and_validation(rig_master, rig_with_eyes):
         for part in ("Sclera", "Iris", "Pupil", "Cornea"):
             assert stage.GetPrimAtPath(f"/Rig/Eyes/Eye_{side}/{part}").IsA(UsdGeom.Mesh)
         cornea, _ = UsdShade.MaterialBindingAPI(stage.GetPrimAtPath(f"/Rig/Eyes/Eye_{side}/Cornea")).ComputeBoundMaterial()
+        assert cornea.GetPath() == Sdf.Path("/Rig/Looks/Cornea")
         surface = UsdShade.Shader(cornea.GetPrim().GetChild("PreviewSurface"))
         assert surface.GetInput("opacity").Get() == 0.0
         assert surface.GetInput("ior").Get() == pytest.approx(1.376)
