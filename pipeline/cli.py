@@ -270,7 +270,8 @@ def _eye_summary(d: dict) -> str:
     if "ipd_mm" not in d:
         return ""
     return (f"; eyes: IPD {d['ipd_mm']:.1f} mm, scale {d['eye_scale']['L']:.3f}/{d['eye_scale']['R']:.3f}, lid "
-            f"clearance >= {d['min_clearance_mm']:.2f} mm (lids pushed up to {d['max_lid_push_mm']:.2f} mm)")
+            f"clearance >= {d['min_clearance_mm']:.2f} mm (lids pushed up to {d['max_lid_push_mm']:.2f} mm, AU offsets "
+            f"changed up to {d['max_offset_change_mm']:.2f} mm)")
 
 
 def cmd_rig(args) -> int:

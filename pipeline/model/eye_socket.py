@@ -27,15 +27,24 @@ helpers are removed and from its eye landmarks:
 * the interpupillary distance (between the rotation centres, which is the IPD at far fixation)
   follows the face.
 
-**Eye openings** (:func:`conform_lids`): the hm08 lids tuck their inner edge *into* the helper
+**Eye openings** (:func:`fit_rig_eyes`): the hm08 lids tuck their inner edge *into* the helper
 sphere (the lid wraps round into the socket lining), so an anatomical eyeball intersects that
-inner edge. Every head vertex near the eye that, in any checked pose (gaze rotation x lid AU
-weights), lies closer to the rotation centre than the eyeball surface in its direction plus
-``clearance`` is pushed radially outward (from the rotation centre) in the *neutral* head by its
-worst deficit; the push is spread over the one-ring ``spread`` times (never shrinking below
-what a vertex itself needs), and the check is repeated until every pose clears (at most
-``max_rounds``). Pushing the neutral moves every pose by the same vector, so AU offsets stay as
-they are. The inner lid surface then lies against the eyeball: the lid margins sit on it.
+inner edge. The checked poses are every gaze on a grid over the supported range (lids following
+gaze, :func:`gaze_poses`) times the lid AU weight sets :data:`LID_WEIGHT_SETS` (with and without
+AU5, AU7, AU43, AU45, blinks at several weights). Two steps:
+
+1. :func:`conform_lids`, on the *rest* poses (gaze only, its lid-coupling tokens included): every
+   head vertex near an eye that comes closer to the rotation centre than the eyeball surface in
+   its direction plus ``clearance`` is pushed radially outward in the *neutral* head by its worst
+   deficit (edge midpoints push both ends; spread over the one-ring, never shrinking below what a
+   vertex needs itself); repeated until every rest pose clears. The inner lid surface then lies
+   against the eyeball: the lid margins sit on it.
+2. :func:`correct_offsets`, on all poses: where an expression pose still touches, the AU with the
+   largest weight in it gets its offset at that vertex moved outward by ``deficit / weight``
+   (bilateral and sided tokens together). Linear blend shapes move each lid vertex on a straight
+   line, a chord that cuts the cornea's bulge in mid-blink; correcting the offset closes the lid
+   further out instead of bulging the open lid (a neutral push for a mid-blink deficit made
+   spikes on the demo's fitted faces: 10 mm on the average female, 4.8 mm with this split).
 
 **Clearance** (:func:`eye_clearance`) is the radial gap: for a point ``p`` in the eye's frame,
 ``|p| - rho(angle(p, +z))`` with ``rho`` the eyeball's radial profile
@@ -286,6 +295,15 @@ class Poses:
     def __len__(self) -> int:
         return len(self.weights)
 
+    def subset(self, rows: np.ndarray) -> Poses:
+        """The poses at ``rows`` (a bool mask or indices)."""
+        return Poses(self.tokens, self.weights[rows], {s: q[rows] for s, q in self.rotations.items()})
+
+    def at_rest(self, moving: Sequence[str]) -> np.ndarray:
+        """(p,) bool: the poses in which none of ``moving`` has a weight."""
+        cols = [j for j, t in enumerate(self.tokens) if t in set(moving)]
+        return ~(self.weights[:, cols] != 0).any(axis=1) if cols else np.ones(len(self), bool)
+
 
 @dataclass(frozen=True)
 class LidFit:
@@ -434,6 +452,130 @@ def conform_lids(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, np.n
     return LidFit(v.astype(np.float32), ids[moved], np.linalg.norm(total[moved], axis=1), gap, rounds)
 
 
+@dataclass(frozen=True)
+class OffsetFit:
+    """What :func:`correct_offsets` did: aus the corrected offsets (token -> (n, 3) float32, every
+    token, changed or not); changed token -> (k,) int64 the vertices whose offset moved;
+    max_change_mm the largest offset change; min_clearance_mm over every pose afterwards; rounds."""
+
+    aus: dict[str, np.ndarray]
+    changed: dict[str, np.ndarray]
+    max_change_mm: float
+    min_clearance_mm: float
+    rounds: int
+
+
+def _partners(token: str, tokens: set[str], side: str) -> list[str]:
+    """Tokens that must move with ``token`` at a vertex on ``side`` so a bilateral shape stays the
+    sum of its sides (AU45 <-> AU45_L for a left-eye vertex)."""
+    if token.endswith(("_L", "_R")):
+        return [token[:-2]] if token[:-2] in tokens and token.endswith(side) else []
+    sided = f"{token}_{side}"
+    return [sided] if sided in tokens else []
+
+
+def _shortest(sl: slice, p: np.ndarray, gap: np.ndarray, centre: np.ndarray, clearance: float):
+    """Of a chunk of poses: the points short of ``clearance`` in some pose, their worst deficit,
+    the unit radial direction of their posed position there and that pose's row."""
+    need = clearance - gap
+    worst = np.argmax(need, axis=0)
+    value = need[worst, np.arange(need.shape[1])]
+    k = np.flatnonzero(value > 0)
+    d = p[worst[k], k] - centre
+    return k, value[k], d / np.linalg.norm(d, axis=1, keepdims=True), sl.start + worst[k]
+
+
+def correct_offsets(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, np.ndarray],
+                    centres: Mapping[str, np.ndarray], profiles: Mapping[str, EyeProfile], poses: Poses,
+                    fixed: Sequence[str] = (), clearance: float = DEFAULT_CLEARANCE_MM, spread: int = 2,
+                    max_rounds: int = 16) -> OffsetFit:
+    """Make the AU blend shapes clear the eyeballs where the neutral head already does (run
+    :func:`conform_lids` on the rest poses first): for each vertex (or edge midpoint) short of
+    ``clearance`` in some pose, the AU with the largest weight there (not one of ``fixed``, e.g.
+    the gaze-coupled lid tokens) gets its offset at that vertex moved radially outward (from that
+    eye's rotation centre, along the posed point's direction) by ``deficit / weight``, so the pose
+    clears; bilateral and sided tokens move together (:func:`_partners`); spread over the one-ring
+    like the neutral pushes; repeated until every pose clears. A blink whose lid path cuts the
+    cornea as a chord thus closes further out. Offsets are the model's (n, 3) arrays; only
+    vertices near the eyes change."""
+    v = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    out = {t: np.asarray(a, np.float64).copy() for t, a in aus.items()}
+    ids = near_eye_vertices(v, centres)
+    e = _local_edges(faces, ids, len(v))
+    counts = np.bincount(e.ravel(), minlength=len(ids)).astype(np.float64)
+    cs = np.stack([centres[s] for s in centres])
+    sides = list(centres)
+    vertex_side = np.array(sides)[np.argmin(np.linalg.norm(v[ids][:, None] - cs[None], axis=2), axis=1)]
+    movable = [j for j, t in enumerate(poses.tokens) if t not in set(fixed)]
+    names = set(out)
+    total = {t: np.zeros((len(ids), 3)) for t in out}
+    rounds = 0
+    for rounds in range(1, max_rounds + 1):
+        deficit = np.zeros(len(ids))
+        step = np.zeros((len(ids), 3))
+        token = np.full(len(ids), -1)
+
+        def consider(k, need, direction, pose_rows):
+            nonlocal deficit
+            w = poses.weights[pose_rows][:, movable] if movable else np.zeros((len(k), 0))
+            if not movable:
+                return
+            j = np.argmax(w, axis=1)
+            wj = w[np.arange(len(k)), j]
+            ok = (need > deficit[k]) & (wj > 0)
+            k, need, direction, j, wj = k[ok], need[ok], direction[ok], j[ok], wj[ok]
+            deficit[k] = need
+            token[k] = np.asarray(movable)[j]
+            step[k] = (need / wj)[:, None] * direction
+
+        for sl, p, side, gap in _gaps(v, out, centres, profiles, poses, ids):
+            k, value, d, rows = _shortest(sl, p, gap, centres[side], clearance)
+            consider(k, value, d, rows)
+        mids = 0.5 * (v[ids[e[:, 0]]] + v[ids[e[:, 1]]])
+        for sl, p, side, gap in _gaps(mids, _edge_aus(out, poses, ids, e), centres, profiles, poses,
+                                      np.arange(len(e))):
+            short, value, d, rows = _shortest(sl, p, gap, centres[side], clearance)
+            for end in (0, 1):
+                consider(e[short, end], value, d, rows)
+        if not (deficit > 0).any():
+            break
+        log.debug("correct_offsets round %d: %d vertices short, worst %.3f mm", rounds, int((deficit > 0).sum()),
+                  deficit.max())
+        for j in np.unique(token[token >= 0]):
+            t = poses.tokens[j]
+            sel = token == j
+            mag = np.where(sel, np.linalg.norm(step, axis=1) + PUSH_MARGIN_MM, 0.0)
+            direction = np.zeros((len(ids), 3))
+            direction[sel] = step[sel] / np.linalg.norm(step[sel], axis=1, keepdims=True)
+            smooth = mag.copy()
+            moved = sel.copy()
+            for _ in range(spread):
+                acc = np.bincount(e[:, 0], smooth[e[:, 1]], len(ids)) + np.bincount(e[:, 1], smooth[e[:, 0]], len(ids))
+                smooth = np.maximum(mag, 0.5 * smooth + 0.5 * np.divide(acc, counts, out=np.zeros_like(acc),
+                                                                        where=counts > 0))
+            # neighbours moved only by the spreading take the mean direction of their moved neighbours
+            spread_to = (smooth > 0) & ~moved
+            if spread_to.any():
+                acc = np.zeros((len(ids), 3))
+                np.add.at(acc, e[:, 0], direction[e[:, 1]])
+                np.add.at(acc, e[:, 1], direction[e[:, 0]])
+                norm = np.linalg.norm(acc, axis=1)
+                ok = spread_to & (norm > 0)
+                direction[ok] = acc[ok] / norm[ok, None]
+                smooth[spread_to & ~ok] = 0.0
+            delta = smooth[:, None] * direction
+            for side in sides:
+                on = vertex_side == side
+                for name in [t] + _partners(t, names, side):
+                    out[name][ids[on]] += delta[on]
+                    total[name][on] += delta[on]
+    gap, _ = min_clearance(v, out, centres, profiles, poses, ids, faces)
+    changed = {t: ids[np.linalg.norm(d, axis=1) > 0] for t, d in total.items() if np.any(d)}
+    biggest = max((float(np.linalg.norm(d, axis=1).max()) for d in total.values() if np.any(d)), default=0.0)
+    return OffsetFit({t: a.astype(np.float32) for t, a in out.items()}, changed, biggest, gap, rounds)
+
+
 #: AU weight sets checked by default with every gaze (issue 9 item 3: with and without AU5, AU7,
 #: AU43, AU45; the ones the rig lacks are left out). Blinks at several weights: the lid's path
 #: over the cornea is a straight line per vertex (a chord), so the middle of a blink matters.
@@ -486,7 +628,9 @@ class RigEyes:
     scale_requested, scale_applied : side -> factor (EyePlacement); iris : side -> (s, s, 3)
     float32 linear iris texture; min_clearance_mm : the smallest lid-eyeball gap over the checked
     poses; max_lid_push_mm : the largest neutral-head push conform_lids made; pushed : (k,) int64
-    the pushed vertices (ids of the head without helpers); poses : how many poses were checked
+    the pushed vertices (ids of the head without helpers); poses : how many poses were checked;
+    max_offset_change_mm, corrected_aus : the largest AU-offset change correct_offsets made and
+    the tokens it changed
     """
 
     centres: dict[str, np.ndarray]
@@ -498,6 +642,8 @@ class RigEyes:
     max_lid_push_mm: float
     pushed: np.ndarray
     poses: int
+    max_offset_change_mm: float = 0.0
+    corrected_aus: tuple[str, ...] = ()
 
     @property
     def interpupillary_mm(self) -> float:
@@ -538,13 +684,19 @@ def fit_rig_eyes(head, eye_mask: np.ndarray, landmark_ids: Mapping[str, int], re
     bare, _ = remove_vertices(head, eye_mask)
     profiles = {s: EyeProfile.from_meshes(eye_meshes(placement.anatomy[s], segments)) for s in SIDES}
     poses = gaze_poses(placement.centres, bare.tokens, rules, step_deg)
-    fit = conform_lids(bare.vertices, bare.faces, bare.aus, placement.centres, profiles, poses, clearance)
+    from pipeline.model.gaze import DEFAULT_RULES
+
+    fixed = (DEFAULT_RULES if rules is None else rules).lid_tokens
+    moving = [t for t in poses.tokens if t not in fixed]
+    fit = conform_lids(bare.vertices, bare.faces, bare.aus, placement.centres, profiles,
+                       poses.subset(poses.at_rest(moving)), clearance)
+    offsets = correct_offsets(fit.vertices, bare.faces, bare.aus, placement.centres, profiles, poses, fixed, clearance)
     from dataclasses import replace
 
-    fitted = replace(bare, vertices=fit.vertices)
+    fitted = replace(bare, vertices=fit.vertices, aus=offsets.aus)
     if iris is None:
         iris = {s: procedural_iris(IRIS_SIZE, IRIS_COLOUR, seed=i) for i, s in enumerate(SIDES)}
     eyes = RigEyes(placement.centres, placement.anatomy, placement.scale_requested, placement.scale_applied,
-                   dict(iris), fit.min_clearance_mm, float(fit.push_mm.max()) if len(fit.push_mm) else 0.0,
-                   fit.pushed, len(poses))
+                   dict(iris), offsets.min_clearance_mm, float(fit.push_mm.max()) if len(fit.push_mm) else 0.0,
+                   fit.pushed, len(poses), offsets.max_change_mm, tuple(sorted(offsets.changed)))
     return fitted, eyes

@@ -28,7 +28,8 @@ ellipses of :func:`pipeline.model.pca.eye_region_mask` from its lattice) filled 
 **Eyes** (issue 9; ``--no-eyes`` keeps the helpers): the generic model's eyeball helpers (region
 ``eyes``) are removed from the head and anatomical eyes go in their sockets, concentric with the
 fitted helpers, sized by them within anthropometric limits; the lid and socket vertices that would
-touch an eyeball anywhere in the gaze range, with and without the lid AUs, are pushed outward
+touch an eyeball anywhere in the gaze range are pushed outward in the neutral head, and the lid
+AUs' offsets (AU5, AU7, AU43, AU45) moved outward where their poses still touch
 (:mod:`pipeline.model.eye_socket`); the eyes look straight ahead at 1 m
 (:func:`pipeline.usd.gaze_layer.author_gaze`). The albedo is baked before, on the full topology (the
 helpers' UV islands stay in the map unused); the eye openings were filled from the skin there, so
@@ -138,12 +139,14 @@ def rig_eyes(generic, rig, where: Path):
         raise InputError(exc.problem, where) from None
     details = {"ipd_mm": eyes.interpupillary_mm, "eye_scale": dict(eyes.scale_applied),
                "eye_scale_requested": dict(eyes.scale_requested), "min_clearance_mm": eyes.min_clearance_mm,
-               "max_lid_push_mm": eyes.max_lid_push_mm, "eye_poses": eyes.poses,
+               "max_lid_push_mm": eyes.max_lid_push_mm, "max_offset_change_mm": eyes.max_offset_change_mm,
+               "corrected_aus": list(eyes.corrected_aus), "eye_poses": eyes.poses,
                "eye_seconds": time.perf_counter() - start}
-    log.info("eyes: IPD %.2f mm, scale L %.3f R %.3f (asked %.3f, %.3f), lid clearance >= %.3f mm after pushes "
-             "up to %.2f mm over %d poses, %.1f s", details["ipd_mm"], eyes.scale_applied["L"],
-             eyes.scale_applied["R"], eyes.scale_requested["L"], eyes.scale_requested["R"], eyes.min_clearance_mm,
-             eyes.max_lid_push_mm, eyes.poses, details["eye_seconds"])
+    log.info("eyes: IPD %.2f mm, scale L %.3f R %.3f (asked %.3f, %.3f), lid clearance >= %.3f mm after neutral "
+             "pushes up to %.2f mm and AU offset changes up to %.2f mm over %d poses, %.1f s", details["ipd_mm"],
+             eyes.scale_applied["L"], eyes.scale_applied["R"], eyes.scale_requested["L"], eyes.scale_requested["R"],
+             eyes.min_clearance_mm, eyes.max_lid_push_mm, eyes.max_offset_change_mm, eyes.poses,
+             details["eye_seconds"])
     return head, eyes, details
 
 

@@ -137,6 +137,8 @@ def define_eyes(stage: Usd.Stage, root: Sdf.Path, looks: Sdf.Path, eyes, iris_as
     set_uniform(gp, IPD, t.Double, float(eyes.interpupillary_mm))
     set_uniform(gp, MIN_CLEARANCE, t.Double, float(eyes.min_clearance_mm))
     set_uniform(gp, MAX_LID_PUSH, t.Double, float(eyes.max_lid_push_mm))
+    set_uniform(gp, _EYES_NS + "maxOffsetChange", t.Double, float(eyes.max_offset_change_mm))
+    set_uniform(gp, _EYES_NS + "correctedActionUnits", t.TokenArray, convert.token_array(eyes.corrected_aus))
 
     sclera, _ = preview_material(stage, looks.AppendChild("Sclera"), {
         "diffuseColor": (t.Color3f, Gf.Vec3f(*SCLERA_COLOUR)), "roughness": (t.Float, SCLERA_ROUGHNESS)})

@@ -164,11 +164,22 @@ def test_no_lid_touches_an_eyeball_anywhere_in_the_gaze_range(fitted):
     assert eyes.min_clearance_mm >= es.DEFAULT_CLEARANCE_MM - 1e-6
     profiles = {s: es.EyeProfile.from_meshes(eye_meshes(eyes.anatomy[s])) for s in "LR"}
     sets = [{}, {"AU05": 1.0}, {"AU07": 1.0}, {"AU45": 0.3}, {"AU45": 0.6}, {"AU45": 1.0}, {"AU05": 0.5, "AU07": 0.5},
-            {"AU07": 1.0, "AU45": 1.0}]
+            {"AU07": 1.0, "AU45": 1.0}, {"AU45_L": 1.0, "AU45_R": 0.5}, {"AU05_R": 1.0}]
     poses = _random_poses(eyes, bare.tokens, sets, 40, seed=1)
     gap, per_vertex = es.min_clearance(bare.vertices, bare.aus, eyes.centres, profiles, poses, faces=bare.faces)
     assert gap >= RANDOM_POSE_CLEARANCE_MM, f"a lid comes within {gap:.3f} mm of an eyeball"
     assert len(per_vertex) > 300   # the check did look at the lids and sockets
+
+
+def test_corrected_offsets_keep_bilateral_shapes_the_sum_of_their_sides(generic, fitted):
+    head, bare, eyes = fitted
+    assert {"AU45", "AU45_L", "AU45_R"} <= set(eyes.corrected_aus)
+    assert eyes.max_offset_change_mm > 0.5
+    for au in ("AU05", "AU07", "AU45"):
+        np.testing.assert_allclose(bare.aus[au], bare.aus[f"{au}_L"] + bare.aus[f"{au}_R"], atol=1e-5)
+    # AUs away from the eyes are untouched
+    plain, _ = remove_vertices(head, generic.regions["eyes"])
+    np.testing.assert_array_equal(bare.aus["AU12"], plain.aus["AU12"])
 
 
 def test_unconformed_lids_would_intersect(generic, fitted):
