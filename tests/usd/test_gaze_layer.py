@@ -337,3 +337,12 @@ def test_gaze_variants_in_a_stimulus_stage(rig_master):
     targets = [str(t.GetPrim().GetPath()) for b in cache.ComputeSkelBindings(root, Usd.TraverseInstanceProxies())
                for t in b.GetSkinningTargets()]
     assert targets == ["/Stimulus/Face/Head"]
+
+
+def test_cli_clamp_moves_a_target_behind_the_eyes_with_a_warning(rig_file, caplog):
+    assert main(["gaze", str(rig_file), "--target", "0,35,-100", "--clamp"]) == 0
+    assert "behind the eyes or inside the head" in caplog.text and "clamped to z" in caplog.text
+    caplog.clear()
+    assert main(["gaze", str(rig_file), "--angles", "70,0"]) == 0
+    assert "beyond the horizontal limit +-45 deg; clamped to the limit" in caplog.text
+    assert Usd.Stage.Open(str(rig_file)).GetPrimAtPath("/Rig/Eyes/Eye_L").GetAttribute(gl.CLAMPED).Get(0)
