@@ -474,6 +474,25 @@ def _partners(token: str, tokens: set[str], side: str) -> list[str]:
     return [sided] if sided in tokens else []
 
 
+def _blame(state, k: np.ndarray, need: np.ndarray, direction: np.ndarray, weights: np.ndarray,
+           movable: Sequence[int]) -> None:
+    """Record, for points ``k`` short by ``need`` along unit ``direction`` in poses with AU
+    ``weights`` (rows, all tokens), the AU (column of ``movable``) with the largest weight and the
+    offset step ``need / weight`` that clears the pose, where this need beats the recorded one.
+    state : (deficit (k,), step (k, 3), token (k,)) arrays, updated in place."""
+    deficit, step, token = state
+    if not movable or not len(k):
+        return
+    w = weights[:, list(movable)]
+    j = np.argmax(w, axis=1)
+    wj = w[np.arange(len(k)), j]
+    ok = (need > deficit[k]) & (wj > 0)
+    k, need, direction, j, wj = k[ok], need[ok], direction[ok], j[ok], wj[ok]
+    deficit[k] = need
+    token[k] = np.asarray(movable)[j]
+    step[k] = (need / wj)[:, None] * direction
+
+
 def _shortest(sl: slice, p: np.ndarray, gap: np.ndarray, centre: np.ndarray, clearance: float):
     """Of a chunk of poses: the points short of ``clearance`` in some pose, their worst deficit,
     the unit radial direction of their posed position there and that pose's row."""
@@ -516,28 +535,16 @@ def correct_offsets(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, n
         step = np.zeros((len(ids), 3))
         token = np.full(len(ids), -1)
 
-        def consider(k, need, direction, pose_rows):
-            nonlocal deficit
-            w = poses.weights[pose_rows][:, movable] if movable else np.zeros((len(k), 0))
-            if not movable:
-                return
-            j = np.argmax(w, axis=1)
-            wj = w[np.arange(len(k)), j]
-            ok = (need > deficit[k]) & (wj > 0)
-            k, need, direction, j, wj = k[ok], need[ok], direction[ok], j[ok], wj[ok]
-            deficit[k] = need
-            token[k] = np.asarray(movable)[j]
-            step[k] = (need / wj)[:, None] * direction
-
+        state = (deficit, step, token)
         for sl, p, side, gap in _gaps(v, out, centres, profiles, poses, ids):
             k, value, d, rows = _shortest(sl, p, gap, centres[side], clearance)
-            consider(k, value, d, rows)
+            _blame(state, k, value, d, poses.weights[rows], movable)
         mids = 0.5 * (v[ids[e[:, 0]]] + v[ids[e[:, 1]]])
         for sl, p, side, gap in _gaps(mids, _edge_aus(out, poses, ids, e), centres, profiles, poses,
                                       np.arange(len(e))):
             short, value, d, rows = _shortest(sl, p, gap, centres[side], clearance)
             for end in (0, 1):
-                consider(e[short, end], value, d, rows)
+                _blame(state, e[short, end], value, d, poses.weights[rows], movable)
         if not (deficit > 0).any():
             break
         log.debug("correct_offsets round %d: %d vertices short, worst %.3f mm", rounds, int((deficit > 0).sum()),
@@ -592,7 +599,13 @@ def gaze_poses(centres: Mapping[str, np.ndarray], tokens: Sequence[str], rules=N
     weights combined with it as the gaze layer does (:func:`pipeline.model.gaze.combine_lids`:
     blinks on top). Weights of tokens the rig lacks (``tokens``) are dropped (a set left empty by
     that is dropped too, unless it was empty to begin with)."""
-    from pipeline.model.gaze import DEFAULT_RULES, combine_lids, direction_from_angles, eye_rotation, lid_weights
+    from pipeline.model.gaze import (
+        DEFAULT_RULES,
+        combine_lids,
+        direction_from_angles,
+        eye_rotation,
+        lid_weights,
+    )
 
     rules = DEFAULT_RULES if rules is None else rules
     h, up, down = rules.limits

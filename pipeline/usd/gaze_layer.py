@@ -54,7 +54,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel
 
 from pipeline.errors import InputError
 from pipeline.usd import convert
@@ -322,8 +322,14 @@ def author_gaze(stage_or_path: Usd.Stage | str | os.PathLike, *, target: Sequenc
     file) for a bad request: no eyes, no camera, two kinds of target, a target behind the eyes.
     Nothing is written on error (a path is saved only after everything was computed).
     """
-    from pipeline.model.gaze import (DEFAULT_RULES, GazeError, combine_lids, fixation_sequence, gaze,
-                                     target_from_angles)
+    from pipeline.model.gaze import (
+        DEFAULT_RULES,
+        GazeError,
+        combine_lids,
+        fixation_sequence,
+        gaze,
+        target_from_angles,
+    )
 
     rules = DEFAULT_RULES if rules is None else rules
     path = None
@@ -478,7 +484,7 @@ def _author_lids(found: EyePrims, codes: list[float], lids_per_time: list[dict],
     old_tokens = [str(t) for t in (tokens_attr.Get() or [])]
     old_times = weights_attr.GetTimeSamples()
     anim_times = [float(t) for t in attr.GetTimeSamples()]
-    union = sorted(set(anim_times) | set(codes) | set(float(t) for t in old_times))
+    union = sorted(set(anim_times) | set(codes) | {float(t) for t in old_times})
 
     def old_delta(t: float) -> np.ndarray:
         d = np.zeros(len(names))
@@ -547,15 +553,15 @@ class EyePose:
     kappa_deg: float
 
 
-def read_gaze(stage_or_path: Usd.Stage | str | os.PathLike, time: float | Usd.TimeCode = Usd.TimeCode.EarliestTime(),
+def read_gaze(stage_or_path: Usd.Stage | str | os.PathLike, time: float | Usd.TimeCode | None = None,
               rig: str | Sdf.Path | None = None) -> dict[str, EyePose]:
-    """Both eyes' poses at ``time`` (side -> :class:`EyePose`) from the composed stage, world
-    transforms by ``UsdGeom.XformCache``."""
+    """Both eyes' poses at time code ``time`` (default: the earliest; side -> :class:`EyePose`)
+    from the composed stage, world transforms by ``UsdGeom.XformCache``."""
     from pipeline.model.gaze import GazeRules, visual_axis
 
     stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
     found = find_eyes(stage, rig)
-    tc = _time(time)
+    tc = Usd.TimeCode.EarliestTime() if time is None else _time(time)
     cache = UsdGeom.XformCache(tc)
     out = {}
     for s, prim in found.eyes.items():
@@ -568,12 +574,9 @@ def read_gaze(stage_or_path: Usd.Stage | str | os.PathLike, time: float | Usd.Ti
         opt = np.array([0.0, 0.0, 1.0]) @ m[:3, :3]
         vis = local_visual @ m[:3, :3]
         target = prim.GetAttribute(TARGET).Get(tc)
-
-        def value(name):
-            v = prim.GetAttribute(name).Get(tc)
-            return float("nan") if v is None else float(v)
-
+        values = [prim.GetAttribute(name).Get(tc) for name in (AZIMUTH, ELEVATION, TORSION)]
+        az, el, tor = (float("nan") if v is None else float(v) for v in values)
         out[s] = EyePose(_apply(m, np.zeros(3)), m, quat, opt / np.linalg.norm(opt), vis / np.linalg.norm(vis),
                          None if target is None or not prim.GetAttribute(TARGET).HasAuthoredValue()
-                         else np.array(target, np.float64), value(AZIMUTH), value(ELEVATION), value(TORSION), kappa)
+                         else np.array(target, np.float64), az, el, tor, kappa)
     return out

@@ -10,6 +10,7 @@ import warnings
 
 import numpy as np
 import pytest
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel
 
 import pipeline.usd  # noqa: F401  (registers the schema plugin first)
 from pipeline.cli import main
@@ -21,7 +22,6 @@ from pipeline.usd import gaze_layer as gl
 from pipeline.usd import rig_layer as rl
 from pipeline.usd.plugin import EYE_API, EYES_API, GAZE_API
 from pipeline.usd.validate import validation_errors
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel
 from tests.usd.test_rig_layer import procedural_png
 
 #: The visual axis must pass this close to the target (issue 9 validity), mm.
@@ -106,7 +106,7 @@ def test_written_rig_looks_straight_ahead_at_1_m(rig_master):
     poses = gl.read_gaze(rig_master, 0)
     cyclopean = 0.5 * (poses["L"].centre + poses["R"].centre)
     target = cyclopean + [0.0, 0.0, 1000.0]
-    for side, pose in poses.items():
+    for pose in poses.values():
         np.testing.assert_allclose(pose.target, target, atol=1e-3)
         assert _miss(pose, target) < AXIS_TOLERANCE_MM
         assert pose.torsion_deg == pytest.approx(0.0, abs=1e-9)
