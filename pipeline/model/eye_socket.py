@@ -299,6 +299,22 @@ class Poses:
         """The poses at ``rows`` (a bool mask or indices)."""
         return Poses(self.tokens, self.weights[rows], {s: q[rows] for s, q in self.rotations.items()})
 
+    def __add__(self, other: Poses) -> Poses:
+        """Both sets of poses (tokens merged; a token one side lacks weighs 0 there)."""
+        tokens = tuple(sorted(set(self.tokens) | set(other.tokens)))
+
+        def widen(p: Poses) -> np.ndarray:
+            w = np.zeros((len(p), len(tokens)))
+            for j, t in enumerate(p.tokens):
+                w[:, tokens.index(t)] = p.weights[:, j]
+            return w
+
+        sides = set(self.rotations) | set(other.rotations)
+        ident = np.array([1.0, 0.0, 0.0, 0.0])
+        rot = {s: np.concatenate([p.rotations.get(s, np.tile(ident, (len(p), 1))) for p in (self, other)])
+               for s in sides}
+        return Poses(tokens, np.concatenate([widen(self), widen(other)]), rot)
+
     def at_rest(self, moving: Sequence[str]) -> np.ndarray:
         """(p,) bool: the poses in which none of ``moving`` has a weight."""
         cols = [j for j, t in enumerate(self.tokens) if t in set(moving)]
@@ -465,26 +481,46 @@ class OffsetFit:
     rounds: int
 
 
-def _partners(token: str, tokens: set[str], side: str) -> list[str]:
-    """Tokens that must move with ``token`` at a vertex on ``side`` so a bilateral shape stays the
-    sum of its sides (AU45 <-> AU45_L for a left-eye vertex)."""
+def _add_with_partners(out: dict[str, np.ndarray], total: dict[str, np.ndarray], token: str, ids: np.ndarray,
+                       delta: np.ndarray) -> None:
+    """Add ``delta`` (len(ids), 3) to ``token``'s offsets at ``ids`` and to the tokens that must
+    move with it so a bilateral shape stays the sum of its sides: a sided token's bilateral
+    (AU45_L -> AU45); for a bilateral token, per vertex the side whose offset is the larger there
+    (AU45 -> AU45_L at a vertex eyeBlinkLeft moves most)."""
+    moved = np.linalg.norm(delta, axis=1) > 0
+    rows, d = ids[moved], delta[moved]
+    local = np.flatnonzero(moved)
+    out[token][rows] += d
+    total[token][local] += d
     if token.endswith(("_L", "_R")):
-        return [token[:-2]] if token[:-2] in tokens and token.endswith(side) else []
-    sided = f"{token}_{side}"
-    return [sided] if sided in tokens else []
+        partner = token[:-2]
+        if partner in out:
+            out[partner][rows] += d
+            total[partner][local] += d
+        return
+    sides = [f"{token}_{s}" for s in SIDES if f"{token}_{s}" in out]
+    if not sides:
+        return
+    size = np.stack([np.linalg.norm(out[t][rows], axis=1) for t in sides], axis=1)
+    pick = np.argmax(size, axis=1)
+    for i, t in enumerate(sides):
+        sel = pick == i
+        out[t][rows[sel]] += d[sel]
+        total[t][local[sel]] += d[sel]
 
 
 def _blame(state, k: np.ndarray, need: np.ndarray, direction: np.ndarray, weights: np.ndarray,
-           movable: Sequence[int]) -> None:
+           movable: Sequence[int], moves: np.ndarray) -> None:
     """Record, for points ``k`` short by ``need`` along unit ``direction`` in poses with AU
-    ``weights`` (rows, all tokens), the AU (column of ``movable``) with the largest weight and the
-    offset step ``need / weight`` that clears the pose, where this need beats the recorded one.
+    ``weights`` (rows, all tokens), the AU (column of ``movable``) that moves the point most there
+    (weight x its offset length, ``moves`` (n_ids, len(movable)) mm) and the offset step
+    ``need / weight`` that clears the pose, where this need beats the recorded one.
     state : (deficit (k,), step (k, 3), token (k,)) arrays, updated in place."""
     deficit, step, token = state
     if not movable or not len(k):
         return
     w = weights[:, list(movable)]
-    j = np.argmax(w, axis=1)
+    j = np.argmax(w * moves[k], axis=1)
     wj = w[np.arange(len(k)), j]
     ok = (need > deficit[k]) & (wj > 0)
     k, need, direction, j, wj = k[ok], need[ok], direction[ok], j[ok], wj[ok]
@@ -513,7 +549,7 @@ def correct_offsets(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, n
     ``clearance`` in some pose, the AU with the largest weight there (not one of ``fixed``, e.g.
     the gaze-coupled lid tokens) gets its offset at that vertex moved radially outward (from that
     eye's rotation centre, along the posed point's direction) by ``deficit / weight``, so the pose
-    clears; bilateral and sided tokens move together (:func:`_partners`); spread over the one-ring
+    clears; bilateral and sided tokens move together (:func:`_add_with_partners`); spread over the one-ring
     like the neutral pushes; repeated until every pose clears. A blink whose lid path cuts the
     cornea as a chord thus closes further out. Offsets are the model's (n, 3) arrays; only
     vertices near the eyes change."""
@@ -523,11 +559,7 @@ def correct_offsets(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, n
     ids = near_eye_vertices(v, centres)
     e = _local_edges(faces, ids, len(v))
     counts = np.bincount(e.ravel(), minlength=len(ids)).astype(np.float64)
-    cs = np.stack([centres[s] for s in centres])
-    sides = list(centres)
-    vertex_side = np.array(sides)[np.argmin(np.linalg.norm(v[ids][:, None] - cs[None], axis=2), axis=1)]
     movable = [j for j, t in enumerate(poses.tokens) if t not in set(fixed)]
-    names = set(out)
     total = {t: np.zeros((len(ids), 3)) for t in out}
     rounds = 0
     for rounds in range(1, max_rounds + 1):
@@ -536,15 +568,17 @@ def correct_offsets(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, n
         token = np.full(len(ids), -1)
 
         state = (deficit, step, token)
+        moves = np.stack([np.linalg.norm(out[poses.tokens[j]][ids], axis=1) for j in movable], axis=1) \
+            if movable else np.zeros((len(ids), 0))
         for sl, p, side, gap in _gaps(v, out, centres, profiles, poses, ids):
             k, value, d, rows = _shortest(sl, p, gap, centres[side], clearance)
-            _blame(state, k, value, d, poses.weights[rows], movable)
+            _blame(state, k, value, d, poses.weights[rows], movable, moves)
         mids = 0.5 * (v[ids[e[:, 0]]] + v[ids[e[:, 1]]])
         for sl, p, side, gap in _gaps(mids, _edge_aus(out, poses, ids, e), centres, profiles, poses,
                                       np.arange(len(e))):
             short, value, d, rows = _shortest(sl, p, gap, centres[side], clearance)
             for end in (0, 1):
-                _blame(state, e[short, end], value, d, poses.weights[rows], movable)
+                _blame(state, e[short, end], value, d, poses.weights[rows], movable, moves)
         if not (deficit > 0).any():
             break
         log.debug("correct_offsets round %d: %d vertices short, worst %.3f mm", rounds, int((deficit > 0).sum()),
@@ -571,12 +605,7 @@ def correct_offsets(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, n
                 ok = spread_to & (norm > 0)
                 direction[ok] = acc[ok] / norm[ok, None]
                 smooth[spread_to & ~ok] = 0.0
-            delta = smooth[:, None] * direction
-            for side in sides:
-                on = vertex_side == side
-                for name in [t] + _partners(t, names, side):
-                    out[name][ids[on]] += delta[on]
-                    total[name][on] += delta[on]
+            _add_with_partners(out, total, t, ids, smooth[:, None] * direction)
     gap, _ = min_clearance(v, out, centres, profiles, poses, ids, faces)
     changed = {t: ids[np.linalg.norm(d, axis=1) > 0] for t, d in total.items() if np.any(d)}
     biggest = max((float(np.linalg.norm(d, axis=1).max()) for d in total.values() if np.any(d)), default=0.0)
@@ -588,14 +617,20 @@ def correct_offsets(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, n
 #: over the cornea is a straight line per vertex (a chord), so the middle of a blink matters.
 LID_WEIGHT_SETS: tuple[dict[str, float], ...] = (
     {}, {"AU05": 1.0}, {"AU07": 1.0}, {"AU43": 0.5}, {"AU43": 1.0}, {"AU45": 0.25}, {"AU45": 0.5}, {"AU45": 0.75}, {"AU45": 1.0},
-    {"AU05": 1.0, "AU45": 0.5}, {"AU07": 1.0, "AU45": 1.0}, {"AU07": 1.0, "AU43": 1.0})
+    {"AU05": 1.0, "AU45": 0.5}, {"AU07": 1.0, "AU45": 1.0}, {"AU07": 1.0, "AU43": 1.0},
+    # one eye blinking (a fitted head's sided shapes may reach across the midline)
+    {"AU45_L": 0.5}, {"AU45_L": 1.0}, {"AU45_R": 0.5}, {"AU45_R": 1.0}, {"AU45_L": 1.0, "AU45_R": 0.5},
+    {"AU45_L": 0.5, "AU45_R": 1.0})
 
 
 def gaze_poses(centres: Mapping[str, np.ndarray], tokens: Sequence[str], rules=None, step_deg: float = 7.5,
-               weight_sets: Sequence[Mapping[str, float]] = LID_WEIGHT_SETS) -> Poses:
+               weight_sets: Sequence[Mapping[str, float]] = LID_WEIGHT_SETS, offset_deg: float = 0.0,
+               distance_mm: float | None = None) -> Poses:
     """Every combination of a gaze direction on a grid over the supported range (the visual axis
-    from -limit to +limit horizontally, -down to +up vertically, ``step_deg`` apart, the limits
-    included; both eyes at the same angles, far fixation) with every weight set, the gaze's lid
+    from -limit to +limit horizontally, -down to +up vertically, ``step_deg`` apart starting
+    ``offset_deg`` inside the lower limits, the limits included; far fixation, both eyes at the
+    same angles, or with ``distance_mm`` both eyes on the point that far from the cyclopean point in
+    that direction, so they converge) with every weight set, the gaze's lid
     weights combined with it as the gaze layer does (:func:`pipeline.model.gaze.combine_lids`:
     blinks on top). Weights of tokens the rig lacks (``tokens``) are dropped (a set left empty by
     that is dropped too, unless it was empty to begin with)."""
@@ -609,8 +644,9 @@ def gaze_poses(centres: Mapping[str, np.ndarray], tokens: Sequence[str], rules=N
 
     rules = DEFAULT_RULES if rules is None else rules
     h, up, down = rules.limits
-    az = np.unique(np.r_[np.arange(-h, h, step_deg), h])
-    el = np.unique(np.r_[np.arange(-down, up, step_deg), up])
+    az = np.unique(np.r_[np.arange(-h + offset_deg, h, step_deg), h])
+    el = np.unique(np.r_[np.arange(-down + offset_deg, up, step_deg), up])
+    cyclopean = np.mean([np.asarray(c, np.float64) for c in centres.values()], axis=0)
     have = set(tokens)
     sets = []
     for w in weight_sets:
@@ -623,7 +659,8 @@ def gaze_poses(centres: Mapping[str, np.ndarray], tokens: Sequence[str], rules=N
     for a in az:
         for e in el:
             direction = direction_from_angles(a, e)
-            rot = {s: eye_rotation(c, np.asarray(c) + 1.0e5 * direction, s, rules) for s, c in centres.items()}
+            rot = {s: eye_rotation(c, (np.asarray(c) + 1.0e5 * direction) if distance_mm is None
+                                   else cyclopean + distance_mm * direction, s, rules) for s, c in centres.items()}
             lids = lid_weights(rot["L"].elevation_deg, rot["R"].elevation_deg, rules)
             lids = {t: x for t, x in lids.items() if t in have}
             for w in sets:
@@ -668,8 +705,14 @@ IRIS_SIZE = 512
 IRIS_COLOUR = "brown"
 
 
+#: The second pose grid of :func:`fit_rig_eyes`: shifted by half a step and converged on a point
+#: this near (mm from the cyclopean point), so poses between the first grid's and near vergence
+#: are checked too.
+NEAR_GRID_MM = 300.0
+
+
 def fit_rig_eyes(head, eye_mask: np.ndarray, landmark_ids: Mapping[str, int], reference_radius: float,
-                 anatomy=None, rules=None, clearance: float = DEFAULT_CLEARANCE_MM, step_deg: float = 7.5,
+                 anatomy=None, rules=None, clearance: float = DEFAULT_CLEARANCE_MM, step_deg: float = 10.0,
                  iris: Mapping[str, np.ndarray] | None = None, segments: int = 64):
     """The generic model's eyeball helpers replaced by anatomical eyes (issue 9 items 2-3).
 
@@ -696,7 +739,9 @@ def fit_rig_eyes(head, eye_mask: np.ndarray, landmark_ids: Mapping[str, int], re
         log.info("eye placement: %s", w.message)
     bare, _ = remove_vertices(head, eye_mask)
     profiles = {s: EyeProfile.from_meshes(eye_meshes(placement.anatomy[s], segments)) for s in SIDES}
-    poses = gaze_poses(placement.centres, bare.tokens, rules, step_deg)
+    poses = (gaze_poses(placement.centres, bare.tokens, rules, step_deg)
+             + gaze_poses(placement.centres, bare.tokens, rules, step_deg, offset_deg=step_deg / 2,
+                          distance_mm=NEAR_GRID_MM))
     from pipeline.model.gaze import DEFAULT_RULES
 
     fixed = (DEFAULT_RULES if rules is None else rules).lid_tokens

@@ -38,7 +38,7 @@ def fitted(generic, reference_radius):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         bare, eyes = es.fit_rig_eyes(head, generic.regions["eyes"], generic.landmark_ids, reference_radius,
-                                     step_deg=15.0)
+                                     step_deg=22.5)
     return head, bare, eyes
 
 
@@ -212,7 +212,7 @@ def test_facshuman_lids_with_au43_clear_the_eyeballs(shared_data, anny, referenc
         rules = DEFAULT_RULES.__class__(lid_down_token="AU45", lid_up_token="AU05", lid_down_full_deg=46.0,
                                         lid_up_full_deg=17.0)
         bare, eyes = es.fit_rig_eyes(head, model.regions["eyes"], model.landmark_ids, reference_radius,
-                                     rules=rules, step_deg=15.0)
+                                     rules=rules, step_deg=22.5)
     profiles = {s: es.EyeProfile.from_meshes(eye_meshes(eyes.anatomy[s])) for s in "LR"}
     poses = _random_poses(eyes, bare.tokens, [{}, {"AU43": 1.0}, {"AU43": 0.5}, {"AU45": 1.0}, {"AU05": 1.0},
                                               {"AU07": 1.0}], 12, seed=3, rules=rules)

@@ -42,7 +42,7 @@ def rig_with_eyes(anny):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return es.fit_rig_eyes(RigHead.from_expression_model(generic), mask, generic.landmark_ids,
-                               0.5 * (s["L"].radius + s["R"].radius), step_deg=15.0)
+                               0.5 * (s["L"].radius + s["R"].radius), step_deg=22.5)
 
 
 @pytest.fixture(scope="module")
