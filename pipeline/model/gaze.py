@@ -14,11 +14,12 @@ Conventions (stated once; every public function here follows them):
   the eye-local frame is the optical axis turned by **angle kappa** nasally in the eye's horizontal
   (x-z) plane, and by ``kappa_vertical_deg`` upward:
   ``v = (n sin(k_h) cos(k_v), sin(k_v), cos(k_h) cos(k_v))`` with ``n = -1`` for the left eye (nasal
-  is -X) and ``+1`` for the right. Physiologically the visual axis joins the fovea, the nodal points
-  and the fixated point; the rotation centre stands in for the nodal points here (they are ~7 mm
-  in front of it), which changes the direction to a target by at most ~0.4 deg at 1 m for a
-  20 deg offset and nothing for a target on the axis. The aim is exact: :func:`eye_rotation`
-  turns ``v`` onto the direction from the centre to the target, so the visual axis passes through
+  is -X) and ``+1`` for the right. Physiologically the visual axis joins the fixated point, the
+  nodal points and the fovea; the nodal points lie ~6.3 mm in front of the rotation centre on the
+  optical axis (Gullstrand's eye: ~7.2 mm behind the apex), so the true line of sight is parallel
+  to this one, offset by ~6.3 sin(kappa) = 0.55 mm: an aiming difference of 0.55 mm / distance
+  (0.03 deg at 1 m, 0.16 deg at 20 cm). :func:`eye_rotation` turns ``v`` onto the direction from
+  the centre to the target, so the visual axis as defined here passes through
   the target (to rounding). With ``kappa_deg = 0`` the visual axis is the optical axis.
 * **Primary position and Listing's law, stated for the visual axis**: the primary position is the
   orientation ``K`` in which the visual axis looks straight ahead, along the head's +Z: ``K`` is
@@ -58,7 +59,9 @@ import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.model.eye import KAPPA_DEG, finite_fields
-from pipeline.model.facs import ExpressionError, frame_times, parse_au, parse_fps, parse_token, token_of
+from pipeline.model.expression import au_sort_key
+from pipeline.model.facs import ExpressionError, Samples, frame_times, parse_au, parse_fps, parse_token, token_of
+from pipeline.tolerances import GAZE_LIMIT_SLACK_DEG
 
 SIDES = ("L", "R")
 
@@ -108,6 +111,12 @@ def _axis_quat(axis: int, angle_rad: np.ndarray) -> np.ndarray:
     return q
 
 
+def to_head(points_local, centre, quaternion) -> np.ndarray:
+    """Eye-local points (..., 3) mm (e.g. the :func:`pipeline.model.eye.entrance_pupil` centre
+    ``(0, 0, z)``) into the head frame: ``centre + q p q^-1`` (the rig's translate-then-orient)."""
+    return np.asarray(centre, np.float64) + quat_rotate(quaternion, points_local)
+
+
 # ============================================================================ rules
 
 @dataclass(frozen=True)
@@ -129,7 +138,7 @@ class GazeRules:
     lid_down_gain, lid_up_gain : the upper lid's rotation per degree of downward / upward gaze
         (1.0: the lid follows downward gaze about 1:1; 0.6: less upward; e.g. Becker & Fuchs 1988,
         "Lid-eye coordination during vertical gaze changes in man and monkey", J. Neurophysiol.
-        59:1227-1240, lid and eye move together with similar amplitudes in downgaze).
+        60:1227-1252: the upper lid follows the eye with similar amplitudes in downgaze).
     lid_down_token, lid_up_token : the AU blend shapes that move the lids with gaze; per eye the
         sided tokens (``AU64_L``, ``AU64_R``) get the weights. Default AU64 / AU63 ("eyes down / up"):
         in ICT-FaceKit the ARKit eyeLookDown/Up shapes move the lids only (its eyeballs are
@@ -318,16 +327,17 @@ def _checked_target(centre: np.ndarray, target: np.ndarray, side: str, rules: Ga
 def _clamp_angles(az: np.ndarray, el: np.ndarray, side: str, rules: GazeRules, warn: bool = True):
     """Gaze angles clamped to the rules' limits; (az, el, clamped bool array). Warns once per call."""
     h, up, down = rules.limits
+    slack = GAZE_LIMIT_SLACK_DEG  # a direction built at the limit comes back a few ulps beyond it
+    clamped = (np.abs(az) > h + slack) | (el > up + slack) | (el < -down - slack)
     az_c, el_c = np.clip(az, -h, h), np.clip(el, -down, up)
-    clamped = (az_c != az) | (el_c != el)
     if warn and np.any(clamped):
         parts = []
-        if np.any(np.abs(az) > h):
-            worst = float(az[np.argmax(np.abs(az))])
+        if np.any(np.abs(az) > h + slack):
+            worst = float(np.ravel(az)[np.argmax(np.abs(np.ravel(az)))])
             parts.append(f"azimuth {worst:+.1f} deg beyond the horizontal limit +-{h:g} deg")
-        if np.any(el > up):
+        if np.any(el > up + slack):
             parts.append(f"elevation {float(np.max(el)):+.1f} deg beyond the upward limit +{up:g} deg")
-        if np.any(el < -down):
+        if np.any(el < -down - slack):
             parts.append(f"elevation {float(np.min(el)):+.1f} deg beyond the downward limit -{down:g} deg")
         warnings.warn(f"eye {side}: gaze " + " and ".join(parts) + "; clamped to the limit", GazeWarning, stacklevel=3)
     return az_c, el_c, clamped
@@ -627,11 +637,32 @@ class GazeSamples:
         d = {s: direction_from_angles(self.azimuth_deg[s], self.elevation_deg[s]) for s in SIDES}
         return _vergence(d["L"], d["R"])
 
-    def lid_samples(self):
-        """The lid weights as :class:`pipeline.model.facs.Samples` (to merge with AU time curves)."""
-        from pipeline.model.facs import Samples
-
+    def lid_samples(self) -> Samples:
+        """The lid weights as :class:`pipeline.model.facs.Samples`."""
         return Samples(self.fps, self.tokens, self.lid_weights)
+
+    def with_expression(self, expression: Samples | None = None, closing: Sequence[str] = CLOSING_AUS) -> Samples:
+        """The lid weights combined with an expression's AU time curves (e.g. blinks) into one
+        :class:`~pipeline.model.facs.Samples` for the rig's SkelAnimation, frame by frame with
+        :func:`combine_lids`; columns sorted by AU number, bilateral before sides.
+
+        Both must share the frame rate; when one is shorter it holds its last frame (the gaze its
+        last fixation, the expression its last weights)."""
+        if expression is None:
+            return self.lid_samples()
+        if expression.fps != self.fps:
+            raise GazeError(f"the expression is sampled at {expression.fps} fps, the gaze at {self.fps} fps")
+        n = max(len(self.times), len(expression.weights))
+
+        def held(weights: np.ndarray) -> np.ndarray:
+            pad = n - len(weights)
+            return np.concatenate([weights, np.repeat(weights[-1:], pad, axis=0)]) if pad else weights
+
+        lids, expr = held(self.lid_weights), held(np.asarray(expression.weights, np.float64))
+        out = combine_lids({t: lids[:, i] for i, t in enumerate(self.tokens)},
+                           {t: expr[:, i] for i, t in enumerate(expression.tokens)}, closing)
+        tokens = tuple(sorted(out, key=au_sort_key))
+        return Samples(self.fps, tokens, np.column_stack([np.broadcast_to(out[t], (n,)) for t in tokens]))
 
 
 def _fixations(fixations) -> tuple[np.ndarray, np.ndarray]:

@@ -18,7 +18,7 @@ Layout (inside a rig, :mod:`pipeline.usd.rig_layer`; prim names are stable)::
     /Rig/Looks/Iris_L, Iris_R  UsdPreviewSurface, diffuseColor <- UsdUVTexture
                                @./textures/<layer stem>_iris_L.png@ (sRGB, written beside the layer)
     /Rig/Looks/Pupil           UsdPreviewSurface, near-black diffuse, roughness 0.5
-    /Rig/Looks/Cornea          UsdPreviewSurface: opacity 0, ior = the anatomy's (1.376),
+    /Rig/Looks/Cornea          (both eyes) UsdPreviewSurface: opacity 0, ior = the anatomy's (1.376),
                                roughness 0, useSpecularWorkflow 0 (a clear dielectric)
 
 **Frames.** The *head frame* is the local frame of the Eyes prim (= the rig's frame: /Rig/Eyes
@@ -54,7 +54,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel
 
 from pipeline.errors import InputError
 from pipeline.usd import convert
@@ -137,11 +137,19 @@ def define_eyes(stage: Usd.Stage, root: Sdf.Path, looks: Sdf.Path, eyes, iris_as
     set_uniform(gp, IPD, t.Double, float(eyes.interpupillary_mm))
     set_uniform(gp, MIN_CLEARANCE, t.Double, float(eyes.min_clearance_mm))
     set_uniform(gp, MAX_LID_PUSH, t.Double, float(eyes.max_lid_push_mm))
+    set_uniform(gp, _EYES_NS + "maxOffsetChange", t.Double, float(eyes.max_offset_change_mm))
+    set_uniform(gp, _EYES_NS + "correctedActionUnits", t.TokenArray, convert.token_array(eyes.corrected_aus))
 
     sclera, _ = preview_material(stage, looks.AppendChild("Sclera"), {
         "diffuseColor": (t.Color3f, Gf.Vec3f(*SCLERA_COLOUR)), "roughness": (t.Float, SCLERA_ROUGHNESS)})
     pupil, _ = preview_material(stage, looks.AppendChild("Pupil"), {
         "diffuseColor": (t.Color3f, Gf.Vec3f(*PUPIL_COLOUR)), "roughness": (t.Float, 0.5)})
+    iors = {float(eyes.anatomy[s].cornea_ior) for s in SIDES}
+    if len(iors) != 1:
+        raise GazeLayerError(f"the two corneas have different refractive indices {sorted(iors)} (one Cornea material)")
+    cornea, _ = preview_material(stage, looks.AppendChild("Cornea"), {
+        "opacity": (t.Float, 0.0), "ior": (t.Float, iors.pop()), "roughness": (t.Float, CORNEA_ROUGHNESS),
+        "useSpecularWorkflow": (t.Int, 0), "diffuseColor": (t.Color3f, Gf.Vec3f(0.0, 0.0, 0.0))})
     for side in SIDES:
         anatomy = eyes.anatomy[side]
         eye = UsdGeom.Xform.Define(stage, group.GetPath().AppendChild(EYE_PRIMS[side]))
@@ -157,10 +165,6 @@ def define_eyes(stage: Usd.Stage, root: Sdf.Path, looks: Sdf.Path, eyes, iris_as
                             ("apexToRotationCentre", anatomy.apex_to_rotation_centre_mm),
                             ("scale", eyes.scale_applied[side]), ("scaleRequested", eyes.scale_requested[side])):
             set_uniform(prim, _EYE_NS + name, t.Double, float(value))
-        cornea, _ = preview_material(stage, looks.AppendChild(f"Cornea_{side}"), {
-            "opacity": (t.Float, 0.0), "ior": (t.Float, float(anatomy.cornea_ior)),
-            "roughness": (t.Float, CORNEA_ROUGHNESS), "useSpecularWorkflow": (t.Int, 0),
-            "diffuseColor": (t.Color3f, Gf.Vec3f(0.0, 0.0, 0.0))})
         iris_path = looks.AppendChild(f"Iris_{side}")
         iris, surface = preview_material(stage, iris_path, {"roughness": (t.Float, 0.4)})
         connect_texture(stage, surface, iris_path.AppendChild("Texture"), iris_path.AppendChild("StReader"),
@@ -305,12 +309,27 @@ def author_gaze(stage_or_path: Usd.Stage | str | os.PathLike, *, target: Sequenc
     rules : :class:`pipeline.model.gaze.GazeRules` (kappa, Listing, limits, lid coupling, clamp)
     rig : the rig's prim path when the stage holds several (default: the one set of eyes)
 
+    Gaze variants (the stimulus layer): select the variant, then author inside its edit context::
+
+        variants.SetVariantSelection("down")
+        with variants.GetVariantEditContext():
+            author_gaze(stage, angles=(0, -25, 600), times=[0])
+
+    (the lids are combined with the *composed* animation weights, so the selection must be the
+    variant being authored).
+
     Returns :class:`GazeAuthored`. GazeLayerError / GazeError (InputError, one line naming the
     file) for a bad request: no eyes, no camera, two kinds of target, a target behind the eyes.
     Nothing is written on error (a path is saved only after everything was computed).
     """
-    from pipeline.model.gaze import (DEFAULT_RULES, GazeError, combine_lids, fixation_sequence, gaze,
-                                     target_from_angles)
+    from pipeline.model.gaze import (
+        DEFAULT_RULES,
+        GazeError,
+        combine_lids,
+        fixation_sequence,
+        gaze,
+        target_from_angles,
+    )
 
     rules = DEFAULT_RULES if rules is None else rules
     path = None
@@ -465,7 +484,7 @@ def _author_lids(found: EyePrims, codes: list[float], lids_per_time: list[dict],
     old_tokens = [str(t) for t in (tokens_attr.Get() or [])]
     old_times = weights_attr.GetTimeSamples()
     anim_times = [float(t) for t in attr.GetTimeSamples()]
-    union = sorted(set(anim_times) | set(codes) | set(float(t) for t in old_times))
+    union = sorted(set(anim_times) | set(codes) | {float(t) for t in old_times})
 
     def old_delta(t: float) -> np.ndarray:
         d = np.zeros(len(names))
@@ -534,15 +553,15 @@ class EyePose:
     kappa_deg: float
 
 
-def read_gaze(stage_or_path: Usd.Stage | str | os.PathLike, time: float | Usd.TimeCode = Usd.TimeCode.EarliestTime(),
+def read_gaze(stage_or_path: Usd.Stage | str | os.PathLike, time: float | Usd.TimeCode | None = None,
               rig: str | Sdf.Path | None = None) -> dict[str, EyePose]:
-    """Both eyes' poses at ``time`` (side -> :class:`EyePose`) from the composed stage, world
-    transforms by ``UsdGeom.XformCache``."""
+    """Both eyes' poses at time code ``time`` (default: the earliest; side -> :class:`EyePose`)
+    from the composed stage, world transforms by ``UsdGeom.XformCache``."""
     from pipeline.model.gaze import GazeRules, visual_axis
 
     stage = stage_or_path if isinstance(stage_or_path, Usd.Stage) else open_stage(stage_or_path)
     found = find_eyes(stage, rig)
-    tc = _time(time)
+    tc = Usd.TimeCode.EarliestTime() if time is None else _time(time)
     cache = UsdGeom.XformCache(tc)
     out = {}
     for s, prim in found.eyes.items():
@@ -555,12 +574,9 @@ def read_gaze(stage_or_path: Usd.Stage | str | os.PathLike, time: float | Usd.Ti
         opt = np.array([0.0, 0.0, 1.0]) @ m[:3, :3]
         vis = local_visual @ m[:3, :3]
         target = prim.GetAttribute(TARGET).Get(tc)
-
-        def value(name):
-            v = prim.GetAttribute(name).Get(tc)
-            return float("nan") if v is None else float(v)
-
+        values = [prim.GetAttribute(name).Get(tc) for name in (AZIMUTH, ELEVATION, TORSION)]
+        az, el, tor = (float("nan") if v is None else float(v) for v in values)
         out[s] = EyePose(_apply(m, np.zeros(3)), m, quat, opt / np.linalg.norm(opt), vis / np.linalg.norm(vis),
                          None if target is None or not prim.GetAttribute(TARGET).HasAuthoredValue()
-                         else np.array(target, np.float64), value(AZIMUTH), value(ELEVATION), value(TORSION), kappa)
+                         else np.array(target, np.float64), az, el, tor, kappa)
     return out
