@@ -206,3 +206,20 @@ def test_label_image_covers_what_the_render_shows(project):
     skin = labels == batch.LABELS["skin"]
     assert 0.1 < skin.mean() < 0.9
     assert (background == ~skin).mean() > 0.95  # all but the anti-aliased silhouette pixels agree
+
+
+def test_environment_map_lights_the_render(project, tmp_path):
+    from pipeline.render.colour import read_exr, write_exr
+
+    sky = np.zeros((8, 16, 3), np.float32)
+    sky[..., 2] = 0.5  # a blue sky
+    write_exr(tmp_path / "sky.exr", sky)
+    text = DESIGN.replace('identities = ["face_a", "face_b"]', 'identities = ["face_a"]') + (
+        '[lighting.sky]\ndome = {type = "DomeLight", texture = "sky.exr"}\n')
+    design = parse_design(text, tmp_path / "sky.toml")
+    batch.render_design(design, project)
+    text = (project / "stimuli" / "tiny" / "stimulus.usda").read_text()
+    assert "sky.exr@" in text and "inputs:texture:file" in text
+    image = read_exr(project / "renders" / "tiny" / "face_a_neutral_none_upright_frontal_sky.exr")[0]
+    assert image[0, 0] == pytest.approx([0, 0, 0.5], abs=1e-3)  # the background is the environment
+    assert image[..., 0].max() == 0 and image[..., 2].mean() > 0.05
