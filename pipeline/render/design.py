@@ -22,7 +22,7 @@ Format (every table optional except ``identities``)::
     [gaze]                                 # degrees; azimuth + = toward the SUBJECT'S left (+X),
     straight = {azimuth = 0}               #   elevation + = up; distance (mm) from the eyes'
     left15 = {azimuth = 15}                #   midpoint, default the camera distance; or
-    at_camera = {target = "camera"}        #   target = [x, y, z] (mm, head frame) or "camera"
+    point = {target = [0, 30, 600]}        #   target = [x, y, z] (mm, head frame)
 
     [poses]                                # head rotation about the head centre, degrees:
     upright = {}                           #   yaw + turns the face to the subject's left,
@@ -110,13 +110,13 @@ _TOP_KEYS = ("name", "identities", "presets", "crossing", "expressions", "gaze",
 class Gaze:
     """A gaze level: angles (degrees; azimuth + toward the subject's left, elevation + up) at
     ``distance`` mm from the eyes' midpoint (None: the camera distance), or a ``target``
-    ((3,) mm, head frame) or ``"camera"``."""
+    ((3,) mm, head frame: it turns with the head)."""
 
     name: str
     azimuth: float = 0.0
     elevation: float = 0.0
     distance: float | None = None
-    target: tuple[float, float, float] | str | None = None
+    target: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -333,8 +333,10 @@ def _gaze(reader: _Reader, name: str, value) -> Gaze:
     if target is not None:
         if set(value) - {"target"}:
             raise reader.fail(f"{where}: give either target or azimuth/elevation/distance, not both")
-        if target != "camera":
-            target = reader.vector(target, f"{where}.target", 3)
+        if target == "camera":
+            raise reader.fail(f"{where}.target: \"camera\" is not supported yet (the gaze is per identity, the "
+                              "camera per view); give the point, e.g. the frontal camera's [0, 30, 700]")
+        target = reader.vector(target, f"{where}.target", 3)
     distance = value.get("distance")
     return Gaze(name, reader.number(value.get("azimuth", 0.0), f"{where}.azimuth"),
                 reader.number(value.get("elevation", 0.0), f"{where}.elevation"),

@@ -94,6 +94,8 @@ sun = {type = "DistantLight", direction = [0, -1, -1], intensity = 2}
     (MINIMAL + 'colour = 1', r"unknown key 'colour'"),
     (MINIMAL + '[views]\nfront = {azimut = 3}', r"views.front: unknown key 'azimut'"),
     (MINIMAL + '[gaze]\nnone = {}', r"gaze level name 'none' is reserved"),
+    (MINIMAL + '[gaze]\nme = {target = "camera"}', r"gaze.me.target: \"camera\" is not supported yet"),
+    (MINIMAL + '[gaze]\nme = {target = [1, 2]}', r"gaze.me.target must be a list of 3 numbers"),
     (MINIMAL + 'crossing = "rows"\n[[rows]]\nidentity = "face_c"', r"rows\[1\]: unknown identity 'face_c'"),
     (MINIMAL + '[render]\nequalise = {mean = 0.2, rms = 0.1}\nformats = ["png8"]', r"add \"exr\" to render.formats"),
 ])
