@@ -16,8 +16,9 @@ Steps of :func:`render_design` (the design: :mod:`pipeline.render.design`):
    (the scene is updated, not rebuilt, between expressions of one identity). Tasks return the
    pixels; this process writes the files (atomically), so workers need to read the project but
    never write to it.
-   With ``render.labels`` a label image per image (:func:`label_image`: skin, sclera, iris and
-   pupil of each eye, :data:`LABELS`; geometric, seen through the cornea without its refraction).
+   With ``render.labels`` a label image per image (:func:`label_image` of the bridge's masks:
+   skin, sclera, iris and pupil of each eye, :data:`LABELS`; seen through the cornea without its
+   refraction).
 4. Write ``manifest.csv`` (:data:`MANIFEST_COLUMNS`) and ``contact_sheet.png``, also when a render
    fails half way (then with the images finished so far, so a re-run renders only the rest).
 
@@ -326,70 +327,26 @@ def render_task(task: ImageTask) -> TaskResult:
         _WORKER["renderer"] = renderer
     composed = time.perf_counter()
     image = renderer.render(seed=task.seed, spp=task.spp)
-    labels = label_image(stage, renderer, timecode) if task.labels else None
+    labels = label_image(renderer.labels()) if task.labels else None
     done = time.perf_counter()
     return TaskResult(task.row.key, image, labels, renderer.variant,
                       {"compose": composed - start, "render": done - composed})
 
 
-#: Label ids of the label images (8-bit PNG, one id per pixel): what the camera sees first at
-#: each pixel centre, looking through the cornea (a clear dielectric) and nothing else.
+#: Label ids of the label images (8-bit PNG, one id per pixel) from the bridge's label masks
+#: (:meth:`pipeline.render.bridge.StageRenderer.labels`: what the ray through each pixel centre
+#: meets first, through the cornea without refracting); ``other`` is any other mesh.
 LABELS = {"background": 0, "skin": 1, "sclera_L": 2, "sclera_R": 3, "iris_L": 4, "iris_R": 5, "pupil_L": 6,
           "pupil_R": 7, "other": 8}
-#: Mesh prim name (and eye) -> label; meshes named Cornea are transparent to the labels.
-_PART_LABELS = {"Head": "skin", "Sclera": "sclera", "Iris": "iris", "Pupil": "pupil"}
 
 
-def _label_of(path: str) -> str | None:
-    parts = path.split("/")
-    name = parts[-1]
-    if name == "Cornea":
-        return None
-    label = _PART_LABELS.get(name, "other")
-    if label in ("sclera", "iris", "pupil"):
-        side = next((p[-1] for p in parts if p in ("Eye_L", "Eye_R")), None)
-        return f"{label}_{side}" if side else "other"
-    return label
-
-
-def label_image(stage, renderer, timecode) -> np.ndarray:
-    """(h, w) uint8 label ids (:data:`LABELS`) of the posed stage as the renderer's camera sees it:
-    every visible mesh but the corneas, projected with the bridge's camera model
-    (:meth:`pipeline.render.bridge.CameraModel.project`) and z-buffered at the pixel centres
-    (:func:`pipeline.render.raster.rasterize`; projected triangles are exact, no perspective
-    correction needed for coverage)."""
-    from pxr import UsdGeom
-
-    from pipeline.render.bridge import posed_points
-    from pipeline.render.raster import View, rasterize
-
-    camera = renderer.camera
-    width, height = camera.width, camera.height
-    world_to_camera = np.linalg.inv(camera.camera_to_world)
-    cache = UsdGeom.XformCache(timecode)
-    points, faces, ids = [], [], []
-    offset = 0
-    for source in renderer.sources:
-        label = _label_of(source.path)
-        if label is None:
-            continue
-        world = posed_points(stage, source, timecode, cache)
-        depth = -(world @ world_to_camera[:3, :3].T + world_to_camera[:3, 3])[:, 2]
-        pixels = camera.project(world)
-        keep = np.isfinite(pixels).all(1) & (depth > camera.near)
-        tris = source.triangles[keep[source.triangles].all(1)]
-        pixels = np.nan_to_num(pixels)
-        points.append(np.column_stack([pixels[:, 0], -pixels[:, 1], -depth]))
-        faces.append(tris + offset)
-        ids.append(np.full(len(tris), LABELS[label], np.uint8))
-        offset += len(world)
-    out = np.zeros((height, width), np.uint8)
-    if not points:
-        return out
-    view = View((width / 2, -height / 2), 1.0, width, height)  # pixel coordinates straight through
-    fragments = rasterize(np.concatenate(points), np.concatenate(faces), view)
-    covered = fragments.triangle >= 0
-    out[covered] = np.concatenate(ids)[fragments.triangle[covered]]
+def label_image(masks: dict) -> np.ndarray:
+    """(h, w) uint8 :data:`LABELS` ids from the bridge's masks (name -> (h, w) bool)."""
+    shape = np.asarray(masks["background"]).shape
+    out = np.full(shape, LABELS["other"], np.uint8)
+    for name, value in LABELS.items():
+        if name in masks and name != "other":
+            out[np.asarray(masks[name], bool)] = value
     return out
 
 
