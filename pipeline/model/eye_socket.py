@@ -57,6 +57,7 @@ the head can be passed as points too (a chord between two outside vertices can d
 from __future__ import annotations
 
 import logging
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -636,6 +637,7 @@ def gaze_poses(centres: Mapping[str, np.ndarray], tokens: Sequence[str], rules=N
     that is dropped too, unless it was empty to begin with)."""
     from pipeline.model.gaze import (
         DEFAULT_RULES,
+        GazeWarning,
         combine_lids,
         direction_from_angles,
         eye_rotation,
@@ -659,8 +661,11 @@ def gaze_poses(centres: Mapping[str, np.ndarray], tokens: Sequence[str], rules=N
     for a in az:
         for e in el:
             direction = direction_from_angles(a, e)
-            rot = {s: eye_rotation(c, (np.asarray(c) + 1.0e5 * direction) if distance_mm is None
-                                   else cyclopean + distance_mm * direction, s, rules) for s, c in centres.items()}
+            with warnings.catch_warnings():   # near the limits a near target clamps one eye: expected here
+                warnings.simplefilter("ignore", GazeWarning)
+                rot = {s: eye_rotation(c, (np.asarray(c) + 1.0e5 * direction) if distance_mm is None
+                                       else cyclopean + distance_mm * direction, s, rules)
+                       for s, c in centres.items()}
             lids = lid_weights(rot["L"].elevation_deg, rot["R"].elevation_deg, rules)
             lids = {t: x for t, x in lids.items() if t in have}
             for w in sets:
@@ -724,7 +729,6 @@ def fit_rig_eyes(head, eye_mask: np.ndarray, landmark_ids: Mapping[str, int], re
 
     Returns (the head without helpers, lids conformed; RigEyes). EyeWarnings of the anatomy's
     clamp are logged, not raised."""
-    import warnings
 
     from pipeline.model.eye import EyeAnatomy, eye_meshes, procedural_iris
     from pipeline.model.rig import remove_vertices
