@@ -33,9 +33,9 @@ import numpy as np
 from _table import Row, print_table  # also makes the repository root importable
 from bench_rangefinder import time_it
 from bench_rig import procedural_png
+from pxr import Gf, Usd, UsdGeom, UsdLux
 
 import pipeline.usd  # noqa: F401  (registers the schema plugin first)
-from pxr import Gf, Usd, UsdGeom, UsdLux
 
 TITLE = "bench_render: USD -> Mitsuba bridge, per-image overhead and scene reuse"
 TARGET_OVERHEAD = 0.05

@@ -74,7 +74,7 @@ import os
 import subprocess
 import sys
 import warnings
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -86,6 +86,8 @@ from pipeline.geometry.mesh import triangulate_polygons, vertex_normals
 
 logger = logging.getLogger(__name__)
 
+#: USD's default time code (the default argument of every ``time``).
+DEFAULT_TIME = Usd.TimeCode.Default()
 #: Variants tried by :func:`choose_variant`, best first (scalar_rgb is the fallback).
 VARIANTS = ("cuda_ad_rgb", "llvm_ad_rgb")
 FALLBACK_VARIANT = "scalar_rgb"
@@ -109,7 +111,7 @@ PREVIEW_SURFACE_DEFAULTS = {"diffuseColor": (0.18, 0.18, 0.18), "roughness": 0.5
 # --------------------------------------------------------------------------- variant
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def variant_usable(name: str) -> bool:
     """True when Mitsuba variant ``name`` loads and renders here. Probed in a subprocess: with an
     unusable LLVM (Debian 12's LLVM 15) the llvm variants abort the process (SIGABRT), which no
@@ -120,11 +122,11 @@ def variant_usable(name: str) -> bool:
         return False
     if name.startswith("cuda") and not _has_cuda_driver():
         return False
-    code = ("import mitsuba as mi; mi.set_variant(%r); s = mi.load_dict({'type': 'scene', 'integrator': {'type': "
-            "'path'}, 'sensor': {'type': 'perspective', 'film': {'type': 'hdrfilm', 'width': 4, 'height': 4}}, "
-            "'e': {'type': 'constant'}}); mi.render(s, spp=1); print('ok')" % name)
+    code = (f"import mitsuba as mi; mi.set_variant({name!r}); s = mi.load_dict({{'type': 'scene', 'integrator': "
+            "{'type': 'path'}, 'sensor': {'type': 'perspective', 'film': {'type': 'hdrfilm', 'width': 4, "
+            "'height': 4}}, 'e': {'type': 'constant'}}); mi.render(s, spp=1); print('ok')")
     try:
-        done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+        done = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=300)
     except (OSError, subprocess.TimeoutExpired):
         return False
     return done.returncode == 0 and done.stdout.strip().endswith("ok")
@@ -327,7 +329,7 @@ def _camera_prim(stage: Usd.Stage, path: str | None) -> Usd.Prim:
 
 
 def camera_model(stage: Usd.Stage, camera: str | None, width: int, height: int,
-                 time=Usd.TimeCode.Default(), xform_cache: UsdGeom.XformCache | None = None) -> CameraModel:
+                 time=DEFAULT_TIME, xform_cache: UsdGeom.XformCache | None = None) -> CameraModel:
     """The :class:`CameraModel` of the camera ``camera`` (None: default, see RenderOptions) at
     ``time`` for a ``width`` x ``height`` image."""
     prim = _camera_prim(stage, camera)
@@ -365,7 +367,7 @@ def camera_model(stage: Usd.Stage, camera: str | None, width: int, height: int,
 
 
 def camera_projection(stage: Usd.Stage, camera_path: str | None, width: int, height: int,
-                      time=Usd.TimeCode.Default()):
+                      time=DEFAULT_TIME):
     """A function (n, 3) world points (stage units) -> (n, 2) pixel coordinates of the camera
     ``camera_path`` in a ``width`` x ``height`` render (:meth:`CameraModel.project`)."""
     return camera_model(stage, camera_path, width, height, time).project
@@ -441,10 +443,10 @@ def _input_value(shader: UsdShade.Shader, name: str, time, where: str):
                 space = upstream.GetInput("sourceColorSpace")
                 space = str(space.Get(time)) if space and space.Get(time) else "auto"
                 extra = {}
-                for name in ("scale", "bias"):
-                    value = upstream.GetInput(name).Get(time) if upstream.GetInput(name) else None
+                for key in ("scale", "bias"):
+                    value = upstream.GetInput(key).Get(time) if upstream.GetInput(key) else None
                     if value is not None:
-                        extra[name] = tuple(float(v) for v in value)
+                        extra[key] = tuple(float(v) for v in value)
                 return TextureRef(asset.resolvedPath, space, str(output), **extra)
             raise RenderError(f"{shader.GetPath()}.inputs:{name} is connected to {upstream.GetPath()} "
                               f"({upstream.GetShaderId() if upstream else 'not a shader'}); only UsdUVTexture "
@@ -492,7 +494,7 @@ def load_texture(file: str, colour_space: str = "auto") -> np.ndarray:
     path = Path(file)
     try:
         raw = np.array(mi.Bitmap(str(path)))
-    except Exception as exc:  # Mitsuba raises RuntimeError / ValueError for a bad file
+    except (RuntimeError, ValueError, OSError) as exc:  # what Mitsuba's Bitmap raises for a bad file
         raise RenderError(f"cannot read the texture: {str(exc).splitlines()[0] if str(exc) else exc}", path) from None
     if raw.ndim == 2:
         raw = raw[..., None]
@@ -875,7 +877,7 @@ class StageRenderer:
     >>> renderer.update(stage, Usd.TimeCode(12)); image2 = renderer.render()
     """
 
-    def __init__(self, stage: Usd.Stage, options: RenderOptions | None = None, time=Usd.TimeCode.Default()):
+    def __init__(self, stage: Usd.Stage, options: RenderOptions | None = None, time=DEFAULT_TIME):
         self.options = options or RenderOptions()
         self.variant = choose_variant(self.options.variant)
         self.mi = _mitsuba(self.variant)
@@ -1016,7 +1018,7 @@ class StageRenderer:
 
     # -- per image
 
-    def update(self, stage: Usd.Stage, time=Usd.TimeCode.Default()) -> None:
+    def update(self, stage: Usd.Stage, time=DEFAULT_TIME) -> None:
         """Pose the scene for ``stage`` at ``time``: vertex positions / normals of every mesh
         (blend shapes and world transforms) and the camera through ``mi.traverse``. When the
         meshes, their materials or the lights differ from the built scene (another identity,
@@ -1120,7 +1122,7 @@ def _buffer(current, values: np.ndarray):
     return type(current)(np.ascontiguousarray(np.asarray(values).ravel(), np.asarray(values).dtype))
 
 
-def render_stage(stage: Usd.Stage, options: RenderOptions | None = None, time=Usd.TimeCode.Default()) -> np.ndarray:
+def render_stage(stage: Usd.Stage, options: RenderOptions | None = None, time=DEFAULT_TIME) -> np.ndarray:
     """One image of ``stage`` at ``time``: (h, w, 3) float32 linear Rec.709 (builds a scene; use
     :class:`StageRenderer` to render many images of one scene)."""
     return StageRenderer(stage, options, time).render()

@@ -17,7 +17,12 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, UsdSkel, Vt
 from pipeline.errors import RenderError
 from pipeline.model.rig import RigHead
 from pipeline.render import bridge, colour
-from pipeline.render.bridge import RenderOptions, StageRenderer, camera_projection, render_stage
+from pipeline.render.bridge import (
+    RenderOptions,
+    StageRenderer,
+    camera_projection,
+    render_stage,
+)
 from pipeline.usd import rig_layer as rl
 from tests.render import scenes
 from tests.synthetic_faces import toy_expression_model
@@ -67,7 +72,7 @@ def test_camera_follows_usd_conventions():
     stage = scenes.new_stage()
     scenes.add_camera(stage, translate=(0, 0, 100), focal=50, aperture=(36, 24))
     project = camera_projection(stage, "/Camera", 60, 40)
-    (cx, cy), (rx, ry), (ux, uy) = project([[0, 0, 0], [10, 0, 0], [0, 10, 0]])
+    (cx, cy), (rx, _), (_, uy) = project([[0, 0, 0], [10, 0, 0], [0, 10, 0]])
     assert (cx, cy) == pytest.approx((30, 20)) and rx > cx and uy < cy
     # 10 mm at 100 mm distance, focal 50 on a 36 mm aperture over 60 px: 10/100 * 50/18 * 30 px
     assert rx - cx == pytest.approx(10 / 100 * 50 / 18 * 30)
@@ -519,7 +524,7 @@ image = StageRenderer(_rig_stage({str(toy_rig)!r}), RenderOptions(width=24, heig
                       Usd.TimeCode(2)).render()
 np.save({str(tmp_path / 'other.npy')!r}, image)
 """
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
+    done = subprocess.run([sys.executable, "-c", script], check=False, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     here = StageRenderer(_rig_stage(toy_rig), RenderOptions(width=24, height=24, spp=4, seed=9),
                          Usd.TimeCode(2)).render()

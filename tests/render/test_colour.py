@@ -4,7 +4,6 @@ and SHINE-style equalisation within 0.5 %."""
 
 from __future__ import annotations
 
-import io
 import json
 
 import numpy as np
