@@ -54,7 +54,8 @@ What is read, and how (stage units are kept: the scene is in mm when metersPerUn
   from a ``UsdUVTexture`` (file read by :func:`load_texture`, decoded with IEC 61966-2-1 unless
   ``sourceColorSpace = raw``; 16-bit PNGs keep their precision) or a constant; ``roughness``,
   ``metallic``; ``ior`` gives the principled ``specular`` (F0 = ((n - 1) / (n + 1))**2, Mitsuba's
-  specular = F0 / 0.08). ``opacity < 1`` -> ``dielectric`` (``roughdielectric`` when roughness >
+  specular = F0 / 0.08), or with ``useSpecularWorkflow = 1`` F0 = the luminance of ``specularColor``
+  (no tint, metallic 0). ``opacity < 1`` -> ``dielectric`` (``roughdielectric`` when roughness >
   0.01) with ``int_ior = ior`` (the cornea). ``emissiveColor`` > 0 adds an area emitter of that
   radiance. A material named ``Skin`` is skin: ``preview`` = principled with the albedo texture;
   ``photoreal`` = :mod:`pipeline.render.skin` (rough dielectric boundary, homogeneous interior
@@ -413,6 +414,7 @@ class MaterialSpec:
     opacity: float = 1.0
     ior: float = 1.5
     emissive: tuple = (0.0, 0.0, 0.0)
+    specular_colour: tuple | None = None   # the specular workflow's specularColor (None: metallic workflow)
 
     @property
     def is_skin(self) -> bool:
@@ -475,10 +477,14 @@ def material_spec(prim: Usd.Prim, time, where: str) -> MaterialSpec:
             values[key] = PREVIEW_SURFACE_DEFAULTS[key]
     if isinstance(values["emissiveColor"], TextureRef):
         values["emissiveColor"] = PREVIEW_SURFACE_DEFAULTS["emissiveColor"]
+    specular = None
+    if int(get("useSpecularWorkflow") or 0):
+        specular = get("specularColor")
+        specular = PREVIEW_SURFACE_DEFAULTS["specularColor"] if isinstance(specular, TextureRef) else tuple(specular)
     return MaterialSpec(name=material.GetPrim().GetName(), diffuse=values["diffuseColor"],
                         roughness=float(values["roughness"]), metallic=float(values["metallic"]),
                         opacity=float(values["opacity"]), ior=float(values["ior"]),
-                        emissive=tuple(values["emissiveColor"]))
+                        emissive=tuple(values["emissiveColor"]), specular_colour=specular)
 
 
 @functools.lru_cache(maxsize=32)
@@ -566,9 +572,13 @@ def preview_bsdf(mi, spec: MaterialSpec) -> dict:
             return {"type": "roughdielectric", "int_ior": spec.ior, "ext_ior": 1.0, "distribution": "ggx",
                     "alpha": spec.roughness ** 2}
         return {"type": "dielectric", "int_ior": spec.ior, "ext_ior": 1.0}
+    if spec.specular_colour is None:
+        metallic, specular = float(np.clip(spec.metallic, 0.0, 1.0)), _specular_of_ior(spec.ior)
+    else:   # specular workflow: F0 = specularColor (its luminance; Mitsuba's specular = F0 / 0.08)
+        f0 = float(np.dot(spec.specular_colour, (0.2126, 0.7152, 0.0722)))
+        metallic, specular = 0.0, float(np.clip(f0 / 0.08, 0.0, 1.0))
     principled = {"type": "principled", "base_color": _colour_texture(mi, spec.diffuse),
-                  "roughness": float(np.clip(spec.roughness, 0.0, 1.0)),
-                  "metallic": float(np.clip(spec.metallic, 0.0, 1.0)), "specular": _specular_of_ior(spec.ior)}
+                  "roughness": float(np.clip(spec.roughness, 0.0, 1.0)), "metallic": metallic, "specular": specular}
     return {"type": "twosided", "bsdf": principled}
 
 

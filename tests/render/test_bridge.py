@@ -529,3 +529,18 @@ np.save({str(tmp_path / 'other.npy')!r}, image)
     here = StageRenderer(_rig_stage(toy_rig), RenderOptions(width=24, height=24, spp=4, seed=9),
                          Usd.TimeCode(2)).render()
     assert np.load(tmp_path / "other.npy").tobytes() == here.tobytes()
+
+
+def test_preview_material_rules():
+    """metallic / specular workflow / dielectric roughness -> the principled and dielectric inputs."""
+    import mitsuba as mi
+
+    spec = bridge.MaterialSpec("Iris_L", diffuse=(0.2, 0.3, 0.4), roughness=0.4, metallic=0.25, ior=1.4)
+    principled = bridge.preview_bsdf(mi, spec)["bsdf"]
+    assert principled["metallic"] == 0.25 and principled["specular"] == pytest.approx(((0.4 / 2.4) ** 2) / 0.08)
+    workflow = bridge.preview_bsdf(mi, bridge.MaterialSpec("Sclera", specular_colour=(0.04, 0.04, 0.04)))["bsdf"]
+    assert workflow["metallic"] == 0.0 and workflow["specular"] == pytest.approx(0.5)
+    assert bridge.preview_bsdf(mi, bridge.MaterialSpec("Cornea", opacity=0.0, ior=1.376, roughness=0.0)) == \
+        {"type": "dielectric", "int_ior": 1.376, "ext_ior": 1.0}
+    rough = bridge.preview_bsdf(mi, bridge.MaterialSpec("Tear", opacity=0.5, ior=1.33, roughness=0.2))
+    assert rough["type"] == "roughdielectric" and rough["alpha"] == pytest.approx(0.04)
