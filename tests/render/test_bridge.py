@@ -510,16 +510,19 @@ def test_texture_scale_and_bias_and_rigid_animation_through_update(tmp_path):
 
 
 def test_same_seed_same_bytes_in_another_process(toy_rig, tmp_path):
-    """Batch executors render in other processes: the image must not depend on the process."""
+    """Batch executors render in other processes, on machines with other core counts: the image
+    must depend on neither (the other process renders on one thread)."""
     import subprocess
     import sys
 
     script = f"""
 import sys; sys.path.insert(0, {str(Path(__file__).resolve().parents[2])!r})
-import pipeline.usd, numpy as np
+import pipeline.usd, numpy as np, drjit as dr, mitsuba as mi
 from tests.render.test_bridge import _rig_stage
-from pipeline.render.bridge import StageRenderer, RenderOptions
+from pipeline.render.bridge import StageRenderer, RenderOptions, choose_variant
 from pxr import Usd
+mi.set_variant(choose_variant())
+dr.set_thread_count(1)
 image = StageRenderer(_rig_stage({str(toy_rig)!r}), RenderOptions(width=24, height=24, spp=4, seed=9),
                       Usd.TimeCode(2)).render()
 np.save({str(tmp_path / 'other.npy')!r}, image)
