@@ -33,7 +33,11 @@ PROJECTION_LIMIT_PX = 0.5
 
 @pytest.fixture(scope="module", autouse=True)
 def variant():
-    return bridge.choose_variant()
+    import mitsuba as mi
+
+    chosen = bridge.choose_variant()
+    mi.set_variant(chosen)       # tests that build Mitsuba dicts directly need one set
+    return chosen
 
 
 def _png(rgb, size=16) -> bytes:
@@ -547,3 +551,27 @@ def test_preview_material_rules():
         {"type": "dielectric", "int_ior": 1.376, "ext_ior": 1.0}
     rough = bridge.preview_bsdf(mi, bridge.MaterialSpec("Tear", opacity=0.5, ior=1.33, roughness=0.2))
     assert rough["type"] == "roughdielectric" and rough["alpha"] == pytest.approx(0.04)
+
+
+def test_disk_point_and_colour_temperature_lights():
+    import mitsuba as mi
+
+    stage = scenes.new_stage()
+    disk = UsdLux.DiskLight.Define(stage, "/Disk")
+    disk.CreateRadiusAttr(10.0)
+    disk.CreateIntensityAttr(4.0)
+    disk.CreateNormalizeAttr(True)
+    bulb = UsdLux.SphereLight.Define(stage, "/Point")
+    bulb.CreateRadiusAttr(2.0)
+    bulb.CreateTreatAsPointAttr(True)
+    bulb.CreateIntensityAttr(8.0)
+    warm = UsdLux.RectLight.Define(stage, "/Warm")
+    warm.CreateEnableColorTemperatureAttr(True)
+    warm.CreateColorTemperatureAttr(3000.0)
+    lights = bridge._light_dicts(mi, stage, Usd.TimeCode.Default(), UsdGeom.XformCache())
+    assert lights["light_0"]["type"] == "disk" and lights["light_0"]["flip_normals"]
+    assert np.allclose(lights["light_0"]["emitter"]["radiance"]["value"], 4.0 / (math.pi * 100))
+    assert lights["light_1"]["type"] == "point"
+    assert np.allclose(lights["light_1"]["intensity"]["value"], 8.0 * math.pi * 4.0)   # L * pi r^2
+    rgb = np.array(lights["light_2"]["emitter"]["radiance"]["value"])
+    assert np.allclose(rgb, np.asarray(UsdLux.BlackbodyTemperatureAsRgb(3000.0))) and rgb[0] > rgb[2]
