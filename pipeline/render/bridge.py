@@ -75,7 +75,7 @@ import os
 import subprocess
 import sys
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -1122,9 +1122,6 @@ class StageRenderer:
                     out[key] = out.get(key, np.zeros(w * h, bool)) | (passed[i] if source.material.is_dielectric
                                                                       else first == i)
         return {k: v.reshape(h, w) for k, v in out.items()}
-
-    def with_options(self, **changes) -> RenderOptions:
-        return replace(self.options, **changes)
 
 
 def _buffer(current, values: np.ndarray):
