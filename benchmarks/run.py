@@ -34,6 +34,7 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     "fit": ("bench_fit", [], ["--count", "4", "--samples", "1", "--no-known"]),
     "ict_expressions": ("bench_ict_expressions", [], ["--n", "3", "--rigs", "1"]),
     "gaze": ("bench_gaze", [], ["--repeat", "200", "--seconds", "2", "--fixations", "5"]),
+    "render": ("bench_render", [], ["--size", "64", "--spp", "4", "--batch", "3", "--repeat", "1"]),
 }
 
 
