@@ -17,7 +17,12 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, UsdSkel, Vt
 from pipeline.errors import RenderError
 from pipeline.model.rig import RigHead
 from pipeline.render import bridge, colour
-from pipeline.render.bridge import RenderOptions, StageRenderer, camera_projection, render_stage
+from pipeline.render.bridge import (
+    RenderOptions,
+    StageRenderer,
+    camera_projection,
+    render_stage,
+)
 from pipeline.usd import rig_layer as rl
 from tests.render import scenes
 from tests.synthetic_faces import toy_expression_model
@@ -28,7 +33,11 @@ PROJECTION_LIMIT_PX = 0.5
 
 @pytest.fixture(scope="module", autouse=True)
 def variant():
-    return bridge.choose_variant()
+    import mitsuba as mi
+
+    chosen = bridge.choose_variant()
+    mi.set_variant(chosen)       # tests that build Mitsuba dicts directly need one set
+    return chosen
 
 
 def _png(rgb, size=16) -> bytes:
@@ -67,7 +76,7 @@ def test_camera_follows_usd_conventions():
     stage = scenes.new_stage()
     scenes.add_camera(stage, translate=(0, 0, 100), focal=50, aperture=(36, 24))
     project = camera_projection(stage, "/Camera", 60, 40)
-    (cx, cy), (rx, ry), (ux, uy) = project([[0, 0, 0], [10, 0, 0], [0, 10, 0]])
+    (cx, cy), (rx, _), (_, uy) = project([[0, 0, 0], [10, 0, 0], [0, 10, 0]])
     assert (cx, cy) == pytest.approx((30, 20)) and rx > cx and uy < cy
     # 10 mm at 100 mm distance, focal 50 on a 36 mm aperture over 60 px: 10/100 * 50/18 * 30 px
     assert rx - cx == pytest.approx(10 / 100 * 50 / 18 * 30)
@@ -505,22 +514,64 @@ def test_texture_scale_and_bias_and_rigid_animation_through_update(tmp_path):
 
 
 def test_same_seed_same_bytes_in_another_process(toy_rig, tmp_path):
-    """Batch executors render in other processes: the image must not depend on the process."""
+    """Batch executors render in other processes, on machines with other core counts: the image
+    must depend on neither (the other process renders on one thread)."""
     import subprocess
     import sys
 
     script = f"""
 import sys; sys.path.insert(0, {str(Path(__file__).resolve().parents[2])!r})
-import pipeline.usd, numpy as np
+import pipeline.usd, numpy as np, drjit as dr, mitsuba as mi
 from tests.render.test_bridge import _rig_stage
-from pipeline.render.bridge import StageRenderer, RenderOptions
+from pipeline.render.bridge import StageRenderer, RenderOptions, choose_variant
 from pxr import Usd
+mi.set_variant(choose_variant())
+dr.set_thread_count(1)
 image = StageRenderer(_rig_stage({str(toy_rig)!r}), RenderOptions(width=24, height=24, spp=4, seed=9),
                       Usd.TimeCode(2)).render()
 np.save({str(tmp_path / 'other.npy')!r}, image)
 """
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
+    done = subprocess.run([sys.executable, "-c", script], check=False, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     here = StageRenderer(_rig_stage(toy_rig), RenderOptions(width=24, height=24, spp=4, seed=9),
                          Usd.TimeCode(2)).render()
     assert np.load(tmp_path / "other.npy").tobytes() == here.tobytes()
+
+
+def test_preview_material_rules():
+    """metallic / specular workflow / dielectric roughness -> the principled and dielectric inputs."""
+    import mitsuba as mi
+
+    spec = bridge.MaterialSpec("Iris_L", diffuse=(0.2, 0.3, 0.4), roughness=0.4, metallic=0.25, ior=1.4)
+    principled = bridge.preview_bsdf(mi, spec)["bsdf"]
+    assert principled["metallic"] == 0.25 and principled["specular"] == pytest.approx(((0.4 / 2.4) ** 2) / 0.08)
+    workflow = bridge.preview_bsdf(mi, bridge.MaterialSpec("Sclera", specular_colour=(0.04, 0.04, 0.04)))["bsdf"]
+    assert workflow["metallic"] == 0.0 and workflow["specular"] == pytest.approx(0.5)
+    assert bridge.preview_bsdf(mi, bridge.MaterialSpec("Cornea", opacity=0.0, ior=1.376, roughness=0.0)) == \
+        {"type": "dielectric", "int_ior": 1.376, "ext_ior": 1.0}
+    rough = bridge.preview_bsdf(mi, bridge.MaterialSpec("Tear", opacity=0.5, ior=1.33, roughness=0.2))
+    assert rough["type"] == "roughdielectric" and rough["alpha"] == pytest.approx(0.04)
+
+
+def test_disk_point_and_colour_temperature_lights():
+    import mitsuba as mi
+
+    stage = scenes.new_stage()
+    disk = UsdLux.DiskLight.Define(stage, "/Disk")
+    disk.CreateRadiusAttr(10.0)
+    disk.CreateIntensityAttr(4.0)
+    disk.CreateNormalizeAttr(True)
+    bulb = UsdLux.SphereLight.Define(stage, "/Point")
+    bulb.CreateRadiusAttr(2.0)
+    bulb.CreateTreatAsPointAttr(True)
+    bulb.CreateIntensityAttr(8.0)
+    warm = UsdLux.RectLight.Define(stage, "/Warm")
+    warm.CreateEnableColorTemperatureAttr(True)
+    warm.CreateColorTemperatureAttr(3000.0)
+    lights = bridge._light_dicts(mi, stage, Usd.TimeCode.Default(), UsdGeom.XformCache())
+    assert lights["light_0"]["type"] == "disk" and lights["light_0"]["flip_normals"]
+    assert np.allclose(lights["light_0"]["emitter"]["radiance"]["value"], 4.0 / (math.pi * 100))
+    assert lights["light_1"]["type"] == "point"
+    assert np.allclose(lights["light_1"]["intensity"]["value"], 8.0 * math.pi * 4.0)   # L * pi r^2
+    rgb = np.array(lights["light_2"]["emitter"]["radiance"]["value"])
+    assert np.allclose(rgb, np.asarray(UsdLux.BlackbodyTemperatureAsRgb(3000.0))) and rgb[0] > rgb[2]
