@@ -24,8 +24,8 @@ Layout (prim paths are stable; the batch and scripts use them)::
                                 a bilateral AU goes to the bilateral token when the rig has it, else to
                                 both sides) with the gaze's lid weights combined in
                                 (pipeline.model.gaze.combine_lids)
-    Every override is a default plus one time sample at 0 (held at every time code): USD resolves
-    time samples before defaults, so a default alone would lose to the rig's samples.
+    Every override is a default value: a stronger opinion's default beats the rig's time samples
+    at every time code (value resolution goes by strength first).
     /Stimulus/Camera            Camera: focalLength, vertical/horizontalAperture (only their ratio
                                 matters: a pinhole), clippingRange (mm); variant view=<name>
                                 authors xformOp:transform (orbit about the head centre, looking at it)
@@ -330,14 +330,12 @@ def _nest(layer: Sdf.Layer, site: Sdf.Path, set_name: str) -> None:
         spec.variantSetNameList.prependedItems.append(set_name)
 
 
-def _held(layer: Sdf.Layer, prim_path: Sdf.Path, name: str, kind, value) -> None:
-    """An over at ``prim_path`` with attribute ``name`` = ``value`` as the default and as a time
-    sample at 0 (held at every time code: USD resolves time samples of any layer before defaults,
-    so a default alone would lose to the rig's samples)."""
+def _override(layer: Sdf.Layer, prim_path: Sdf.Path, name: str, kind, value) -> None:
+    """An over at ``prim_path`` with attribute ``name``'s default = ``value`` (stronger than the
+    rig, so it wins over the rig's time samples at every time code)."""
     spec = Sdf.CreatePrimInLayer(layer, prim_path)
     attr = spec.attributes.get(name) or Sdf.AttributeSpec(spec, name, kind)
     attr.default = value
-    layer.SetTimeSample(attr.path, 0.0, value)
 
 
 def _author_gaze_and_expressions(stage: Usd.Stage, design, rigs: Rigs, identity: str, weights: dict,
@@ -366,13 +364,13 @@ def _author_gaze_and_expressions(stage: Usd.Stage, design, rigs: Rigs, identity:
                 eye = site_g.AppendPath(f"Face/Eyes/Eye_{side}")
                 rotation = solution.rotations[side]
                 w, x, y, z = (float(v) for v in rotation.quaternion)
-                _held(layer, eye, "xformOp:orient", t.Quatf, Gf.Quatf(w, x, y, z))
-                _held(layer, eye, AZIMUTH, t.Double, float(rotation.azimuth_deg))
-                _held(layer, eye, ELEVATION, t.Double, float(rotation.elevation_deg))
-                _held(layer, eye, TORSION, t.Double, float(rotation.torsion_deg))
-                _held(layer, eye, CLAMPED, t.Bool, bool(rotation.clamped))
+                _override(layer, eye, "xformOp:orient", t.Quatf, Gf.Quatf(w, x, y, z))
+                _override(layer, eye, AZIMUTH, t.Double, float(rotation.azimuth_deg))
+                _override(layer, eye, ELEVATION, t.Double, float(rotation.elevation_deg))
+                _override(layer, eye, TORSION, t.Double, float(rotation.torsion_deg))
+                _override(layer, eye, CLAMPED, t.Bool, bool(rotation.clamped))
                 if upright:  # the head frame is stage space only when the head is not turned
-                    _held(layer, eye, TARGET, t.Point3f, Gf.Vec3f(*(float(v) for v in solution.target)))
+                    _override(layer, eye, TARGET, t.Point3f, Gf.Vec3f(*(float(v) for v in solution.target)))
         for expression_name in design.expressions:
             vector = weights[expression_name]
             if any(lids.values()):
@@ -382,7 +380,7 @@ def _author_gaze_and_expressions(stage: Usd.Stage, design, rigs: Rigs, identity:
                     if tok in column:
                         vector[column[tok]] = w
             site_e = site_g.AppendVariantSelection("expression", expression_name)
-            _held(layer, site_e.AppendPath("Face/Skeleton/Animation"), "blendShapeWeights", t.FloatArray,
+            _override(layer, site_e.AppendPath("Face/Skeleton/Animation"), "blendShapeWeights", t.FloatArray,
                   convert.float_array(vector))
 
 
