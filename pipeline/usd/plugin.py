@@ -35,8 +35,10 @@ FIT_API = "FaceStimFitAPI"
 EYES_API = "FaceStimEyesAPI"
 EYE_API = "FaceStimEyeAPI"
 GAZE_API = "FaceStimGazeAPI"
+RENDER_SETTINGS_API = "FaceStimRenderSettingsAPI"
 SCHEMA_IDENTIFIERS: tuple[str, ...] = (SCAN_API, LANDMARKS_API, SUBJECT_API, NORMALIZE_API, RESAMPLE_API, MODEL_API,
-                                       EXPRESSION_API, RIG_API, FIT_API, EYES_API, EYE_API, GAZE_API)
+                                       EXPRESSION_API, RIG_API, FIT_API, EYES_API, EYE_API, GAZE_API,
+                                       RENDER_SETTINGS_API)
 
 _lock = threading.Lock()
 _registered = False
