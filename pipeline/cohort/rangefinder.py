@@ -53,6 +53,7 @@ from pipeline.cohort.config import RangeFinderConfig, _is_int
 from pipeline.errors import InputError, LandmarkError
 from pipeline.geometry.mesh import ScanData, TexturedMesh, luminance
 from pipeline.geometry.raycast import RayCaster
+from pipeline.geometry.viewpoint import rotation_matrix
 from pipeline.geometry.surface import triangulate_grid
 from pipeline.tolerances import LANDMARK_SURFACE_LIMIT_MM
 
@@ -153,16 +154,6 @@ class ScanTruth:
 
 
 # ----------------------------------------------------------------------------------- geometry
-
-
-def rotation_matrix(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.ndarray:
-    """R = Ry(yaw) @ Rx(pitch) @ Rz(roll), right-handed, angles in degrees. Returns (3, 3) float64."""
-    y, p, r = np.radians([yaw_deg, pitch_deg, roll_deg])
-    cy, sy, cp, sp, cr, sr = np.cos(y), np.sin(y), np.cos(p), np.sin(p), np.cos(r), np.sin(r)
-    ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cp, -sp], [0.0, sp, cp]])
-    rz = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])
-    return ry @ rx @ rz
 
 
 def pose_matrix(angles_deg, centre, distance_mm: float) -> np.ndarray:

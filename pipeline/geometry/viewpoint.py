@@ -11,7 +11,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.cohort.rangefinder import rotation_matrix
+
+
+def rotation_matrix(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.ndarray:
+    """R = Ry(yaw) @ Rx(pitch) @ Rz(roll), right-handed, angles in degrees. Returns (3, 3) float64."""
+    y, p, r = np.radians([yaw_deg, pitch_deg, roll_deg])
+    cy, sy, cp, sp, cr, sr = np.cos(y), np.sin(y), np.cos(p), np.sin(p), np.cos(r), np.sin(r)
+    ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cp, -sp], [0.0, sp, cp]])
+    rz = np.array([[cr, -sr, 0.0], [sr, cr, 0.0], [0.0, 0.0, 1.0]])
+    return ry @ rx @ rz
 
 
 def direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:

@@ -13,7 +13,7 @@ import pytest
 import trimesh
 
 from pipeline.cohort.config import RangeFinderConfig
-from pipeline.cohort.rangefinder import rotation_matrix
+from pipeline.geometry.viewpoint import rotation_matrix
 from pipeline.errors import ScanError
 from pipeline.geometry.cloud import estimate_normals, front_layer, triangulate_cloud, view_direction
 from pipeline.geometry.mesh import ScanData
