@@ -491,9 +491,22 @@ def grid_border(layout: GridLayout) -> np.ndarray:
     return (rc[:, 0] == 0) | (rc[:, 0] == rows - 1) | (rc[:, 1] == 0) | (rc[:, 1] == cols - 1)
 
 
+#: Landmark outliers (:func:`landmark_alignment`): a landmark whose residual after the similarity
+#: exceeds both this many times the median residual and ``OUTLIER_MIN_MM`` is left out. A sample's
+#: contour landmarks (the face's outline at eye and mouth height) are the least sure: on the demo's
+#: s038 normalize.usda ``contour_mouth_l`` lies on the mouth corner, 51 mm from where the generic
+#: model puts it (the median landmark is 7 mm off), which tilted the alignment, and the affine
+#: stage of the registration, pulled to it, flattened the head's depth to 0.52 with a shear that
+#: dragged the side of the jaw onto the front of the face (crossing skin at the mouth corners).
+OUTLIER_FACTOR = 3.0
+OUTLIER_MIN_MM = 10.0
+
+
 def landmark_alignment(model: GenericExpressionModel, landmarks: dict[str, np.ndarray]):
-    """The similarity from the model's landmarks to the face's (every name both have) and the
-    names used. FitError when the four reference points are not among them."""
+    """The similarity from the model's landmarks to the face's and the names used: every name both
+    have, less outliers (residual above ``OUTLIER_FACTOR`` x the median and ``OUTLIER_MIN_MM``,
+    the worst dropped first and the similarity refitted; the four reference points are always
+    kept). FitError when the four reference points are not among them."""
     from pipeline.geometry.landmarks import REQUIRED_LANDMARKS
 
     names = sorted(n for n in model.landmark_ids if n in landmarks)
@@ -502,10 +515,22 @@ def landmark_alignment(model: GenericExpressionModel, landmarks: dict[str, np.nd
         raise FitError(f"the sample face has no landmark {missing[0]!r} (needed to align the generic model)")
     source = np.array([model.vertices[model.landmark_ids[n]] for n in names], np.float64)
     target = np.array([landmarks[n] for n in names], np.float64)
+    keep = np.ones(len(names), bool)
     try:
-        return similarity(source, target), names
+        while True:
+            sim = similarity(source[keep], target[keep])
+            residual = np.linalg.norm(sim.apply(source) - target, axis=1)
+            limit = max(OUTLIER_FACTOR * float(np.median(residual[keep])), OUTLIER_MIN_MM)
+            worst = np.where(keep & ~np.isin(names, REQUIRED_LANDMARKS), residual, -np.inf)
+            i = int(np.argmax(worst))
+            if worst[i] <= limit or keep.sum() <= len(REQUIRED_LANDMARKS):
+                break
+            log.info("landmark %r is %.1f mm from the aligned generic model's (limit %.1f mm): left out",
+                     names[i], residual[i], limit)
+            keep[i] = False
     except ValueError as exc:
         raise FitError(f"landmarks give no alignment: {exc}") from None
+    return sim, [n for n, k in zip(names, keep) if k]
 
 
 def fit_generic_model(model: GenericExpressionModel, face_points: np.ndarray, layout: GridLayout,

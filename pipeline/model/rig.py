@@ -337,8 +337,18 @@ def sparse_shapes(head: RigHead, normal_offsets: bool = True) -> SparseShapes:
 # --------------------------------------------------------------------------- deformation transfer
 
 
+#: One-ring averaging rounds of :func:`deformation_gradients` (about 30 edge rings, ~4 cm on the
+#: CC0 head). With 2 rounds the maps still jumped between the jaw's underside and the neck and
+#: between the cheek skin and the mouth lining behind it, so the transferred jaw opening (AU26)
+#: crossed them: 239 / 184 / 77 piercing pairs in the mouth region of the demo's average female /
+#: average male / sample face, 83 / 77 / 19 with 8 rounds, 27 / 23 / 12 with 14, none with 30
+#: (and none with AU26 + AU12); the generic model itself has none. A uniform stretch (a narrower
+#: face) is a constant map, unchanged by the averaging.
+GRADIENT_SMOOTHING = 30
+
+
 def deformation_gradients(source: np.ndarray, target: np.ndarray, faces: np.ndarray,
-                          smoothing: int = 2) -> np.ndarray:
+                          smoothing: int = GRADIENT_SMOOTHING) -> np.ndarray:
     """(n, 3, 3) float64 per-vertex linear maps ``A_i`` with ``A_i (s_j - s_i) ~ t_j - t_i`` over
     the one-ring of vertex i (least squares; the deformation gradient of Sumner & Popovic 2004,
     "Deformation transfer for triangle meshes", taken per vertex instead of per triangle).

@@ -153,3 +153,21 @@ def test_another_generic_model_fits_too(shared_data, generic, resampled):
     assert c.residual.mean_mm < 0.5 and np.isfinite(c.head).all()
     assert c.groups.max() + 1 == 2 and ((c.groups >= 0) == ict.regions["eyes"]).all()
     assert not np.isin(c.inside, np.flatnonzero(ict.regions["eyes"])).any()
+
+
+def test_a_misplaced_landmark_is_left_out_of_the_alignment(generic, caplog):
+    """A sample landmark far from where the rest put it (the demo's s038 has contour_mouth_l on the
+    mouth corner, 51 mm off) is dropped, and the alignment is the one the others give; the four
+    reference points are always kept."""
+    from pipeline.model.fit import landmark_alignment
+
+    landmarks = {name: TRUTH.apply(p[None])[0] for name, p in generic.landmarks().items()}
+    landmarks["contour_mouth_l"] = landmarks["mouth_corner_l"].copy()
+    with caplog.at_level("INFO", logger="pipeline.model.fit"):
+        sim, names = landmark_alignment(generic, landmarks)
+    assert "contour_mouth_l" not in names and len(names) == len(landmarks) - 1
+    assert "landmark 'contour_mouth_l' is" in caplog.text
+    np.testing.assert_allclose(sim.matrix, TRUTH.matrix, atol=1e-6)
+    landmarks["mouth_corner_l"] = landmarks["mouth_corner_l"] + [40.0, 0, 0]
+    _, names = landmark_alignment(generic, landmarks)
+    assert "mouth_corner_l" in names

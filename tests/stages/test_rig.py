@@ -141,9 +141,6 @@ def test_cli_writes_the_rig(project, capsys):
     assert "rig.usdc" in out and "seam" in out
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: the fit lays the generic lips onto the closed-mouth resampled "
-                   "surface, so the lip rows cross when the jaw opens (this project: 93 piercing edges at AU26; "
-                   "the demo's average female: 56 already at neutral, 179 at AU26, the generic model 0)")
 def test_the_lips_do_not_pass_through_each_other_when_the_mouth_opens(project):
     """No edge of the mouth region pierces one of its triangles, neutral or at AU25/26/27 (those the
     model has) at full weight, alone and with a full smile (AU12): the issue's lip check."""
