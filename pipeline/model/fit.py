@@ -8,7 +8,9 @@ layout (a subject, an average, a caricature) yields a fitted wireframe. Here:
 
 1. **Landmark alignment**: the similarity (rotation, translation, uniform scale) that best maps
    the generic model's landmarks onto the sample's (every name both carry; at least the four
-   reference points) -- :attr:`FitCorrespondence.generic_to_fit`.
+   reference points; outliers, such as a contour landmark detected on the mouth corner, left
+   out: :func:`landmark_alignment`) -- :attr:`FitCorrespondence.generic_to_fit`. Only the
+   landmarks kept pull in the registration.
 2. **Non-rigid registration** (:func:`pipeline.geometry.registration.register`): affine ICP, then
    a smooth displacement field stepped from stiff to supple, pulling the generic vertices onto the
    resampled surface (and its landmarks onto the sample's), no hand-clicked points. Only vertices
