@@ -46,7 +46,8 @@ layout (a subject, an average, a caricature) yields a fitted wireframe. Here:
    small negative offset (:class:`FitRules`).
 
 :func:`fitted_head` repeats steps 3-4 for any face in the layout: inside vertices are placed on
-that face by the stored rule and the rest follow the same way, starting from the sample's fitted
+that face by the stored rule (their displacement from the sample's head, beyond the best affine
+map, averaged over :data:`PLACEMENT_SIGMA_MM`) and the rest follow the same way, starting from the sample's fitted
 head (:attr:`FitCorrespondence.head`), so ``fitted_head(c, sample_points)`` returns that head.
 
 **Frame**: the fit is made in the frame of the sample face's points as given -- for a subject's
@@ -239,6 +240,10 @@ class FitCorrespondence:
         return len(self.head)
 
     @cached_property
+    def _smoothing(self) -> sp.csr_matrix:
+        return _gaussian_rows(self.head[self.inside], PLACEMENT_SIGMA_MM)
+
+    @cached_property
     def _follower(self) -> _Follower:
         return _Follower(self.head, self.faces, self.inside, self.groups, self.anchors, self.decay_mm, self.shell,
                          self.shell_weights, self.head[self.shell] - self.shell_offsets)
@@ -370,7 +375,46 @@ def fitted_head(correspondence: FitCorrespondence, face_points: np.ndarray, rule
     The deformation's factorisation is cached on the correspondence (about 10 ms per face after
     the first).
     """
-    return correspondence._follower(placed(correspondence, face_points, rule))
+    c = correspondence
+    return c._follower(smoothed_placement(c.head[c.inside], placed(c, face_points, rule), c._smoothing))
+
+
+#: Gaussian sigma (mm) over which :func:`fitted_head` averages the inside vertices' displacement
+#: from the sample's fitted head (after the best affine map): where the layout's triangles are
+#: small and skewed (the mouth corners), neighbouring inside vertices a fraction of a millimetre
+#: apart land on different triangles and moved up to 0.5 mm apart on the demo's average faces,
+#: folding the thin lip commissure through itself. 0 disables.
+PLACEMENT_SIGMA_MM = 1.0
+
+
+def _gaussian_rows(points: np.ndarray, sigma: float) -> sp.csr_matrix:
+    """(k, k) rows summing to 1: Gaussian weights (sigma mm, within 3 sigma) of the points around
+    each point; the identity when sigma <= 0."""
+    k = len(points)
+    if sigma <= 0 or k == 0:
+        return sp.identity(k, format="csr")
+    pairs = cKDTree(points).query_pairs(3 * sigma, output_type="ndarray")
+    i = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(k)])
+    j = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(k)])
+    w = np.exp(-((points[i] - points[j]) ** 2).sum(axis=1) / (2 * sigma ** 2))
+    m = sp.csr_matrix((w, (i, j)), shape=(k, k))
+    return (sp.diags(1.0 / np.asarray(m.sum(axis=1)).ravel()) @ m).tocsr()
+
+
+def smoothed_placement(reference: np.ndarray, targets: np.ndarray, weights: sp.csr_matrix) -> np.ndarray:
+    """The targets (k, 3) with their displacement from ``reference`` (k, 3) averaged by ``weights``
+    (k, k), after the best affine map of reference -> targets (an affine-related face stays exactly
+    affine; the sample's own placement, zero displacement, stays as it is)."""
+    from pipeline.geometry.registration import affine, apply_affine
+
+    if len(reference) < 4:
+        return targets
+    try:
+        m = affine(reference, targets)
+    except ValueError:
+        return targets
+    base = apply_affine(m, reference)
+    return base + weights @ (targets - base)
 
 
 # --------------------------------------------------------------------------- the fit

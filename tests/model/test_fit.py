@@ -171,3 +171,21 @@ def test_a_misplaced_landmark_is_left_out_of_the_alignment(generic, caplog):
     landmarks["mouth_corner_l"] = landmarks["mouth_corner_l"] + [40.0, 0, 0]
     _, names = landmark_alignment(generic, landmarks)
     assert "mouth_corner_l" in names
+
+
+def test_placement_smoothing_keeps_affine_faces_and_averages_jitter():
+    """fitted_head averages the inside vertices' displacement over PLACEMENT_SIGMA_MM after the
+    best affine map: an affine-moved placement comes back exactly, sub-millimetre jitter between
+    neighbours (what folded the lip commissure) is averaged away."""
+    from pipeline.model.fit import _gaussian_rows, smoothed_placement
+
+    rng = np.random.default_rng(3)
+    reference = rng.uniform(-10, 10, (3000, 3)) * [1, 1, 0.1]      # ~0.4 mm apart, like a face's vertices
+    weights = _gaussian_rows(reference, 1.0)
+    assert np.allclose(weights.sum(axis=1), 1.0)
+    a = np.array([[1.1, 0.05, 0.0], [-0.02, 0.9, 0.1], [0.0, 0.03, 0.8]])
+    moved = reference @ a.T + [3.0, -2.0, 1.0]
+    np.testing.assert_allclose(smoothed_placement(reference, moved, weights), moved, atol=1e-9)
+    jitter = rng.normal(0, 0.3, reference.shape)
+    out = smoothed_placement(reference, moved + jitter, weights)
+    assert np.sqrt(((out - moved) ** 2).mean()) < 0.5 * np.sqrt((jitter ** 2).mean())
