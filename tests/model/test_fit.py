@@ -189,3 +189,37 @@ def test_placement_smoothing_keeps_affine_faces_and_averages_jitter():
     jitter = rng.normal(0, 0.3, reference.shape)
     out = smoothed_placement(reference, moved + jitter, weights)
     assert np.sqrt(((out - moved) ** 2).mean()) < 0.5 * np.sqrt((jitter ** 2).mean())
+
+
+def test_the_lips_stay_apart_on_a_changed_face(generic, resampled):
+    """The rig's lip check (tests/stages/test_rig.py) on a quick fixture: the generic model's own
+    resampled face with a narrower mouth, a longer chin and 0.8 of its depth, whose sample
+    landmarks put contour_mouth_l on the mouth corner (as the demo's s038 has it), gets a head
+    whose mouth region has no piercing edge, neutral and with the generic AU26 (+ AU12) carried
+    onto it as the rig stage does (before the fix: 124, 220 and 302 piercing pairs; 0, 62 and 69
+    with the landmark right)."""
+    from pipeline.geometry.mesh import self_intersections
+    from pipeline.model.rig import deformation_gradients, transfer_offsets
+
+    v = generic.vertices.astype(np.float64)
+    ids = generic.landmark_ids
+    corners = v[[ids["mouth_corner_r"], ids["mouth_corner_l"]]]
+    centre, width = corners.mean(axis=0), float(np.linalg.norm(corners[1] - corners[0]))
+    p = resampled.points - centre
+    near_mouth = np.exp(-(p[:, 0] ** 2 + p[:, 1] ** 2) / (2 * 25.0 ** 2))
+    points = resampled.points + np.c_[-0.12 * p[:, 0] * near_mouth, 0.05 * np.minimum(p[:, 1], 0.0), 1.5 * near_mouth]
+    shallower = np.array([1.0, 1.0, 0.8])
+    points = centre + (points - centre) * shallower
+    landmarks = dict(generic.landmarks())
+    landmarks["contour_mouth_l"] = landmarks["mouth_corner_l"].copy()
+    landmarks = {name: centre + (q - centre) * shallower for name, q in landmarks.items()}
+    c = fit_generic_model(generic, points, resampled.layout, landmarks, sample="q")
+    source = v @ c.generic_to_fit[:3, :3].T + c.generic_to_fit[:3, 3]
+    aus = transfer_offsets({k: generic.aus[k] for k in ("AU26", "AU12")},
+                           deformation_gradients(source, c.head, generic.faces), c.generic_to_fit[:3, :3])
+    mid = c.head[[ids["mouth_corner_r"], ids["mouth_corner_l"]]].mean(axis=0)
+    mouth = np.flatnonzero((np.linalg.norm(c.head - mid, axis=1) < 0.8 * width)[c.faces].all(axis=1))
+    assert len(mouth) > 200
+    for pose in ((), ("AU26",), ("AU26", "AU12")):
+        posed = c.head + sum((aus[k] for k in pose), np.zeros_like(c.head))
+        assert len(self_intersections(posed, c.faces, mouth)) == 0, pose
