@@ -8,7 +8,9 @@ layout (a subject, an average, a caricature) yields a fitted wireframe. Here:
 
 1. **Landmark alignment**: the similarity (rotation, translation, uniform scale) that best maps
    the generic model's landmarks onto the sample's (every name both carry; at least the four
-   reference points) -- :attr:`FitCorrespondence.generic_to_fit`.
+   reference points; outliers, such as a contour landmark detected on the mouth corner, left
+   out: :func:`landmark_alignment`) -- :attr:`FitCorrespondence.generic_to_fit`. Only the
+   landmarks kept pull in the registration.
 2. **Non-rigid registration** (:func:`pipeline.geometry.registration.register`): affine ICP, then
    a smooth displacement field stepped from stiff to supple, pulling the generic vertices onto the
    resampled surface (and its landmarks onto the sample's), no hand-clicked points. Only vertices
@@ -44,7 +46,8 @@ layout (a subject, an average, a caricature) yields a fitted wireframe. Here:
    small negative offset (:class:`FitRules`).
 
 :func:`fitted_head` repeats steps 3-4 for any face in the layout: inside vertices are placed on
-that face by the stored rule and the rest follow the same way, starting from the sample's fitted
+that face by the stored rule (their displacement from the sample's head, beyond the best affine
+map, averaged over :data:`PLACEMENT_SIGMA_MM`) and the rest follow the same way, starting from the sample's fitted
 head (:attr:`FitCorrespondence.head`), so ``fitted_head(c, sample_points)`` returns that head.
 
 **Frame**: the fit is made in the frame of the sample face's points as given -- for a subject's
@@ -237,6 +240,10 @@ class FitCorrespondence:
         return len(self.head)
 
     @cached_property
+    def _smoothing(self) -> sp.csr_matrix:
+        return _gaussian_rows(self.head[self.inside], PLACEMENT_SIGMA_MM)
+
+    @cached_property
     def _follower(self) -> _Follower:
         return _Follower(self.head, self.faces, self.inside, self.groups, self.anchors, self.decay_mm, self.shell,
                          self.shell_weights, self.head[self.shell] - self.shell_offsets)
@@ -368,7 +375,46 @@ def fitted_head(correspondence: FitCorrespondence, face_points: np.ndarray, rule
     The deformation's factorisation is cached on the correspondence (about 10 ms per face after
     the first).
     """
-    return correspondence._follower(placed(correspondence, face_points, rule))
+    c = correspondence
+    return c._follower(smoothed_placement(c.head[c.inside], placed(c, face_points, rule), c._smoothing))
+
+
+#: Gaussian sigma (mm) over which :func:`fitted_head` averages the inside vertices' displacement
+#: from the sample's fitted head (after the best affine map): where the layout's triangles are
+#: small and skewed (the mouth corners), neighbouring inside vertices a fraction of a millimetre
+#: apart land on different triangles and moved up to 0.5 mm apart on the demo's average faces,
+#: folding the thin lip commissure through itself. 0 disables.
+PLACEMENT_SIGMA_MM = 1.0
+
+
+def _gaussian_rows(points: np.ndarray, sigma: float) -> sp.csr_matrix:
+    """(k, k) rows summing to 1: Gaussian weights (sigma mm, within 3 sigma) of the points around
+    each point; the identity when sigma <= 0."""
+    k = len(points)
+    if sigma <= 0 or k == 0:
+        return sp.identity(k, format="csr")
+    pairs = cKDTree(points).query_pairs(3 * sigma, output_type="ndarray")
+    i = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(k)])
+    j = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(k)])
+    w = np.exp(-((points[i] - points[j]) ** 2).sum(axis=1) / (2 * sigma ** 2))
+    m = sp.csr_matrix((w, (i, j)), shape=(k, k))
+    return (sp.diags(1.0 / np.asarray(m.sum(axis=1)).ravel()) @ m).tocsr()
+
+
+def smoothed_placement(reference: np.ndarray, targets: np.ndarray, weights: sp.csr_matrix) -> np.ndarray:
+    """The targets (k, 3) with their displacement from ``reference`` (k, 3) averaged by ``weights``
+    (k, k), after the best affine map of reference -> targets (an affine-related face stays exactly
+    affine; the sample's own placement, zero displacement, stays as it is)."""
+    from pipeline.geometry.registration import affine, apply_affine
+
+    if len(reference) < 4:
+        return targets
+    try:
+        m = affine(reference, targets)
+    except ValueError:
+        return targets
+    base = apply_affine(m, reference)
+    return base + weights @ (targets - base)
 
 
 # --------------------------------------------------------------------------- the fit
@@ -491,9 +537,22 @@ def grid_border(layout: GridLayout) -> np.ndarray:
     return (rc[:, 0] == 0) | (rc[:, 0] == rows - 1) | (rc[:, 1] == 0) | (rc[:, 1] == cols - 1)
 
 
+#: Landmark outliers (:func:`landmark_alignment`): a landmark whose residual after the similarity
+#: exceeds both this many times the median residual and ``OUTLIER_MIN_MM`` is left out. A sample's
+#: contour landmarks (the face's outline at eye and mouth height) are the least sure: on the demo's
+#: s038 normalize.usda ``contour_mouth_l`` lies on the mouth corner, 51 mm from where the generic
+#: model puts it (the median landmark is 7 mm off), which tilted the alignment, and the affine
+#: stage of the registration, pulled to it, flattened the head's depth to 0.52 with a shear that
+#: dragged the side of the jaw onto the front of the face (crossing skin at the mouth corners).
+OUTLIER_FACTOR = 3.0
+OUTLIER_MIN_MM = 10.0
+
+
 def landmark_alignment(model: GenericExpressionModel, landmarks: dict[str, np.ndarray]):
-    """The similarity from the model's landmarks to the face's (every name both have) and the
-    names used. FitError when the four reference points are not among them."""
+    """The similarity from the model's landmarks to the face's and the names used: every name both
+    have, less outliers (residual above ``OUTLIER_FACTOR`` x the median and ``OUTLIER_MIN_MM``,
+    the worst dropped first and the similarity refitted; the four reference points are always
+    kept). FitError when the four reference points are not among them."""
     from pipeline.geometry.landmarks import REQUIRED_LANDMARKS
 
     names = sorted(n for n in model.landmark_ids if n in landmarks)
@@ -502,10 +561,22 @@ def landmark_alignment(model: GenericExpressionModel, landmarks: dict[str, np.nd
         raise FitError(f"the sample face has no landmark {missing[0]!r} (needed to align the generic model)")
     source = np.array([model.vertices[model.landmark_ids[n]] for n in names], np.float64)
     target = np.array([landmarks[n] for n in names], np.float64)
+    keep = np.ones(len(names), bool)
     try:
-        return similarity(source, target), names
+        while True:
+            sim = similarity(source[keep], target[keep])
+            residual = np.linalg.norm(sim.apply(source) - target, axis=1)
+            limit = max(OUTLIER_FACTOR * float(np.median(residual[keep])), OUTLIER_MIN_MM)
+            worst = np.where(keep & ~np.isin(names, REQUIRED_LANDMARKS), residual, -np.inf)
+            i = int(np.argmax(worst))
+            if worst[i] <= limit or keep.sum() <= len(REQUIRED_LANDMARKS):
+                break
+            log.info("landmark %r is %.1f mm from the aligned generic model's (limit %.1f mm): left out",
+                     names[i], residual[i], limit)
+            keep[i] = False
     except ValueError as exc:
         raise FitError(f"landmarks give no alignment: {exc}") from None
+    return sim, [n for n, k in zip(names, keep) if k]
 
 
 def fit_generic_model(model: GenericExpressionModel, face_points: np.ndarray, layout: GridLayout,

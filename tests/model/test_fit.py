@@ -153,3 +153,73 @@ def test_another_generic_model_fits_too(shared_data, generic, resampled):
     assert c.residual.mean_mm < 0.5 and np.isfinite(c.head).all()
     assert c.groups.max() + 1 == 2 and ((c.groups >= 0) == ict.regions["eyes"]).all()
     assert not np.isin(c.inside, np.flatnonzero(ict.regions["eyes"])).any()
+
+
+def test_a_misplaced_landmark_is_left_out_of_the_alignment(generic, caplog):
+    """A sample landmark far from where the rest put it (the demo's s038 has contour_mouth_l on the
+    mouth corner, 51 mm off) is dropped, and the alignment is the one the others give; the four
+    reference points are always kept."""
+    from pipeline.model.fit import landmark_alignment
+
+    landmarks = {name: TRUTH.apply(p[None])[0] for name, p in generic.landmarks().items()}
+    landmarks["contour_mouth_l"] = landmarks["mouth_corner_l"].copy()
+    with caplog.at_level("INFO", logger="pipeline.model.fit"):
+        sim, names = landmark_alignment(generic, landmarks)
+    assert "contour_mouth_l" not in names and len(names) == len(landmarks) - 1
+    assert "landmark 'contour_mouth_l' is" in caplog.text
+    np.testing.assert_allclose(sim.matrix, TRUTH.matrix, atol=1e-6)
+    landmarks["mouth_corner_l"] = landmarks["mouth_corner_l"] + [40.0, 0, 0]
+    _, names = landmark_alignment(generic, landmarks)
+    assert "mouth_corner_l" in names
+
+
+def test_placement_smoothing_keeps_affine_faces_and_averages_jitter():
+    """fitted_head averages the inside vertices' displacement over PLACEMENT_SIGMA_MM after the
+    best affine map: an affine-moved placement comes back exactly, sub-millimetre jitter between
+    neighbours (what folded the lip commissure) is averaged away."""
+    from pipeline.model.fit import _gaussian_rows, smoothed_placement
+
+    rng = np.random.default_rng(3)
+    reference = rng.uniform(-10, 10, (3000, 3)) * [1, 1, 0.1]      # ~0.4 mm apart, like a face's vertices
+    weights = _gaussian_rows(reference, 1.0)
+    assert np.allclose(weights.sum(axis=1), 1.0)
+    a = np.array([[1.1, 0.05, 0.0], [-0.02, 0.9, 0.1], [0.0, 0.03, 0.8]])
+    moved = reference @ a.T + [3.0, -2.0, 1.0]
+    np.testing.assert_allclose(smoothed_placement(reference, moved, weights), moved, atol=1e-9)
+    jitter = rng.normal(0, 0.3, reference.shape)
+    out = smoothed_placement(reference, moved + jitter, weights)
+    assert np.sqrt(((out - moved) ** 2).mean()) < 0.5 * np.sqrt((jitter ** 2).mean())
+
+
+def test_the_lips_stay_apart_on_a_changed_face(generic, resampled):
+    """The rig's lip check (tests/stages/test_rig.py) on a quick fixture: the generic model's own
+    resampled face with a narrower mouth, a longer chin and 0.8 of its depth, whose sample
+    landmarks put contour_mouth_l on the mouth corner (as the demo's s038 has it), gets a head
+    whose mouth region has no piercing edge, neutral and with the generic AU26 (+ AU12) carried
+    onto it as the rig stage does (before the fix: 124, 220 and 302 piercing pairs; 0, 62 and 69
+    with the landmark right)."""
+    from pipeline.geometry.mesh import self_intersections
+    from pipeline.model.rig import deformation_gradients, transfer_offsets
+
+    v = generic.vertices.astype(np.float64)
+    ids = generic.landmark_ids
+    corners = v[[ids["mouth_corner_r"], ids["mouth_corner_l"]]]
+    centre, width = corners.mean(axis=0), float(np.linalg.norm(corners[1] - corners[0]))
+    p = resampled.points - centre
+    near_mouth = np.exp(-(p[:, 0] ** 2 + p[:, 1] ** 2) / (2 * 25.0 ** 2))
+    points = resampled.points + np.c_[-0.12 * p[:, 0] * near_mouth, 0.05 * np.minimum(p[:, 1], 0.0), 1.5 * near_mouth]
+    shallower = np.array([1.0, 1.0, 0.8])
+    points = centre + (points - centre) * shallower
+    landmarks = dict(generic.landmarks())
+    landmarks["contour_mouth_l"] = landmarks["mouth_corner_l"].copy()
+    landmarks = {name: centre + (q - centre) * shallower for name, q in landmarks.items()}
+    c = fit_generic_model(generic, points, resampled.layout, landmarks, sample="q")
+    source = v @ c.generic_to_fit[:3, :3].T + c.generic_to_fit[:3, 3]
+    aus = transfer_offsets({k: generic.aus[k] for k in ("AU26", "AU12")},
+                           deformation_gradients(source, c.head, generic.faces), c.generic_to_fit[:3, :3])
+    mid = c.head[[ids["mouth_corner_r"], ids["mouth_corner_l"]]].mean(axis=0)
+    mouth = np.flatnonzero((np.linalg.norm(c.head - mid, axis=1) < 0.8 * width)[c.faces].all(axis=1))
+    assert len(mouth) > 200
+    for pose in ((), ("AU26",), ("AU26", "AU12")):
+        posed = c.head + sum((aus[k] for k in pose), np.zeros_like(c.head))
+        assert len(self_intersections(posed, c.faces, mouth)) == 0, pose
