@@ -95,6 +95,12 @@ FALLBACK_VARIANT = "scalar_rgb"
 #: Environment variable naming a variant to use without probing (batch workers inherit it).
 VARIANT_ENV = "FACESTIM_MITSUBA_VARIANT"
 QUALITIES = ("preview", "photoreal")
+#: Mitsuba samplers RenderOptions.sampler may name (all seeded, so deterministic): ``independent``
+#: (the default), or stratified / low-discrepancy ones, which converge much faster on smooth
+#: direct light (the model figures: ``ldsampler`` at 64 spp has a third of the noise of
+#: ``independent`` at 64, less than ``independent`` at 256). ``ldsampler`` and ``stratified``
+#: round spp up to a power of two (stratified: a square).
+SAMPLERS = ("independent", "stratified", "multijitter", "orthogonal", "ldsampler")
 #: Path-tracing depth (bounces) for preview (cornea in and out, iris, light) and photoreal.
 PREVIEW_MAX_DEPTH = 12
 #: Below this UsdPreviewSurface roughness a dielectric is smooth (``dielectric``).
@@ -191,6 +197,10 @@ class RenderOptions:
         inside the medium, relative RMSE over the face 0.14 at 64 spp; no refraction) or
         'dielectric' (issue 10's rough dielectric: 1.4 at 64 spp, 0.8 at 256 -- it needs
         thousands of spp); both calibrated to the albedo texture (:mod:`pipeline.render.skin`)
+    sampler : the Mitsuba sampler, one of :data:`SAMPLERS` (default ``independent``)
+    alpha : render a coverage alpha: camera rays do not see the lights (``hide_emitters``, so the
+        background is 0) and :meth:`StageRenderer.render` returns (h, w, 4) premultiplied RGBA,
+        alpha = the share of a pixel's samples that hit a surface (figures composite it on white)
     """
 
     width: int = 512
@@ -203,6 +213,8 @@ class RenderOptions:
     max_depth: int | None = None
     skin: str = "jensen_skin1"
     skin_boundary: str = "index_matched"
+    sampler: str = "independent"
+    alpha: bool = False
 
     def __post_init__(self):
         for name in ("width", "height", "spp"):
@@ -211,6 +223,8 @@ class RenderOptions:
                 raise RenderError(f"render {name} must be a positive integer, got {value!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or not 0 <= self.seed < 2**32:
             raise RenderError(f"render seed must be an integer in [0, 2**32), got {self.seed!r}")
+        if self.sampler not in SAMPLERS:
+            raise RenderError(f"render sampler must be one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
         if self.quality not in QUALITIES:
             raise RenderError(f"render quality must be one of {', '.join(QUALITIES)}, got {self.quality!r}")
         if self.max_depth is not None and (not isinstance(self.max_depth, (int, np.integer)) or self.max_depth < 1):
@@ -378,13 +392,13 @@ def camera_projection(stage: Usd.Stage, camera_path: str | None, width: int, hei
 _USD_TO_MITSUBA_CAMERA = np.diag([-1.0, 1.0, -1.0, 1.0])
 
 
-def _sensor_dict(mi, model: CameraModel, spp: int) -> dict:
+def _sensor_dict(mi, model: CameraModel, spp: int, alpha: bool = False, sampler: str = "independent") -> dict:
     return {"type": "perspective", "fov": model.fov_x_deg, "fov_axis": "x",
             "principal_point_offset_x": model.offset_x, "principal_point_offset_y": -model.offset_y,
             "near_clip": model.near, "far_clip": model.far,
             "to_world": mi.ScalarTransform4f(model.camera_to_world @ _USD_TO_MITSUBA_CAMERA),
-            "sampler": {"type": "independent", "sample_count": spp},
-            "film": {"type": "hdrfilm", "width": model.width, "height": model.height, "pixel_format": "rgb",
+            "sampler": {"type": sampler, "sample_count": spp},
+            "film": {"type": "hdrfilm", "width": model.width, "height": model.height, "pixel_format": "rgba" if alpha else "rgb",
                      "rfilter": {"type": "box"}}}
 
 
@@ -926,7 +940,9 @@ class StageRenderer:
         else:
             scene["integrator"] = {"type": "path", "max_depth": options.max_depth or PREVIEW_MAX_DEPTH}
         self.camera = camera_model(stage, options.camera, options.width, options.height, time, cache)
-        scene["sensor"] = _sensor_dict(mi, self.camera, options.spp)
+        if options.alpha:
+            scene["integrator"]["hide_emitters"] = True
+        scene["sensor"] = _sensor_dict(mi, self.camera, options.spp, options.alpha, options.sampler)
         lights = _light_dicts(mi, stage, time, cache)
         if not lights:
             logger.warning("%s: the stage has no UsdLux lights; the image will be black", where)
@@ -1000,12 +1016,8 @@ class StageRenderer:
                        props=props)
         params = mi.traverse(mesh)
         if source.material.diffuse == VERTEX_COLOUR:
-            colours = vertex_colours(stage.GetPrimAtPath(source.path), time)
-            points = int(source.split.max()) + 1
-            if len(colours) < points:
-                raise RenderError(f"{source.path}: {len(colours)} displayColor values for {points} points",
-                                  _where(stage))
-            mesh.add_attribute(VERTEX_COLOUR, 3, _buffer(params["vertex_positions"], colours[source.split]))
+            mesh.add_attribute(VERTEX_COLOUR, 3,
+                               _buffer(params["vertex_positions"], self._vertex_colours(stage, source, time)))
             params = mi.traverse(mesh)
         positions, normals = self._geometry(stage, source, time, cache)
         for name, value in (("vertex_positions", positions), ("vertex_normals", normals),
@@ -1014,6 +1026,15 @@ class StageRenderer:
                 params[name] = _buffer(params[name], value)
         params.update()
         return mesh
+
+    @staticmethod
+    def _vertex_colours(stage: Usd.Stage, source: MeshSource, time) -> np.ndarray:
+        """(k, 3) float32 per-vertex displayColor of the Mitsuba vertices at ``time``."""
+        colours = vertex_colours(stage.GetPrimAtPath(source.path), time)
+        points = int(source.split.max()) + 1
+        if len(colours) < points:
+            raise RenderError(f"{source.path}: {len(colours)} displayColor values for {points} points", _where(stage))
+        return np.ascontiguousarray(colours[source.split], np.float32)
 
     def _geometry(self, stage, source: MeshSource, time, cache):
         """(k, 3) float32 positions and normals of the Mitsuba vertices at ``time``."""
@@ -1030,7 +1051,8 @@ class StageRenderer:
 
     def update(self, stage: Usd.Stage, time=DEFAULT_TIME) -> None:
         """Pose the scene for ``stage`` at ``time``: vertex positions / normals of every mesh
-        (blend shapes and world transforms) and the camera through ``mi.traverse``. When the
+        (blend shapes and world transforms), per-vertex displayColor, and the camera through
+        ``mi.traverse``. When the
         meshes, their materials or the lights differ from the built scene (another identity,
         another light set-up), the scene is rebuilt instead (logged)."""
         cache = UsdGeom.XformCache(time)
@@ -1047,6 +1069,9 @@ class StageRenderer:
             for name, value in (("vertex_positions", positions), ("vertex_normals", normals)):
                 key = f"{source.key}.{name}"
                 params[key] = _buffer(params[key], value)
+            if source.material.diffuse == VERTEX_COLOUR:
+                key = f"{source.key}.{VERTEX_COLOUR}"
+                params[key] = _buffer(params[key], self._vertex_colours(stage, source, time))
         camera = camera_model(stage, self.options.camera, self.options.width, self.options.height, time, cache)
         if not camera.same_as(self.camera):
             params["sensor.to_world"] = self.mi.ScalarTransform4f(camera.camera_to_world @ _USD_TO_MITSUBA_CAMERA)
@@ -1059,10 +1084,11 @@ class StageRenderer:
         params.update()
 
     def render(self, seed: int | None = None, spp: int | None = None) -> np.ndarray:
-        """(h, w, 3) float32 linear Rec.709 radiance; ``seed`` / ``spp`` default to the options'."""
+        """(h, w, 3) float32 linear Rec.709 radiance (with ``options.alpha``: (h, w, 4), premultiplied,
+        coverage alpha); ``seed`` / ``spp`` default to the options'."""
         image = self.mi.render(self.scene, seed=self.options.seed if seed is None else int(seed),
                                spp=self.options.spp if spp is None else int(spp))
-        return np.array(image, np.float32)[..., :3]
+        return np.array(image, np.float32)[..., :4 if self.options.alpha else 3]
 
     def labels(self, max_layers: int = 4) -> dict[str, np.ndarray]:
         """Per-pixel label masks, (h, w) bool each, of what the camera ray through each pixel

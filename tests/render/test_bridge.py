@@ -320,6 +320,8 @@ def test_choose_variant_prefers_a_jit_variant_and_names_bad_requests():
     ({"quality": "best"}, "render quality must be one of preview, photoreal, got 'best'"),
     ({"skin": "skin9"}, "unknown skin medium 'skin9'"),
     ({"skin_boundary": "wax"}, "unknown skin boundary 'wax' \\(known: dielectric, index_matched\\)"),
+    ({"sampler": "sobol"}, "render sampler must be one of independent, stratified, multijitter, orthogonal, "
+                           "ldsampler, got 'sobol'"),
 ])
 def test_bad_options(kwargs, message):
     with pytest.raises(RenderError, match=message):
@@ -482,6 +484,30 @@ def test_meshes_without_a_material_use_their_display_colour():
     mesh.GetDisplayColorPrimvar().SetInterpolation(UsdGeom.Tokens.constant)
     mesh.GetDisplayColorPrimvar().Set(Vt.Vec3fArray([Gf.Vec3f(0.1, 0.2, 0.7)]))
     assert bridge.material_spec(mesh.GetPrim(), Usd.TimeCode.Default(), "").diffuse == pytest.approx((0.1, 0.2, 0.7))
+
+
+def test_update_refreshes_display_colours_and_alpha_is_the_coverage():
+    """The figures' path: per-vertex displayColor changes through update (bit-identical to a fresh
+    build), ``alpha`` gives premultiplied RGBA with the lights hidden from camera rays, and the
+    sampler is the one asked for."""
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 300), focal=50, aperture=(36, 36))
+    UsdLux.DomeLight.Define(stage, "/Sky").CreateIntensityAttr(1.0)
+    points, faces, _ = scenes.quad(108, 216)                       # the left half of the view... once moved
+    mesh = scenes.add_mesh(stage, "/Wall", points - [54.0, 0.0, 0.0], faces)
+    primvar = mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex)
+    primvar.Set(Vt.Vec3fArray.FromNumpy(np.tile(np.float32([0.8, 0.1, 0.1]), (4, 1))))
+    options = RenderOptions(width=16, height=16, spp=8, alpha=True, sampler="ldsampler")
+    renderer = StageRenderer(stage, options)
+    assert renderer.scene.sensors()[0].sampler().class_name() == "LowDiscrepancySampler"
+    primvar.Set(Vt.Vec3fArray.FromNumpy(np.tile(np.float32([0.1, 0.1, 0.8]), (4, 1))))
+    renderer.update(stage)
+    image = renderer.render()
+    assert image.shape == (16, 16, 4)
+    np.testing.assert_array_equal(image, StageRenderer(stage, options).render())
+    left, right = image[:, :8], image[:, 8:]
+    assert (left[..., 3] == 1.0).all() and (right == 0.0).all()     # coverage; no dome seen behind
+    assert left[..., 2].mean() > 4 * left[..., 0].mean()            # blue now
 
 
 def test_texture_scale_and_bias_and_rigid_animation_through_update(tmp_path):
