@@ -546,7 +546,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_rig)
 
     g = sub.add_parser("figures", help="write PNG figures of the model (scree plot, components, averages)",
-                       description="Render the model's figures with the built-in software rasteriser.")
+                       description="Render the model's figures (face panels with Mitsuba through the USD bridge).")
     g.add_argument("--project", required=True, help="project directory")
     g.add_argument("--out", required=True, help="folder for the PNG files")
     g.add_argument("--size", type=int, default=256, help="face panel size in pixels (default 256)")

@@ -5,31 +5,44 @@
 * ``scree.png`` — explained variance per component (bars) and cumulative (line) for shape and
   texture, with the kept share marked;
 * ``components_shape.png`` — the paper's Fig. 4 for shape: PC1-PC3 at -2, 0, +2 sigma (eq. 3),
-  rendered in a neutral grey with Lambert shading;
+  rendered in a neutral grey;
 * ``components_texture.png`` — the same for texture: the mean shape with the varied texture;
 * ``averages.png`` — the average women, all subjects and the average men (paper 5.3), when the
   model's metadata has both sexes;
 * ``caricatures.png`` — anti-caricature x0.5, the face itself and caricature x1.5 of the first
   training subject relative to the overall mean.
 
-Faces are drawn by the software rasteriser (:mod:`pipeline.render.raster`: orthographic front
-view, Lambert shading with its light and ambient constants, linear colours encoded to sRGB), all
-panels of a figure with one framing; labels are drawn with Pillow's built-in font.
+Faces are rendered with Mitsuba through the USD bridge (:mod:`pipeline.render.bridge`), the path
+the stimuli take: :class:`PanelRenderer` builds one small in-memory USD stage per figure -- the
+face as a ``UsdGeom.Mesh`` with per-vertex linear ``primvars:displayColor`` (no material: the
+bridge's principled BSDF, roughness 0.5, F0 0.04) and smooth area-weighted vertex normals, a
+``UsdLux.DomeLight`` whose environment (a latlong EXR in a temporary folder) is a uniform fill over
+the front hemisphere plus a soft key spot from the viewer's upper left (:data:`KEY_SPREAD_DEG`; one emitter, which Mitsuba
+importance-samples: a rect key beside a dome fill triples the noise, as Mitsuba picks the emitter
+to sample uniformly), and a long-lens camera
+(:data:`CAMERA_DISTANCE_MM` away, nearly orthographic) framing every panel of the figure alike --
+renders the first panel and :meth:`pipeline.render.bridge.StageRenderer.update` the others (scene
+reuse: new points, normals and colours only). Preview quality, direct light only, :data:`PANEL_SPP`
+samples per pixel of the low-discrepancy sampler, a fixed seed; the coverage alpha composites the face on white, then the explicit exposure/clip
+step and the IEC 61966-2-1 sRGB encoding of :mod:`pipeline.render.colour`. Labels are drawn with
+Pillow's built-in font. (The software rasteriser :mod:`pipeline.render.raster` still draws the
+lattice figure, :mod:`pipeline.render.lattice`, and bakes textures, :mod:`pipeline.render.bake`.)
 """
 
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from pipeline.atomic import atomic_write
 from pipeline.errors import InputError
 from pipeline.model import synthesis
 from pipeline.model.pca import MorphableModel
-from pipeline.render.raster import DEFAULT_AMBIENT, TEXTURE_AMBIENT, fit_view, render_srgb
-from pipeline.atomic import atomic_write
+from pipeline.render.colour import write_exr
 from pipeline.stages.face import load_model
 
 #: Neutral linear albedo for shape renders.
@@ -39,6 +52,31 @@ SDS = (-2.0, 0.0, 2.0)
 INK = (30, 30, 30)
 SHAPE_INK = (40, 90, 170)
 TEXTURE_INK = (200, 90, 40)
+
+#: Panel renders (module docstring): samples per pixel of Mitsuba's low-discrepancy sampler (the
+#: noise, seed to seed, is ~2 % of a panel's mean at 64 spp; the independent sampler: ~7 % at 64,
+#: ~4.5 % at 256) and seed.
+PANEL_SPP = 64
+PANEL_SAMPLER = "ldsampler"
+PANEL_SEED = 0
+#: Path depth: 2 is direct light only (camera -> face -> environment); the face's interreflection
+#: adds little light and most of the noise.
+PANEL_MAX_DEPTH = 2
+#: The camera's distance from the frontmost point of the faces (a long lens: nearly orthographic), mm.
+CAMERA_DISTANCE_MM = 3000.0
+#: Share of the framed extent left free on each side.
+MARGIN = 0.04
+#: The key light: a soft Gaussian spot of this angular spread (1 sigma, deg) in the environment,
+#: toward the viewer's upper left (subject's right, -X).
+KEY_SPREAD_DEG = 15.0
+KEY_DIRECTION = (-0.7, 0.6, 0.8)
+#: The environment map's size (latlong, pixels).
+ENVIRONMENT_SIZE = (64, 128)
+#: Lighting of a panel: (key, fill) -- a surface facing the key reflects ``albedo * key`` from the
+#: spot and an unoccluded one ``albedo * fill`` from the uniform rest of the environment. Texture
+#: figures are lit flatter, so the colours read better.
+SHAPE_LIGHT = (0.8, 0.15)
+TEXTURE_LIGHT = (0.6, 0.4)
 
 
 def _font(size: int):
@@ -52,15 +90,94 @@ def _text(draw: ImageDraw.ImageDraw, xy, text: str, size: int = 14, anchor: str 
     draw.text(xy, text, font=_font(size), fill=fill, anchor=anchor)
 
 
-def _render(model: MorphableModel, points: np.ndarray, colors: np.ndarray, view,
-            ambient: float = DEFAULT_AMBIENT) -> np.ndarray:
-    return render_srgb(points, model.layout.faces, colors, view, ambient, BACKGROUND)
+def environment_map(key: float, fill: float, size=ENVIRONMENT_SIZE) -> np.ndarray:
+    """(h, w, 3) float32 latlong environment (OpenEXR's convention, the bridge's: longitude pi at
+    the left edge to -pi at the right, u = 0.5 looking down +Z, +Y up): ``fill`` over the front
+    hemisphere (+Z, toward the viewer; behind the face it would only cost samples) plus a
+    Gaussian spot around :data:`KEY_DIRECTION`, scaled so that its irradiance on a surface facing it
+    is ``pi * key`` (a facing white surface then reflects ``key`` from it, ``fill`` from the rest)."""
+    h, w = size
+    lon = np.pi * (1.0 - 2.0 * (np.arange(w) + 0.5) / w)
+    lat = np.pi * (0.5 - (np.arange(h) + 0.5) / h)
+    lat, lon = np.meshgrid(lat, lon, indexing="ij")
+    d = np.stack([np.cos(lat) * np.sin(lon), np.sin(lat), np.cos(lat) * np.cos(lon)], -1)
+    axis = np.asarray(KEY_DIRECTION, np.float64) / np.linalg.norm(KEY_DIRECTION)
+    cos = d @ axis
+    spot = np.exp(-0.5 * (np.arccos(np.clip(cos, -1.0, 1.0)) / np.radians(KEY_SPREAD_DEG)) ** 2)
+    solid_angle = np.cos(lat) * (2.0 * np.pi / w) * (np.pi / h)
+    irradiance = float((spot * np.clip(cos, 0.0, None) * solid_angle).sum())
+    radiance = fill * (d[..., 2] > 0) + key * np.pi / irradiance * spot
+    return np.repeat(radiance[..., None], 3, -1).astype(np.float32)
 
 
-def _view(model: MorphableModel, size: int, extra=()):
-    """One framing for all panels: the mean face and any extra (n, 3) point sets."""
-    mean, _ = model.mean_face()
-    return fit_view(np.concatenate([mean, *extra]), size, size, margin=0.04)
+def _look_at(eye, centre):
+    """The local-to-world matrix of a camera / light at ``eye`` looking (down its -Z) at ``centre``, +Y up."""
+    from pxr import Gf
+
+    return Gf.Matrix4d().SetLookAt(Gf.Vec3d(*map(float, eye)), Gf.Vec3d(*map(float, centre)),
+                                   Gf.Vec3d(0.0, 1.0, 0.0)).GetInverse()
+
+
+class PanelRenderer:
+    """The panels of one figure through the Mitsuba bridge (module docstring): one stage, one scene.
+
+    faces : (m, 3) triangles of every panel's mesh; framing : (n, 3) mm, every point any panel will
+    show (the faces look down +Z, +Y up); size : panel pixels; light : (key, fill)
+    """
+
+    def __init__(self, faces: np.ndarray, framing: np.ndarray, size: int, light=SHAPE_LIGHT,
+                 spp: int | None = None):
+        """spp: samples per pixel (None: :data:`PANEL_SPP`)."""
+        from pxr import Sdf, Usd, UsdGeom, UsdLux
+
+        from pipeline.render.bridge import RenderOptions
+        from pipeline.usd.expression_layer import define_mesh
+
+        self.faces = np.asarray(faces, np.int64)
+        framing = np.asarray(framing, np.float64).reshape(-1, 3)
+        lo, hi = framing.min(0), framing.max(0)
+        centre = 0.5 * (lo + hi)
+        half = 0.5 * max(hi[0] - lo[0], hi[1] - lo[1]) / (1.0 - 2.0 * MARGIN)
+        stage = Usd.Stage.CreateInMemory()
+        UsdGeom.SetStageMetersPerUnit(stage, 0.001)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+        # the points and colours are set per panel (__call__); the scene is built on the first
+        self.mesh = define_mesh(stage, Sdf.Path("/Figure/Face"), np.zeros((int(self.faces.max()) + 1, 3)),
+                                self.faces)
+        self.colour = self.mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex)
+        camera = UsdGeom.Camera.Define(stage, "/Figure/Camera")
+        eye = (centre[0], centre[1], hi[2] + CAMERA_DISTANCE_MM)
+        camera.AddTransformOp().Set(_look_at(eye, (centre[0], centre[1], hi[2])))
+        focal = 100.0
+        camera.CreateFocalLengthAttr(focal)
+        aperture = 2.0 * half / CAMERA_DISTANCE_MM * focal          # the frontmost plane just fills the frame
+        camera.CreateHorizontalApertureAttr(aperture)
+        camera.CreateVerticalApertureAttr(aperture)
+        camera.CreateClippingRangeAttr((CAMERA_DISTANCE_MM - 500.0, CAMERA_DISTANCE_MM + 2000.0))
+        self._folder = tempfile.TemporaryDirectory(prefix="facestim-figure-")
+        environment = Path(self._folder.name) / "environment.exr"
+        write_exr(environment, environment_map(*light))
+        UsdLux.DomeLight.Define(stage, "/Figure/Light").CreateTextureFileAttr(Sdf.AssetPath(str(environment)))
+        self.stage = stage
+        self.options = RenderOptions(width=size, height=size, spp=spp or PANEL_SPP, seed=PANEL_SEED, alpha=True,
+                                     max_depth=PANEL_MAX_DEPTH, sampler=PANEL_SAMPLER)
+        self.renderer = None
+
+    def __call__(self, points: np.ndarray, colours: np.ndarray) -> np.ndarray:
+        """(size, size, 3) uint8 sRGB panel of the mesh at ``points`` (n, 3) with linear ``colours`` (n, 3)."""
+        from pipeline.render.bridge import StageRenderer
+        from pipeline.render.colour import expose, srgb_encode
+        from pipeline.usd import convert
+
+        self.mesh.GetPointsAttr().Set(convert.vec3f_array(points))
+        self.colour.Set(convert.vec3f_array(np.clip(colours, 0.0, 1.0)))
+        if self.renderer is None:
+            self.renderer = StageRenderer(self.stage, self.options)
+        else:
+            self.renderer.update(self.stage)
+        rgba = self.renderer.render()
+        rgb = rgba[..., :3] + (1.0 - rgba[..., 3:]) * np.asarray(BACKGROUND, np.float32)
+        return np.round(srgb_encode(expose(rgb).image) * 255).astype(np.uint8)
 
 
 def panel_grid(panels: list[list[np.ndarray]], row_labels: list[str], col_labels: list[str], title: str,
@@ -97,9 +214,9 @@ def component_figure(model: MorphableModel, kind: str, count: int = 3, size: int
                 points, colors = mean_points, pca.reconstruct(c).reshape(-1, 3)
             row.append((points, colors))
         faces.append(row)
-    view = _view(model, size, [p for row in faces for p, _ in row])
-    ambient = DEFAULT_AMBIENT if kind == "shape" else TEXTURE_AMBIENT
-    panels = [[_render(model, p, c, view, ambient) for p, c in row] for row in faces]
+    render = PanelRenderer(model.layout.faces, np.concatenate([mean_points, *(p for row in faces for p, _ in row)]),
+                           size, SHAPE_LIGHT if kind == "shape" else TEXTURE_LIGHT)
+    panels = [[render(p, c) for p, c in row] for row in faces]
     share = pca.explained_variance_ratio
     labels = [f"PC{k + 1}\n{100 * share[k]:.1f}%" for k in range(count)]
     title = f"{kind.capitalize()} components (eq. 3: mean + c sigma_k U_k), {model.n_subjects} faces"
@@ -110,8 +227,9 @@ def face_row_figure(model: MorphableModel, faces: list[synthesis.Coefficients], 
                     size: int = 256) -> Image.Image:
     """One row of synthesised faces (shape and texture) with labels."""
     rendered = [synthesis.synthesize(model, c) for c in faces]
-    view = _view(model, size, [p for p, _ in rendered])
-    panels = [[_render(model, p, np.clip(c, 0, 1), view) for p, c in rendered]]
+    render = PanelRenderer(model.layout.faces, np.concatenate([model.mean_face()[0], *(p for p, _ in rendered)]),
+                           size, TEXTURE_LIGHT)
+    panels = [[render(p, c) for p, c in rendered]]
     return panel_grid(panels, [""], labels, title, label_width=0)
 
 

@@ -1,5 +1,5 @@
-"""The software rasteriser (pipeline.render.raster), the model figures (pipeline.render.figures) and the
-lattice figure (pipeline.render.lattice)."""
+"""The software rasteriser (pipeline.render.raster), the model figures (pipeline.render.figures,
+rendered with Mitsuba through the USD bridge) and the lattice figure (pipeline.render.lattice)."""
 
 from __future__ import annotations
 
@@ -10,11 +10,12 @@ from PIL import Image
 import pipeline.usd  # noqa: F401  (registers the schema plugin first)
 from pipeline.errors import InputError
 from pipeline.geometry.layout import GridLayout, ResampledFace
-from pipeline.render import figures
-from pipeline.render.lattice import PAD, TITLE, lattice_figure
 from pipeline.geometry.mesh import vertex_normals
-from pipeline.render.raster import View, fit_view, linear_to_srgb, rasterize, shade
 from pipeline.project import Project
+from pipeline.render import figures
+from pipeline.render.colour import srgb_decode
+from pipeline.render.lattice import PAD, TITLE, lattice_figure
+from pipeline.render.raster import View, fit_view, linear_to_srgb, rasterize, shade
 from pipeline.stages import pca as pca_stage
 from tests.synthetic_faces import write_synthetic_subjects
 
@@ -109,6 +110,42 @@ def test_write_figures(tmp_path):
     with Image.open(tmp_path / "figures" / "components_shape.png") as image:
         assert image.size == (70 + 3 * 64, 52 + 3 * 64)
     assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == sorted(names)
+
+
+def _plate(normal, size=40.0):
+    """A square plate through the origin facing ``normal``: (points (4, 3), triangles)."""
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    u = np.cross([0.0, 1.0, 0.0], n)
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) * size / 2
+    return corners[:, :1] * u + corners[:, 1:] * v, np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def test_panel_lighting_key_and_fill_as_documented():
+    """A plate of albedo 0.5 facing the key reflects 0.5 * key from it; facing the viewer with the
+    key off, 0.5 * fill (the fill covers the front hemisphere); the key comes from the viewer's
+    upper left (the latlong orientation); the background composites to white."""
+    albedo = 0.5
+    key_dir = np.array(figures.KEY_DIRECTION) / np.linalg.norm(figures.KEY_DIRECTION)
+
+    def centre_value(normal, light):
+        points, faces = _plate(normal)
+        render = figures.PanelRenderer(faces, points * 2.0, 16, light)      # framed twice as wide
+        panel = render(points, np.full((4, 3), albedo))
+        assert (panel[0, 0] == 255).all()                                       # white around
+        return srgb_decode(panel[6:10, 6:10].astype(float) / 255).mean()
+
+    # on top of the diffuse albedo * light, the bridge's principled BSDF (F0 0.04, roughness 0.5)
+    # reflects a few per cent of the light specularly: measured 0.430 and 0.163 (0.155 mirrored)
+    assert centre_value(key_dir, (0.8, 0.0)) == pytest.approx(albedo * 0.8, rel=0.12)
+    assert centre_value((0.0, 0.0, 1.0), (0.0, 0.3)) == pytest.approx(albedo * 0.3, rel=0.12)
+    mirrored = key_dir * [-1.0, 1.0, 1.0]                                       # facing the upper right instead
+    assert centre_value(mirrored, (0.8, 0.0)) < 0.6 * albedo * 0.8
+    image = figures.environment_map(1.0, 0.0)
+    row, col = np.unravel_index(np.argmax(image[..., 0]), image.shape[:2])
+    lon = np.pi * (1 - 2 * (col + 0.5) / image.shape[1])                      # OpenEXR latlong: +X on the left
+    assert row < image.shape[0] / 2 and np.sin(lon) * key_dir[0] > 0          # above, on the key's side
 
 
 def test_write_figures_needs_a_model(tmp_path):
