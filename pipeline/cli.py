@@ -1,5 +1,5 @@
 """Command line: ``facestim demo | cohort | build | scan | normalize | resample | pca | fit | face | rig | render |
-figures | expression``.
+figures | expression | revcorr``.
 
 Thin: parses, calls library functions, maps errors to exit codes (2: bad input or data, with one
 line naming the file and the problem). Stage options, their defaults and help come from each
@@ -494,6 +494,112 @@ def _add_expression_parser(sub) -> None:
     x.set_defaults(func=cmd_expression)
 
 
+# ============================================================================ reverse correlation
+
+
+def _template(text: str, labels) -> "list[float]":
+    """``"shape_pc1=1,shape_pc3=-0.5"`` (label=weight, others 0) -> a template over ``labels``."""
+    values = dict.fromkeys(labels, 0.0)
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        label, sep, weight = part.partition("=")
+        if not sep or label.strip() not in values:
+            raise InputError(f"--template: {part!r} is not LABEL=WEIGHT with a label of the study "
+                             f"({', '.join(list(labels)[:4])}, ...)")
+        values[label.strip()] = _numbers(weight, (1,), "--template", "a number")[0]
+    return list(values.values())
+
+
+def cmd_revcorr(args) -> int:
+    """``facestim revcorr stimuli | simulate | analyse`` (:mod:`pipeline.render.revcorr`)."""
+    from pipeline.atomic import atomic_write_bytes
+    from pipeline.model import revcorr as rc
+    from pipeline.render import revcorr as study
+
+    if args.action == "stimuli":
+        aus = [a.strip() for a in args.aus.split(",") if a.strip()] if args.aus else None
+        stimuli = study.make_study(args.project, args.space, args.base, args.trials, args.seed, args.pairs,
+                                   args.sigma, args.components, aus, args.expression)
+        report = study.write_study(args.project, args.out, stimuli, args.size, not args.no_render, args.limit,
+                                   args.force)
+        kind = "pairs" if stimuli.pairs else "single images"
+        cost = f", {report.seconds_per_image:.3f} s per image" if report.images else ""
+        print(f"{report.folder}: {stimuli.n_trials} trials ({kind}) in {stimuli.space} space, "
+              f"{len(stimuli.labels)} dimensions, sigma {stimuli.sigma:g}, seed {stimuli.seed}; "
+              f"{report.images} images{cost}")
+        return 0
+    if args.action == "simulate":
+        stimuli = rc.read_stimulus_table(study.study_dir(args.project, args.stimuli) / "stimuli.npz")
+        answers = rc.simulate_observer(stimuli, _template(args.template, stimuli.labels.tolist()),
+                                       args.internal_noise, args.seed)
+        atomic_write_bytes(args.out, rc.responses_csv(stimuli, answers).encode("utf-8"))
+        print(f"{args.out}: {stimuli.n_trials} simulated answers (internal noise {args.internal_noise:g})")
+        return 0
+    report = study.analyse(args.project, args.stimuli, args.responses, args.method, args.size, args.scale,
+                           args.allow_missing)
+    ci = report.ci
+    top = sorted(range(len(ci.ci)), key=lambda i: -abs(ci.z[i]))[:3]
+    print(f"{report.folder}: classification image of {ci.n_trials} trials ({ci.method}); strongest: " +
+          ", ".join(f"{ci.labels[i]} {ci.ci[i]:+.3g} (z {ci.z[i]:+.1f})" for i in top) +
+          f"; face at base +/- {report.scale:.3g} CI, heat map limit {report.heat_limit:.3g}")
+    if args.face_layer:
+        stimuli = rc.read_stimulus_table(report.folder.parent / "stimuli.npz")
+        vector = stimuli.base + report.scale * ci.ci
+        path = study.write_ci_face_layer(args.project, args.face_layer, stimuli, vector,
+                                         f"base + {report.scale:.3g} x classification image of revcorr study "
+                                         f"{args.stimuli} ({ci.n_trials} trials)")
+        print(f"{path}: the CI face (rig it with `facestim rig --face {args.face_layer}` to render it)")
+    return 0
+
+
+def _add_revcorr_parser(sub) -> None:
+    from pipeline.model.revcorr import METHODS, SPACES
+
+    x = sub.add_parser("revcorr", help="reverse correlation: noise stimuli in model space, classification images",
+                       description="Reverse correlation in model space (README, Reverse correlation): `stimuli` "
+                                   "draws seeded noise around a base face and renders it into "
+                                   "<project>/revcorr/NAME/; `analyse` turns a responses CSV into the "
+                                   "classification image, its face and heat map; `simulate` answers a study "
+                                   "with a template observer.")
+    actions = x.add_subparsers(dest="action", required=True, metavar="ACTION")
+    st = actions.add_parser("stimuli", help="draw and render a study's noise stimuli")
+    st.add_argument("--project", required=True, help="project directory")
+    st.add_argument("--base", default="average",
+                    help="base face: average (model mean), a subject id or a face name; AU studies: a rig name")
+    st.add_argument("--space", choices=SPACES, required=True, help="where the noise goes")
+    st.add_argument("--trials", type=_positive_int, required=True, metavar="N")
+    st.add_argument("--seed", type=int, default=0, metavar="S")
+    st.add_argument("--out", required=True, metavar="NAME", help="study name (revcorr/NAME/)")
+    st.add_argument("--pairs", action="store_true", help="two-alternative pairs: base + noise, base - noise")
+    st.add_argument("--sigma", type=float, help="noise SD (SD units; AU weights), default 1 (AU 0.25)")
+    st.add_argument("--components", type=_positive_int, metavar="K",
+                    help="shape/texture: noise on the first K components (default all)")
+    st.add_argument("--aus", metavar="LIST", help="AU study: comma-separated AU tokens (default the rig's bilateral)")
+    st.add_argument("--expression", metavar="SPEC", help="AU study: base expression (default neutral)")
+    st.add_argument("--size", type=int, default=256, help="image size in pixels (default 256)")
+    st.add_argument("--limit", type=_positive_int, metavar="N", help="render only the first N trials' images")
+    st.add_argument("--no-render", action="store_true", help="write the stimulus table only")
+    st.add_argument("--force", action="store_true", help="replace an existing study of that name")
+    si = actions.add_parser("simulate", help="answer a study with a simulated template observer (responses CSV)")
+    si.add_argument("--project", required=True, help="project directory")
+    si.add_argument("--stimuli", required=True, metavar="NAME", help="the study")
+    si.add_argument("--template", required=True, metavar="L=W,...", help="template, e.g. shape_pc1=1,shape_pc3=-0.5")
+    si.add_argument("--internal-noise", type=float, default=1.0,
+                    help="internal noise SD in units of the template response's SD (default 1)")
+    si.add_argument("--seed", type=int, default=0, metavar="S")
+    si.add_argument("--out", required=True, metavar="FILE.csv")
+    an = actions.add_parser("analyse", aliases=["analyze"], help="classification image of a responses CSV")
+    an.add_argument("--project", required=True, help="project directory")
+    an.add_argument("--stimuli", required=True, metavar="NAME", help="the study")
+    an.add_argument("--responses", required=True, metavar="FILE.csv",
+                    help="trial,chosen (pairs: image file or plus/minus) or trial,response (single: a number)")
+    an.add_argument("--method", choices=METHODS, default="difference")
+    an.add_argument("--size", type=int, default=256, help="face panel size in pixels (default 256)")
+    an.add_argument("--scale", type=float, help="k of the CI face base +/- k CI (default: a typical noise length)")
+    an.add_argument("--allow-missing", action="store_true", help="accept trials without a response")
+    an.add_argument("--face-layer", metavar="NAME", help="also write faces/NAME/face.usdc of base + k CI")
+    x.set_defaults(func=cmd_revcorr)
+
+
 # ============================================================================ parser
 
 
@@ -629,6 +735,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_expression_parser(sub)
     _add_gaze_parser(sub)
+    _add_revcorr_parser(sub)
     return parser
 
 
