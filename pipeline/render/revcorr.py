@@ -28,9 +28,10 @@ the 90,000-point layout here. The photoreal path is the existing one: a coeffici
 face (:func:`write_ci_face_layer` writes ``faces/NAME/face.usdc``), then ``facestim rig`` and a
 design render.
 
-**CI face and heat map.** The CI is drawn at ``base +/- k CI`` with ``k`` such that ``||k CI||``
-equals the expected length of one noise sample, ``sigma sqrt(dims)`` (unless a scale is given),
-so the CI face is as far from the base as a typical stimulus. The heat map colours each vertex of
+**CI face and heat map.** The CI is drawn at ``base +/- k CI`` with ``k`` such that ``||k CI|| =
+2 sigma`` (unless a scale is given): the CI face is the base moved two noise SDs along the CI's
+direction (2 SD of the training faces for ``sigma`` 1, as in the model's component figures),
+the three panels framed together. The heat map colours each vertex of
 the base face by the change from base to ``base + k CI``: shape and AU studies the displacement
 along the base face's vertex normal (mm, + outward), texture studies the change of linear
 luminance ``Y = 0.2126 R + 0.7152 G + 0.0722 B`` (Rec. 709); a diverging blue-white-red map
@@ -63,7 +64,7 @@ log = logging.getLogger(__name__)
 
 BACKGROUND = (1.0, 1.0, 1.0)
 #: Framing margin (share of the image) around the base face, room for the noise.
-MARGIN = 0.08
+MARGIN = 0.12
 #: Ambient share for heat maps (flat shading so the colours read).
 HEAT_AMBIENT = 0.65
 #: Rec. 709 luminance weights of linear RGB.
@@ -98,9 +99,10 @@ class FaceSource:
     def mesh(self, vector: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.synth(np.asarray(vector, np.float64))
 
-    def view(self, size: int):
+    def view(self, size: int, extra=()):
+        """One framing: the base face (and the (n, 3) point sets ``extra``) with :data:`MARGIN`."""
         points, _ = self.mesh(self.stimuli.base)
-        return fit_view(points, size, size, margin=MARGIN)
+        return fit_view(np.concatenate([points, *extra]), size, size, margin=MARGIN)
 
 
 def _floats(text: str) -> np.ndarray:
@@ -290,10 +292,14 @@ def write_study(project, name: str, stimuli: rc.StimulusSet, size: int = 256, re
 # ----------------------------------------------------------------------------- analysis
 
 
+#: ||k CI|| of the CI face, in noise SDs (module docstring).
+CI_DISTANCE = 2.0
+
+
 def ci_scale(stimuli: rc.StimulusSet, ci: np.ndarray) -> float:
-    """k with ``||k CI|| = sigma sqrt(dims)`` (module docstring); 0 for a zero CI."""
+    """k with ``||k CI|| = CI_DISTANCE sigma`` (module docstring); 0 for a zero CI."""
     norm = float(np.linalg.norm(ci))
-    return stimuli.sigma * np.sqrt(len(ci)) / norm if norm > 0 else 0.0
+    return CI_DISTANCE * stimuli.sigma / norm if norm > 0 else 0.0
 
 
 def diverging(values: np.ndarray, limit: float) -> np.ndarray:
@@ -392,8 +398,8 @@ def analyse(project, name: str, responses: str | os.PathLike, method: str = "dif
     ci = rc.classification_image(stimuli, answers, trials, method)
     k = ci_scale(stimuli, ci.ci) if scale is None else float(scale)
     source = face_source(project, stimuli)
-    view = source.view(size)
     lo, hi = np.clip(stimuli.base - k * ci.ci, *stimuli.bounds), np.clip(stimuli.base + k * ci.ci, *stimuli.bounds)
+    view = source.view(size, [source.mesh(v)[0] for v in (lo, hi)])
     panels = [[render_vector(source, v, view) for v in (lo, stimuli.base, hi)]]
     face = panel_grid(panels, [""], [f"base - {k:.3g} CI", "base", f"base + {k:.3g} CI"],
                       f"Classification image ({stimuli.space}, {ci.n_trials} trials, {method})", label_width=0)

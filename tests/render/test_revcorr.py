@@ -53,7 +53,7 @@ def test_shape_pairs_render_and_analyse(project):
     assert sorted(p.name for p in result.files) == ["ci.csv", "ci.npz", "ci_face.png", "ci_heatmap.png"]
     heat = Image.open(result.folder / "ci_heatmap.png")
     assert heat.size[1] == study.MIN_BAR + 28 and heat.size[0] > 48        # face + colour bar
-    assert result.heat_limit > 0 and np.isclose(np.linalg.norm(result.scale * result.ci.ci), 2.0)  # sigma sqrt(4)
+    assert result.heat_limit > 0 and np.isclose(np.linalg.norm(result.scale * result.ci.ci), 2.0)  # 2 sigma
     lines = (result.folder / "ci.csv").read_text().splitlines()
     assert lines[0] == "label,ci,z" and lines[1].startswith("shape_pc1,")
 
