@@ -54,7 +54,9 @@ Files (:func:`write_stimulus_table`, :func:`read_stimulus_table`, :func:`read_re
 ``stimuli.npz`` holds the study (the authority for analysis); ``stimuli.csv`` lists one row per
 image, ``trial,side,image,<label>...`` with the applied noise (side ``plus`` / ``minus``, or
 ``single``). A responses CSV has a ``trial`` column and ``chosen`` (pairs: the chosen image's file
-name, or its side ``plus`` / ``minus`` / ``+`` / ``-``) or ``response`` (single images: a number).
+name, with or without a folder, or a file name that holds its stem between ``_`` / ``.``, as a
+design render's ``<identity>_trial0001_plus_...png`` does, or its side ``plus`` / ``minus`` / ``+`` /
+``-``) or ``response`` (single images: a number).
 """
 
 from __future__ import annotations
@@ -451,6 +453,16 @@ def responses_csv(stimuli, answers) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _chosen_side(value: str, names: list[str]) -> int | None:
+    """Index of the image ``value`` names (module docstring, Files), None when it names neither."""
+    base = os.path.basename(value.replace("\\", "/"))
+    if base in names:
+        return names.index(base)
+    padded = "_" + os.path.splitext(base)[0] + "_"
+    hits = [i for i, n in enumerate(names) if f"_{os.path.splitext(n)[0]}_" in padded]
+    return hits[0] if len(hits) == 1 else None
+
+
 def parse_responses(text: str, stimuli, path: str | os.PathLike = "responses.csv",
                     allow_missing: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(trials (n,) int64, answers (n,) float64) of a responses CSV checked against ``stimuli``.
@@ -483,12 +495,8 @@ def parse_responses(text: str, stimuli, path: str | os.PathLike = "responses.csv
         value = (row.get(want) or "").strip()
         if stimuli.pairs:
             names = [str(x) for x in stimuli.images[trial - 1]]
-            base = os.path.basename(value.replace("\\", "/"))
-            if value.lower() in _SIDE_WORDS:
-                answer = _SIDE_WORDS[value.lower()]
-            elif base in names:
-                answer = names.index(base)
-            else:
+            answer = _SIDE_WORDS.get(value.lower(), _chosen_side(value, names))
+            if answer is None:
                 raise RevcorrError(f"line {line}: trial {trial}: chosen {value!r} is neither of its images "
                                    f"({' / '.join(names)}) nor plus/minus", path)
         else:

@@ -9,6 +9,8 @@ On disk, a study ``NAME`` lives in ``<project>/revcorr/NAME/``::
     analysis/ci.csv, ci.npz      the classification image (label, ci, z) from a responses file
     analysis/ci_face.png         base - k CI | base | base + k CI
     analysis/ci_heatmap.png      the CI as a per-vertex heat map on the base face, with a colour bar
+    design.toml                  AU studies: every stimulus as an expression level of a design, for
+                                 the photoreal path (``facestim render revcorr/NAME/design.toml``)
 
 **Bases.** Shape and texture studies start from a face in model space: ``average`` (or ``mean``:
 the model mean, zero coefficients), a training subject id, or a face name whose
@@ -26,7 +28,11 @@ margin). An AU study's vertex colours are the rig's albedo texture sampled at ea
 (nearest texel; one UV per vertex, so seams blur by a texel). About 0.25 s per 256^2 stimulus on
 the 90,000-point layout here. The photoreal path is the existing one: a coefficient vector is a
 face (:func:`write_ci_face_layer` writes ``faces/NAME/face.usdc``), then ``facestim rig`` and a
-design render.
+design render. An AU study's stimuli are expressions of its rig, so :func:`au_design` lists them
+as a design (one identity, one expression level per image, named after the image's stem, with the
+exact weights of every token that is not 0), and ``facestim render`` renders them through the
+stimulus stage and Mitsuba with a manifest; its file names contain the stem
+(``face_a_trial0001_plus_none_upright_frontal_studio.png``), which a responses file may give.
 
 **CI face and heat map.** The CI is drawn at ``base +/- k CI`` with ``k`` such that ``||k CI|| =
 2 sigma`` (unless a scale is given): the CI face is the base moved two noise SDs along the CI's
@@ -282,11 +288,37 @@ def write_study(project, name: str, stimuli: rc.StimulusSet, size: int = 256, re
                     count += 1
         seconds = (time.perf_counter() - start) / count if count else 0.0
         rc.write_stimulus_table(folder, stimuli, staging)
+        if stimuli.space == "au":
+            text = au_design(stimuli, name, size).encode("utf-8")
+            staging.write(folder / "design.toml", lambda tmp: tmp.write_bytes(text))
         keep = set(staging.targets)
     for old in (folder / "images").glob("*.png") if force else ():
         if old not in keep:
             old.unlink()
     return StimuliReport(folder, stimuli, count, seconds)
+
+
+def au_spec(stimuli: rc.StimulusSet, trial: int, side: int) -> str:
+    """The expression spec (pipeline.model.facs syntax) of an AU study's stimulus: the base
+    expression with the noise tokens at the stimulus's weights (exact repr), zeros left out."""
+    from pipeline.model import facs
+
+    weights = dict(facs.parse_expression(stimuli.meta.get("expression") or "neutral"))
+    weights.update(zip(stimuli.labels.tolist(), stimuli.vectors(side)[trial - 1].tolist()))
+    terms = [f"{token}:{weight!r}" for token, weight in weights.items() if weight > 0]
+    return " + ".join(terms) or "neutral"
+
+
+def au_design(stimuli: rc.StimulusSet, name: str, size: int = 256, spp: int = 16, trials=None) -> str:
+    """A design TOML (pipeline.render.design) of an AU study's stimuli (``trials``: 1-based, default
+    all) on its base rig: ``revcorr_<name>``, one expression level per image."""
+    trials = stimuli.trials if trials is None else trials
+    lines = [f'name = "revcorr_{name}"', f'identities = ["{stimuli.meta["base"]}"]', "", "[expressions]"]
+    for t in trials:
+        for side in range(len(stimuli.sides)):
+            lines.append(f'{Path(stimuli.images[t - 1, side]).stem} = "{au_spec(stimuli, int(t), side)}"')
+    lines += ["", "[render]", f"resolution = [{size}, {size}]", f"spp = {spp}", 'formats = ["png8"]', ""]
+    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- analysis

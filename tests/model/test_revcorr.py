@@ -135,6 +135,10 @@ def test_responses_by_name_side_or_path_match_the_simulated_answers():
     text = "Trial,Chosen\n3,minus\n1,+\n2,images/trial0002_minus.png\n4,-\n5,plus\n6,C:\\x\\trial0006_minus.png\n"
     trials, got = rc.parse_responses(text, s)
     assert trials.tolist() == [3, 1, 2, 4, 5, 6] and got.tolist() == [1, 0, 1, 1, 0, 1]
+    # a design render's file name holds the stimulus's stem
+    text = "trial,chosen\n" + "".join(f"{t},face_a_trial000{t}_minus_none_upright_frontal_studio.png\n"
+                                       for t in range(1, 7))
+    assert rc.parse_responses(text, s)[1].tolist() == [1] * 6
 
 
 @pytest.mark.parametrize("text, message", [

@@ -82,8 +82,31 @@ def test_au_study_on_a_rig(project):
     source = study.face_source(project, s)
     values, _ = study.heat_values(source, np.array([1.0, 0.0]))
     assert np.abs(values).max() > 0                                          # AU12 moves the mouth
+    # the design lists every stimulus as an expression of the rig, with the exact weights
+    from pipeline.render.design import load_design
+
+    design = load_design(report.folder / "design.toml")
+    assert design.name == "revcorr_au_pairs" and len(design.rows()) == 40
+    level = dict(design.expressions["trial0007_minus"].weights)
+    assert [level.get(t, 0.0) for t in ("AU12", "AU01")] == s.vectors(1)[6].tolist()
     with pytest.raises(InputError, match=r"an AU study needs a rig as its base: no faces/nobody/rig.usdc \(run"):
         study.make_study(project, "au", "nobody", 5)
+
+
+def test_au_stimuli_render_through_the_design_path(project):
+    """Two stimuli of an AU study through stimulus.usda and Mitsuba (32^2, 4 spp)."""
+    from pipeline.render import batch
+    from pipeline.render.design import parse_design
+
+    s = study.make_study(project, "au", "face_a", 3, seed=4, pairs=True, aus=["AU12"], expression="12C")
+    text = study.au_design(s, "au_tiny", size=32, spp=4, trials=[2])
+    report = batch.render_design(parse_design(text, project / "au_tiny.toml"), project)
+    assert len(report.rendered) == 2
+    files = sorted(p.name for p in (project / "renders" / "revcorr_au_tiny").glob("*.png") if "contact" not in p.name)
+    assert files == ["face_a_trial0002_minus_none_upright_frontal_studio.png",
+                     "face_a_trial0002_plus_none_upright_frontal_studio.png"]
+    plus, minus = (np.asarray(Image.open(project / "renders" / "revcorr_au_tiny" / f)) for f in files[::-1])
+    assert not np.array_equal(plus, minus)
 
 
 def run(capsys, *argv):
