@@ -240,6 +240,13 @@ class DynamicStimulusSet:
         sign = -1.0 if side else 1.0
         return np.clip(self.base_curves + sign * self.noise[trial - 1][self.bins], 0.0, 1.0)
 
+    def samples(self, trial: int, side: int = 0):
+        """:meth:`curves` as :class:`pipeline.model.facs.Samples` (exact fps, the tokens as columns), so
+        ``.usd_time_samples()`` animates a rig with them (``SkelAnimation.blendShapeWeights``)."""
+        from pipeline.model.facs import Samples, parse_fps
+
+        return Samples(parse_fps(self.fps), tuple(self.tokens.tolist()), self.curves(trial, side))
+
     def applied(self, side: int = 0) -> np.ndarray:
         """(n, n_bins * m) float64 per-bin mean of the applied noise (flattened bin-major)."""
         sign = -1.0 if side else 1.0

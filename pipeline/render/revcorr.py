@@ -240,7 +240,7 @@ def make_study(project, space: str, base: str = "average", n_trials: int = 100, 
         chosen = [facs.parse_au(a) for a in aus] if aus else [t for t in tokens if not t.endswith(("_L", "_R"))]
         missing = [t for t in chosen if t not in tokens]
         if missing:
-            raise InputError(f"AU {missing[0]} is not among the rig's {len(tokens)} blend shapes", path)
+            raise InputError(f"{missing[0]} is not among the rig's {len(tokens)} blend shapes", path)
         full = facs.weight_vector(expression or "neutral", tokens)
         base_vector = full[[tokens.index(t) for t in chosen]]
         meta = {"base": base, "rig": str(path), "expression": expression or "neutral"}

@@ -110,6 +110,9 @@ def test_dynamic_variant_recovers_a_template_in_one_time_bin():
     per_bin = s.per_bin(ci.ci)
     assert per_bin.shape == (4, 3) and np.unravel_index(np.abs(per_bin).argmax(), (4, 3)) == (2, 2)
     assert s.labels[:4].tolist() == ["AU01@bin0", "AU04@bin0", "AU12@bin0", "AU01@bin1"]
+    samples = s.samples(5, 1)                                                # ready for a rig's animation
+    assert samples.tokens == tokens and samples.fps == 30 and samples.times[-1] == 1.0
+    np.testing.assert_array_equal(samples.weights, curves)
 
 
 def test_table_round_trip(tmp_path):
