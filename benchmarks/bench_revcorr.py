@@ -136,7 +136,8 @@ def rows(argv=None) -> list[Row]:
         answers = rc.simulate_observer(stimuli, np.ones(len(stimuli.labels)))
         t0 = time.perf_counter()
         rc.classification_image(stimuli, answers)
-        out.append(Row("revcorr", "classification image of 2000 answers", f"{1000 * (time.perf_counter() - t0):.1f} ms"))
+        out.append(Row("revcorr", "classification image of 2000 answers",
+                       f"{1000 * (time.perf_counter() - t0):.1f} ms"))
         t0 = time.perf_counter()
         source = study.face_source(project, stimuli)
         source.view(args.size)

@@ -497,7 +497,7 @@ def _add_expression_parser(sub) -> None:
 # ============================================================================ reverse correlation
 
 
-def _template(text: str, labels) -> "list[float]":
+def _template(text: str, labels) -> list[float]:
     """``"shape_pc1=1,shape_pc3=-0.5"`` (label=weight, others 0) -> a template over ``labels``."""
     values = dict.fromkeys(labels, 0.0)
     for part in filter(None, (p.strip() for p in text.split(","))):

@@ -141,7 +141,7 @@ class StimulusSet:
 
     @property
     def n_trials(self) -> int:
-        return int(len(self.noise))
+        return len(self.noise)
 
     @property
     def trials(self) -> np.ndarray:
@@ -220,7 +220,7 @@ class DynamicStimulusSet:
 
     @property
     def n_trials(self) -> int:
-        return int(len(self.noise))
+        return len(self.noise)
 
     @property
     def n_bins(self) -> int:
@@ -365,7 +365,7 @@ def classification_image(stimuli, answers, trials=None, method: str = "differenc
             design = np.column_stack([np.ones(len(rows)), x])
             beta = np.linalg.lstsq(design, answers, rcond=None)[0][1:]
         ci = beta
-    return ClassificationImage(ci, z, stimuli.labels, method, int(len(rows)))
+    return ClassificationImage(ci, z, stimuli.labels, method, len(rows))
 
 
 def correlation(a, b) -> float:
@@ -422,8 +422,8 @@ def write_stimulus_table(folder: str | os.PathLike, stimuli: StimulusSet, stagin
     from pipeline.atomic import Staging
 
     if staging is None:
-        with Staging() as staging:
-            return write_stimulus_table(folder, stimuli, staging)
+        with Staging() as batch:
+            return write_stimulus_table(folder, stimuli, batch)
     folder = Path(folder)
     text = stimulus_csv(stimuli).encode("utf-8")
     npz = staging.write(folder / "stimuli.npz", lambda tmp: save_stimulus_npz(tmp, stimuli))

@@ -117,7 +117,7 @@ def test_dynamic_variant_recovers_a_template_in_one_time_bin():
 
 def test_table_round_trip(tmp_path):
     s = rc.make_stimuli("au", [0.2, 0.0], ["AU01", "AU12"], 7, 0.3, 4, pairs=True, meta={"base": "face_a"})
-    npz, table = rc.write_stimulus_table(tmp_path, s)
+    _, table = rc.write_stimulus_table(tmp_path, s)
     back = rc.read_stimulus_table(tmp_path)
     assert back.noise.tobytes() == s.noise.tobytes() and back.meta == {"base": "face_a"}
     assert back.pairs and back.bounds == (0.0, 1.0) and back.labels.tolist() == ["AU01", "AU12"]
@@ -148,8 +148,8 @@ def test_responses_by_name_side_or_path_match_the_simulated_answers():
     ("trial,chosen\n1,plus\n9,minus\n", r"r.csv: line 3: trial 9 is not in the stimuli \(trials 1-3\)"),
     ("trial,chosen\n1,plus\n1,minus\n", r"r.csv: line 3: trial 1 is answered twice \(first on line 2\)"),
     ("trial,chosen\n1,plus\n2,trial0003_plus.png\n",
-     r"r.csv: line 3: trial 2: chosen 'trial0003_plus.png' is neither of its images "
-     r"\(trial0002_plus.png / trial0002_minus.png\) nor plus/minus"),
+     (r"r.csv: line 3: trial 2: chosen 'trial0003_plus.png' is neither of its images "
+      r"\(trial0002_plus.png / trial0002_minus.png\) nor plus/minus")),
     ("trial,chosen\n1,plus\n3,minus\n", r"r.csv: trial 2 of the stimuli has no response \(2 of 3 trials answered\)"),
     ("trial,chosen\nx,plus\n", r"r.csv: line 2: trial 'x' is not a trial number"),
     ("trial,response\n1,1\n", r"r.csv: needs columns trial and chosen \(pairs: trial,chosen"),
