@@ -68,3 +68,33 @@ def pose_about(centre, yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.
     m[:3, :3] = r.T
     m[3, :3] = c - c @ r.T
     return m
+
+
+#: A head vertex this far (mm) in front of the eyes' rotation centres (+Z) is face, not neck: the
+#: lowest such vertex is the chin (the neck's front lies behind the chin's front).
+CHIN_FRONT_MM = 8.0
+
+
+def head_centre(points, eye_centres=None) -> np.ndarray:
+    """(3,) float64 mm: the centre of the head's bounding box without the neck -- the framing
+    centre, orbit and pose pivot of the stimulus stage.
+
+    points : (n, 3) head-mesh vertices, mm, head frame; eye_centres : {'L': (3,), 'R': (3,)}
+    rotation centres (mm) or None. The chin is the lowest vertex at least :data:`CHIN_FRONT_MM` in
+    front of the eyes' cyclopean point; the box spans the vertices from the chin up (crown, ears,
+    nose tip, back of the head), so its vertical centre lies midway between chin and crown, a
+    little above the eyes, and a camera aimed at it frames the whole head with the neck below
+    the frame's lower edge. x is the cyclopean point's (the face's midline). Without eyes (or
+    without vertices in front of them), the bounding-box centre of every vertex."""
+    points = np.asarray(points, np.float64)
+    if eye_centres is None:
+        return 0.5 * (points.min(axis=0) + points.max(axis=0))
+    cyclopean = 0.5 * (np.asarray(eye_centres["L"], np.float64) + np.asarray(eye_centres["R"], np.float64))
+    front = points[:, 2] > cyclopean[2] + CHIN_FRONT_MM
+    if not front.any():
+        return 0.5 * (points.min(axis=0) + points.max(axis=0))
+    chin = points[front, 1].min()
+    head = points[points[:, 1] >= chin]
+    centre = 0.5 * (head.min(axis=0) + head.max(axis=0))
+    centre[0] = cyclopean[0]
+    return centre

@@ -21,8 +21,10 @@ Format (every table optional except ``identities``)::
 
     [gaze]                                 # degrees; azimuth + = toward the SUBJECT'S left (+X),
     straight = {azimuth = 0}               #   elevation + = up; distance (mm) from the eyes'
-    left15 = {azimuth = 15}                #   midpoint, default the camera distance; or
-    point = {target = [0, 30, 600]}        #   target = [x, y, z] (mm, head frame)
+    left15 = {azimuth = 15}                #   midpoint, default the camera distance -- all in the
+                                           #   HEAD frame: they turn with a head pose; or
+    point = {target = [0, 30, 600]}        #   target = [x, y, z] (mm, stage = world space: fixed
+    me = {target = "camera"}               #   when the head turns), or "camera": each view's camera
 
     [poses]                                # head rotation about the head centre, degrees:
     upright = {}                           #   yaw + turns the face to the subject's left,
@@ -43,7 +45,8 @@ Format (every table optional except ``identities``)::
     focal_length = 50
     vertical_aperture = 20                 # horizontal = vertical x width / height
     clipping = [10, 10000]                 # mm
-    target = [0, 20, -50]                  # optional: head centre (default: the rigs' bounding-box centre)
+    target = [0, 20, -50]                  # optional: head centre (default: the rigs' face-based
+                                           #   head centre, pipeline.usd.stimulus_layer.head_centre)
 
     [render]
     resolution = [256, 256]                # width, height (> 0)
@@ -53,7 +56,10 @@ Format (every table optional except ``identities``)::
     formats = ["exr", "png8"]              # any of exr, png8, png16
     labels = false                         # true: a label image per image (skin, sclera, iris, pupil;
                                            #   pipeline.render.batch.LABELS), <stem>_labels.png
-    equalise = false                       # or {mean = 0.2, rms = 0.1}: SHINE-style, linear luminance
+    equalise = false                       # or {mean = 0.2, rms = 0.1}: SHINE-style, linear luminance,
+                                           #   over the whole image; {mean = 0.2, rms = 0.1, region =
+                                           #   "face"}: over each image's face region (skin + eyes of
+                                           #   its label image; needs labels = true), the rest as rendered
 
     [[rows]]                               # with crossing = "rows": one table per image, naming a
     identity = "average_female"            #   level of each factor (a factor with one level may
@@ -97,6 +103,10 @@ QUALITIES = ("preview", "photoreal")
 CROSSINGS = ("factorial", "rows")
 ENVIRONMENT_SUFFIXES = (".exr", ".hdr")
 NO_GAZE = "none"
+#: A gaze level's ``target = "camera"``: the eyes look at the camera of each view.
+CAMERA_TARGET = "camera"
+#: render.equalise regions: the whole image, or each image's face region (skin + eyes labels).
+EQUALISE_REGIONS = ("image", "face")
 
 _LEVEL = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
 _TOP_KEYS = ("name", "identities", "presets", "crossing", "expressions", "gaze", "poses", "views", "lighting",
@@ -109,14 +119,20 @@ _TOP_KEYS = ("name", "identities", "presets", "crossing", "expressions", "gaze",
 @dataclass(frozen=True)
 class Gaze:
     """A gaze level: angles (degrees; azimuth + toward the subject's left, elevation + up) at
-    ``distance`` mm from the eyes' midpoint (None: the camera distance), or a ``target``
-    ((3,) mm, head frame: it turns with the head)."""
+    ``distance`` mm from the eyes' midpoint (None: the camera distance), in the head frame
+    ("15 deg to the left of the head's straight ahead": they turn with a head pose); or a
+    ``target``: (3,) mm in stage (world) space, or :data:`CAMERA_TARGET` (each view's camera
+    position) -- a point in the world the eyes stay on when the head turns."""
 
     name: str
     azimuth: float = 0.0
     elevation: float = 0.0
     distance: float | None = None
-    target: tuple[float, float, float] | None = None
+    target: tuple[float, float, float] | str | None = None
+
+    @property
+    def at_camera(self) -> bool:
+        return self.target == CAMERA_TARGET
 
 
 @dataclass(frozen=True)
@@ -203,6 +219,7 @@ class RenderSettings:
     formats: tuple[str, ...] = ("exr", "png8")
     labels: bool = False
     equalise: tuple[float, float] | None = None
+    equalise_region: str = "image"
 
 
 @dataclass(frozen=True)
@@ -333,10 +350,11 @@ def _gaze(reader: _Reader, name: str, value) -> Gaze:
     if target is not None:
         if set(value) - {"target"}:
             raise reader.fail(f"{where}: give either target or azimuth/elevation/distance, not both")
-        if target == "camera":
-            raise reader.fail(f"{where}.target: \"camera\" is not supported yet (the gaze is per identity, the "
-                              "camera per view); give the point, e.g. the frontal camera's [0, 30, 700]")
-        target = reader.vector(target, f"{where}.target", 3)
+        if isinstance(target, str):
+            if target != CAMERA_TARGET:
+                raise reader.fail(f"{where}.target {target!r}: give [x, y, z] (mm, stage space) or \"camera\"")
+        else:
+            target = reader.vector(target, f"{where}.target", 3)
     distance = value.get("distance")
     return Gaze(name, reader.number(value.get("azimuth", 0.0), f"{where}.azimuth"),
                 reader.number(value.get("elevation", 0.0), f"{where}.elevation"),
@@ -475,11 +493,18 @@ def _render(reader: _Reader, value) -> RenderSettings:
             raise reader.fail("render.labels must be true or false")
         kw["labels"] = value["labels"]
     if "equalise" in value and value["equalise"] is not False:
-        eq = reader.table(value["equalise"], "render.equalise", ("mean", "rms"))
-        if set(eq) != {"mean", "rms"}:
+        eq = reader.table(value["equalise"], "render.equalise", ("mean", "rms", "region"))
+        if not {"mean", "rms"} <= set(eq):
             raise reader.fail("render.equalise needs mean and rms (linear luminance), or false")
         kw["equalise"] = (reader.number(eq["mean"], "render.equalise.mean", positive=True),
                           reader.number(eq["rms"], "render.equalise.rms", minimum=0.0))
+        region = eq.get("region", "image")
+        if region not in EQUALISE_REGIONS:
+            raise reader.fail(f"render.equalise.region {region!r} is not one of {', '.join(EQUALISE_REGIONS)}")
+        if region == "face" and not kw.get("labels", False):
+            raise reader.fail("render.equalise.region = \"face\" measures the face in the label images: set "
+                              "render.labels = true")
+        kw["equalise_region"] = region
     return RenderSettings(**kw)
 
 

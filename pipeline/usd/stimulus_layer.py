@@ -15,11 +15,12 @@ Layout (prim paths are stable; the batch and scripts use them)::
                                 /Rig/Head is /Stimulus/Face/Head; Face is typeless here so the rig's
                                 SkelRoot type comes through); variant pose=<name> authors
                                 xformOp:transform (the head rotated about the head centre)
-    /Stimulus/Face/Eyes/Eye_L, Eye_R    {identity}{gaze} (rigs with eyes): xformOp:orient aiming the
-                                eye's visual axis at the level's target (pipeline.model.gaze.gaze:
-                                kappa, Listing's law) and FaceStimGazeAPI azimuth, elevation,
-                                torsion, clamped (and target, stage space, when no pose turns the head)
-    /Stimulus/Face/Skeleton/Animation   {identity}{gaze}{expression}: blendShapeWeights, the level's
+    /Stimulus/Face/Eyes/Eye_L, Eye_R    {identity}{gaze}[{pose}][{view}] (rigs with eyes):
+                                xformOp:orient aiming the eye's visual axis at the level's target
+                                (pipeline.model.gaze.gaze: kappa, Listing's law) and FaceStimGazeAPI
+                                azimuth, elevation, torsion (head frame), clamped and target (stage
+                                space); see "Gaze" below for the optional nested pose / view sets
+    /Stimulus/Face/Skeleton/Animation   {identity}{gaze}[{pose}][{view}]{expression}: blendShapeWeights, the level's
                                 AU weights resolved onto the rigs' tokens (pipeline.model.facs.resolve:
                                 a bilateral AU goes to the bilateral token when the rig has it, else to
                                 both sides) with the gaze's lid weights combined in
@@ -36,14 +37,30 @@ Layout (prim paths are stable; the batch and scripts use them)::
                                 FaceStimRenderSettingsAPI: spp, seed, quality
 
 The head centre (orbit and pose pivot, default camera and light target) is the design's
-``camera.target`` or the mean of the identities' neutral-head bounding-box centres. Gaze targets
-are in the head frame (they turn with the head). The layer is small (.usda) and references the
-rigs by relative paths, so a project folder can be moved whole. :func:`select` picks one row's
-variants in the session layer (the file is never changed by rendering).
+``camera.target`` or the mean over the identities of :func:`pipeline.geometry.viewpoint.head_centre`
+(the centre of the head's bounding box from the chin to the crown: the neck below the chin is
+left out, so the camera frames the head, not head and neck).
+
+Gaze: a level in angles is relative to the head ("15 deg left of the head's straight ahead"): it
+turns with a head pose. A level's target point and ``target = "camera"`` are in the world (stage
+space): the eyes stay on that point whatever the pose, so their rotation in the head depends on
+the pose (and, for the camera, on the view). Where a level depends on a factor with more than one
+level, the eyes (and, as the lids follow the eyes, the expressions) are authored per level of it
+in a nested variantSet of the same name -- ``pose`` and/or ``view`` inside the gaze variant --
+whose selection is the one set on /Stimulus (Pcp resolves a variantSet's selection by name on the
+prim), so a tool that selects pose / view / gaze on /Stimulus still sees one consistent scene.
+Angle levels nest ``pose`` for the eyes only (their ``faceStim:gaze:target`` is the stage-space
+point, which turns with the head). ``faceStim:gaze:target`` is the stage-space point in every case;
+azimuth / elevation / torsion are the eye's angles in the head frame.
+
+The layer is small (.usda) and references the rigs by relative paths, so a project folder can be
+moved whole. :func:`select` picks one row's variants in the session layer (the file is never
+changed by rendering).
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import os
 from dataclasses import dataclass
@@ -55,6 +72,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdSkel, Vt
 from pipeline.atomic import temp_path
 from pipeline.errors import ExpressionError, InputError
 from pipeline.geometry.viewpoint import aim, look_at, orbit_position, pose_about
+from pipeline.geometry.viewpoint import head_centre as head_centre_of
 from pipeline.model.facs import resolve
 from pipeline.usd import convert
 from pipeline.usd.layers import (
@@ -107,7 +125,8 @@ class Rigs:
     """The identities' rig files as the stimulus stage needs them.
 
     paths : identity -> rig.usdc; tokens : the AU tokens (skel:blendShapes order, the same in
-    every rig); centre : (3,) float64 mm, the head centre; eyes : whether every rig has eyes."""
+    every rig); centre : (3,) float64 mm, the head centre (mean over the identities of
+    :func:`pipeline.geometry.viewpoint.head_centre`); eyes : whether every rig has eyes."""
 
     paths: dict[str, Path]
     tokens: tuple[str, ...]
@@ -139,11 +158,11 @@ def inspect_rigs(paths: dict[str, Path], design_path: Path | None = None) -> Rig
             raise StimulusError(f"identity {identity!r} has other AU blend shapes than {first!r} (one stimulus "
                                 "stage needs rigs of one generic model)", path)
         points = np.asarray(head.GetPointsAttr().Get(Usd.TimeCode.EarliestTime()), np.float64)
-        centres.append(0.5 * (points.min(axis=0) + points.max(axis=0)))
         has_eyes = all(stage.GetPrimAtPath(p).IsValid() for p in RIG_EYES)
         eyes = eyes and has_eyes
         if has_eyes:
             eye_centres[identity] = {side: _eye_centre(stage, path, p) for side, p in zip("LR", RIG_EYES)}
+        centres.append(head_centre_of(points, eye_centres.get(identity)))
     return Rigs({k: Path(v) for k, v in paths.items()}, tokens or (), np.mean(centres, axis=0), eyes, fps,
                 eye_centres)
 
@@ -157,22 +176,74 @@ def _eye_centre(stage: Usd.Stage, path: Path, eye: str) -> np.ndarray:
     return np.asarray(value, np.float64)
 
 
-def gaze_of(design, level, rigs: Rigs, identity: str):
-    """The eyes of ``identity`` aimed for a gaze level (:func:`pipeline.model.gaze.gaze`): its target
-    from angles (at the level's distance, else the camera distance, from the eyes' cyclopean point)
-    or the level's point. StimulusError naming the design for a target the eyes cannot fixate."""
+@dataclass(frozen=True, eq=False)
+class GazeAt:
+    """A gaze level solved for one identity, pose and view: ``solution`` the
+    :class:`pipeline.model.gaze.Gaze` in the head frame (rotations and their angles, vergence, lid
+    weights, ``solution.target`` the head-frame point); ``target`` (3,) float64 mm, the same point
+    in stage space (through the pose)."""
+
+    solution: object
+    target: np.ndarray
+
+
+def pose_matrix(design, pose, rigs: Rigs) -> np.ndarray:
+    """(4, 4) row-vector head-to-stage transform of a pose level (rotation about the head centre)."""
+    return pose_about(head_centre(design, rigs), pose.yaw, pose.pitch, pose.roll)
+
+
+def gaze_of(design, level, rigs: Rigs, identity: str, pose=None, view=None) -> GazeAt:
+    """The eyes of ``identity`` aimed for a gaze level (:func:`pipeline.model.gaze.gaze`) under a
+    pose and view level (default: the design's first): angles give a head-frame target (at the
+    level's distance, else the camera distance, from the eyes' cyclopean point); a target point or
+    ``"camera"`` (this view's camera position) is in stage space and is brought into the head
+    frame through the pose (module docstring, Gaze). StimulusError naming the design for a target
+    the eyes cannot fixate."""
     from pipeline.model.gaze import GazeError, gaze, target_from_angles
 
     centres = rigs.eye_centres[identity]
+    pose = pose if pose is not None else next(iter(design.poses.values()))
+    view = view if view is not None else next(iter(design.views.values()))
+    to_stage = pose_matrix(design, pose, rigs)
     try:
-        if level.target is not None:
-            target = np.asarray(level.target, np.float64)
-        else:
+        if level.target is None:
             distance = level.distance if level.distance is not None else design.camera.distance
-            target = target_from_angles(level.azimuth, level.elevation, distance, origin=centres)
-        return gaze(centres, target)
+            head_target = target_from_angles(level.azimuth, level.elevation, distance, origin=centres)
+        else:
+            point = camera_matrix(design, view, rigs)[3, :3] if level.at_camera else level.target
+            head_target = np.append(np.asarray(point, np.float64), 1.0) @ np.linalg.inv(to_stage)
+            head_target = head_target[:3]
+        solution = gaze(centres, head_target)
     except GazeError as exc:
-        raise StimulusError(f"gaze.{level.name}: {exc.problem}", design.path) from None
+        where = f" (pose {pose.name}, view {view.name})" if level.target is not None else ""
+        raise StimulusError(f"gaze.{level.name}: {exc.problem}{where}", design.path) from None
+    return GazeAt(solution, (np.append(solution.target, 1.0) @ to_stage)[:3])
+
+
+def gaze_dependencies(design, level) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(factors the eyes depend on, factors the lids depend on) of a gaze level, among ``pose`` and
+    ``view`` and only those with more than one level (module docstring, Gaze): the eyes' stage-space
+    target always turns with the pose; a world target's rotation in the head depends on the pose,
+    the camera's also on the view; lids follow the rotation."""
+    eyes = ["pose"] if len(design.poses) > 1 else []
+    if level.at_camera and len(design.views) > 1:
+        eyes.append("view")
+    lids = eyes if level.target is not None else []
+    return tuple(eyes), tuple(lids)
+
+
+def _dependent_sites(design, site: Sdf.Path, factors: tuple[str, ...]):
+    """Yield (site, pose level, view level) for each combination of the ``factors``' levels, the
+    site nested below ``site`` as {pose=..}{view=..}; a factor not in ``factors`` gives the design's
+    first level."""
+    tables = {"pose": design.poses, "view": design.views}
+    choices = [list(tables[f]) if f in factors else [next(iter(tables[f]))] for f in ("pose", "view")]
+    for pose_name, view_name in itertools.product(*choices):
+        nested = site
+        for factor, name in (("pose", pose_name), ("view", view_name)):
+            if factor in factors:
+                nested = nested.AppendVariantSelection(factor, name)
+        yield nested, design.poses[pose_name], design.views[view_name]
 
 
 def head_centre(design, rigs: Rigs) -> np.ndarray:
@@ -259,7 +330,8 @@ def build_stimulus_stage(design, rigs: Rigs, path: str | os.PathLike) -> Usd.Sta
     if design.has_gaze:
         for identity in design.identities:  # errors (a target behind the eyes) before anything is built
             for level in design.gaze.values():
-                gaze_of(design, level, rigs, identity)
+                for _, pose, view in _dependent_sites(design, ROOT, gaze_dependencies(design, level)[0]):
+                    gaze_of(design, level, rigs, identity, pose, view)
 
     stage = _stage_beside(path)
     stage.SetTimeCodesPerSecond(rigs.fps)  # the rigs' rate: their time codes map 1:1
@@ -300,9 +372,8 @@ def build_stimulus_stage(design, rigs: Rigs, path: str | os.PathLike) -> Usd.Sta
             _define_light(stage, LIGHTS.AppendChild(light.name), light, centre, path)
     for identity in each("identity", design.identities):
         face.GetReferences().AddReference(relative_asset_path(rigs.paths[identity], path))
-    upright = all(p.yaw == p.pitch == p.roll == 0 for p in design.poses.values())
     for identity in design.identities:
-        _author_gaze_and_expressions(stage, design, rigs, identity, weights, upright)
+        _author_gaze_and_expressions(stage, design, rigs, identity, weights)
     first = design.rows()[0]
     for set_name, level in first.levels().items():
         sets.GetVariantSet(set_name).SetVariantSelection(level)
@@ -338,12 +409,20 @@ def _override(layer: Sdf.Layer, prim_path: Sdf.Path, name: str, kind, value) -> 
     attr.default = value
 
 
-def _author_gaze_and_expressions(stage: Usd.Stage, design, rigs: Rigs, identity: str, weights: dict,
-                                 upright: bool) -> None:
-    """Inside identity=<identity>: the gaze variantSet, and inside each gaze variant the
-    expression variantSet (module docstring). Per gaze level each eye's xformOp:orient and
-    FaceStimGazeAPI angles (:func:`gaze_of`, this identity's rotation centres); per expression
-    the blendShapeWeights with the gaze's lid weights combined in
+def _nest_path(layer: Sdf.Layer, site: Sdf.Path, below: Sdf.Path) -> None:
+    """Declare the variantSets of the selections between ``below`` and ``site`` (nested pose / view)."""
+    while site != below:
+        parent = site.GetParentPath()
+        _nest(layer, parent, site.GetVariantSelection()[0])
+        site = parent
+
+
+def _author_gaze_and_expressions(stage: Usd.Stage, design, rigs: Rigs, identity: str, weights: dict) -> None:
+    """Inside identity=<identity>: the gaze variantSet, inside each gaze variant the nested pose /
+    view variantSets the level depends on (:func:`gaze_dependencies`) and the expression
+    variantSet (module docstring). Per site each eye's xformOp:orient and FaceStimGazeAPI angles
+    and stage-space target (:func:`gaze_of`, this identity's rotation centres); per expression the
+    blendShapeWeights with the gaze's lid weights combined in
     (:func:`pipeline.model.gaze.combine_lids`: blinks on top)."""
     from pipeline.model.gaze import combine_lids
     from pipeline.usd.gaze_layer import AZIMUTH, CLAMPED, ELEVATION, TARGET, TORSION
@@ -353,24 +432,9 @@ def _author_gaze_and_expressions(stage: Usd.Stage, design, rigs: Rigs, identity:
     site_i = ROOT.AppendVariantSelection("identity", identity)
     _nest(layer, site_i, "gaze")
     column = {token: j for j, token in enumerate(rigs.tokens)}
-    for gaze_name, level in design.gaze.items():
-        site_g = site_i.AppendVariantSelection("gaze", gaze_name)
-        _nest(layer, site_g, "expression")
-        lids = {}
-        if design.has_gaze:
-            solution = gaze_of(design, level, rigs, identity)
-            lids = {k: v for k, v in solution.lid_weights.items() if k in column}
-            for side in "LR":
-                eye = site_g.AppendPath(f"Face/Eyes/Eye_{side}")
-                rotation = solution.rotations[side]
-                w, x, y, z = (float(v) for v in rotation.quaternion)
-                _override(layer, eye, "xformOp:orient", t.Quatf, Gf.Quatf(w, x, y, z))
-                _override(layer, eye, AZIMUTH, t.Double, float(rotation.azimuth_deg))
-                _override(layer, eye, ELEVATION, t.Double, float(rotation.elevation_deg))
-                _override(layer, eye, TORSION, t.Double, float(rotation.torsion_deg))
-                _override(layer, eye, CLAMPED, t.Bool, bool(rotation.clamped))
-                if upright:  # the head frame is stage space only when the head is not turned
-                    _override(layer, eye, TARGET, t.Point3f, Gf.Vec3f(*(float(v) for v in solution.target)))
+
+    def expressions(site: Sdf.Path, lids: dict) -> None:
+        _nest(layer, site, "expression")
         for expression_name in design.expressions:
             vector = weights[expression_name]
             if any(lids.values()):
@@ -379,9 +443,33 @@ def _author_gaze_and_expressions(stage: Usd.Stage, design, rigs: Rigs, identity:
                 for tok, w in combined.items():
                     if tok in column:
                         vector[column[tok]] = w
-            site_e = site_g.AppendVariantSelection("expression", expression_name)
+            site_e = site.AppendVariantSelection("expression", expression_name)
             _override(layer, site_e.AppendPath("Face/Skeleton/Animation"), "blendShapeWeights", t.FloatArray,
-                  convert.float_array(vector))
+                      convert.float_array(vector))
+
+    for gaze_name, level in design.gaze.items():
+        site_g = site_i.AppendVariantSelection("gaze", gaze_name)
+        if not design.has_gaze:
+            expressions(site_g, {})
+            continue
+        eye_factors, lid_factors = gaze_dependencies(design, level)
+        for site, pose, view in _dependent_sites(design, site_g, eye_factors):
+            _nest_path(layer, site, site_g)
+            at = gaze_of(design, level, rigs, identity, pose, view)
+            for side in "LR":
+                eye = site.AppendPath(f"Face/Eyes/Eye_{side}")
+                rotation = at.solution.rotations[side]
+                w, x, y, z = (float(v) for v in rotation.quaternion)
+                _override(layer, eye, "xformOp:orient", t.Quatf, Gf.Quatf(w, x, y, z))
+                _override(layer, eye, AZIMUTH, t.Double, float(rotation.azimuth_deg))
+                _override(layer, eye, ELEVATION, t.Double, float(rotation.elevation_deg))
+                _override(layer, eye, TORSION, t.Double, float(rotation.torsion_deg))
+                _override(layer, eye, CLAMPED, t.Bool, bool(rotation.clamped))
+                _override(layer, eye, TARGET, t.Point3f, Gf.Vec3f(*(float(v) for v in at.target)))
+        for site, pose, view in _dependent_sites(design, site_g, lid_factors):
+            _nest_path(layer, site, site_g)
+            at = gaze_of(design, level, rigs, identity, pose, view)
+            expressions(site, {k: v for k, v in at.solution.lid_weights.items() if k in column})
 
 
 def write_stimulus_layer(path: str | os.PathLike, design, rigs: Rigs, staging=None) -> Path:

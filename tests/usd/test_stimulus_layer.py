@@ -245,3 +245,120 @@ def test_lids_follow_vertical_gaze_on_top_of_each_expression(eyed, tmp_path):
         anim = UsdSkel.Animation(ahead.GetPrimAtPath(sl.ANIMATION))
         plain_weights = {t: w for t, w in zip(tokens, np.asarray(anim.GetBlendShapeWeightsAttr().Get(0), float)) if w}
         assert plain_weights == pytest.approx(resolve(dict(design.expressions[expression].weights), tokens))
+
+
+GAZE_DESIGN = '''
+name = "gz"
+identities = ["face_a", "face_b"]
+[expressions]
+neutral = "neutral"
+smile = "6C+12E"
+[gaze]
+left15 = {azimuth = 15}
+me = {target = "camera"}
+point = {target = [40, 60, 650]}
+[poses]
+upright = {}
+turned = {yaw = 20, pitch = -5}
+[views]
+frontal = {}
+left30 = {azimuth = 30}
+[render]
+resolution = [32, 32]
+spp = 4
+'''
+
+#: The visual axis must pass this close to the target (issue 9 validity), mm.
+AXIS_TOLERANCE_MM = 0.1
+
+
+@pytest.fixture(scope="module")
+def gaze_written(anny, tmp_path_factory):
+    from tests.stimulus_rigs import add_eyes
+
+    project = make_rigs(tmp_path_factory.mktemp("stimulus_gaze"))
+    for identity, offset in zip(IDENTITIES, (0.0, 1.5)):
+        add_eyes(project.rig_layer(identity), offset)
+    design = parse_design(GAZE_DESIGN, project.root / "gz.toml")
+    rigs = sl.inspect_rigs({i: project.rig_layer(i) for i in design.identities}, design.path)
+    return design, rigs, sl.write_stimulus_layer(project.stimulus_layer("gz"), design, rigs)
+
+
+def _visual_axes(stage):
+    """side -> (centre (3,), unit visual axis (3,)) in stage space, from UsdGeom.XformCache."""
+    from pipeline.model.gaze import visual_axis
+
+    cache = UsdGeom.XformCache(Usd.TimeCode(0))
+    out = {}
+    for side in "LR":
+        m = np.array(cache.GetLocalToWorldTransform(stage.GetPrimAtPath(sl.EYES.AppendChild(f"Eye_{side}"))))
+        axis = visual_axis(side) @ m[:3, :3]
+        out[side] = (m[3, :3], axis / np.linalg.norm(axis))
+    return out
+
+
+def _miss(centre, axis, point) -> float:
+    d = np.asarray(point, np.float64) - centre
+    assert d @ axis > 0  # in front of the eye, not behind it
+    return float(np.linalg.norm(np.cross(d, axis)))
+
+
+def _recorded_target(stage, side):
+    from pipeline.usd.gaze_layer import TARGET
+
+    return np.array(stage.GetPrimAtPath(sl.EYES.AppendChild(f"Eye_{side}")).GetAttribute(TARGET).Get())
+
+
+@pytest.mark.parametrize("pose", ["upright", "turned"])
+@pytest.mark.parametrize("view", ["frontal", "left30"])
+@pytest.mark.parametrize("identity", IDENTITIES)
+def test_gaze_at_the_camera_hits_each_views_camera(gaze_written, identity, view, pose):
+    design, rigs, path = gaze_written
+    stage = _open(path, identity=identity, gaze="me", view=view, pose=pose, expression="smile")
+    camera = np.array(UsdGeom.Camera(stage.GetPrimAtPath(sl.CAMERA)).ComputeLocalToWorldTransform(0))[3, :3]
+    anim = UsdSkel.Animation(stage.GetPrimAtPath(sl.ANIMATION))
+    weights = dict(zip(anim.GetBlendShapesAttr().Get(), anim.GetBlendShapeWeightsAttr().Get(Usd.TimeCode(0))))
+    assert weights["AU12"] == pytest.approx(1.0)  # the expression nested below the view still composes
+    for side, (centre, axis) in _visual_axes(stage).items():
+        assert _miss(centre, axis, camera) < AXIS_TOLERANCE_MM
+        assert _recorded_target(stage, side) == pytest.approx(camera, abs=1e-3)
+
+
+@pytest.mark.parametrize("pose", ["upright", "turned"])
+def test_gaze_target_point_stays_in_the_world_when_the_head_turns(gaze_written, pose):
+    design, rigs, path = gaze_written
+    stage = _open(path, identity="face_b", gaze="point", view="left30", pose=pose)
+    for side, (centre, axis) in _visual_axes(stage).items():
+        assert _miss(centre, axis, [40, 60, 650]) < AXIS_TOLERANCE_MM
+        assert _recorded_target(stage, side) == pytest.approx([40, 60, 650], abs=1e-3)
+
+
+def test_gaze_angles_turn_with_the_head_and_record_the_stage_target(gaze_written):
+    from pipeline.geometry.viewpoint import head_rotation
+
+    design, rigs, path = gaze_written
+    axes = {pose: _visual_axes(_open(path, identity="face_a", gaze="left15", pose=pose))
+            for pose in ("upright", "turned")}
+    turn = head_rotation(20, -5, 0)
+    for side in "LR":
+        assert axes["turned"][side][1] == pytest.approx(turn @ axes["upright"][side][1], abs=1e-6)
+    # (_open authors the selection in the shared root layer: read each stage before the next opens)
+    upright = _recorded_target(_open(path, identity="face_a", gaze="left15", pose="upright"), "L")
+    turned = _open(path, identity="face_a", gaze="left15", pose="turned")
+    centre = rigs.centre
+    assert _recorded_target(turned, "L") == pytest.approx(turn @ (upright - centre) + centre, abs=1e-2)
+    for side, (c, axis) in axes["turned"].items():
+        assert _miss(c, axis, _recorded_target(turned, side)) < AXIS_TOLERANCE_MM
+
+
+def test_gaze_layer_validates_and_nests_only_what_depends_on_pose_and_view(gaze_written):
+    design, rigs, path = gaze_written
+    assert validation_errors(path) == []
+    stage = Usd.Stage.Open(str(path))
+    layer = stage.GetRootLayer()
+    site = sl.ROOT.AppendVariantSelection("identity", "face_a")
+    names = {g: sorted(layer.GetPrimAtPath(site.AppendVariantSelection("gaze", g)).variantSetNameList.prependedItems)
+             for g in design.gaze}
+    assert names == {"left15": ["expression", "pose"], "me": ["pose"], "point": ["pose"]}
+    me_turned = site.AppendVariantSelection("gaze", "me").AppendVariantSelection("pose", "turned")
+    assert list(layer.GetPrimAtPath(me_turned).variantSetNameList.prependedItems) == ["view"]
