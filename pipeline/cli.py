@@ -237,7 +237,7 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def render_with_progress(design, project, jobs: int, scheduler, force: bool, quiet: bool):
+def render_with_progress(design, project, jobs: int, scheduler, force: bool, quiet: bool, prune: bool = False):
     """Render a design (or design file) with :func:`pipeline.render.batch.render_design` and a
     progress bar over the images it has to render."""
     from contextlib import ExitStack
@@ -253,12 +253,13 @@ def render_with_progress(design, project, jobs: int, scheduler, force: bool, qui
             advance.append(stack.enter_context(progress_bar(f"render {design.name}", len(plan.todo), quiet)))
 
         return render_design(design, project, jobs=jobs, scheduler=scheduler, force=force, on_plan=on_plan,
-                             progress=lambda stem: advance[0](stem))
+                             progress=lambda stem: advance[0](stem), prune=prune)
 
 
 def cmd_render(args) -> int:
     """``facestim render``: a design's images into renders/<design>/ (:mod:`pipeline.render.batch`)."""
-    report = render_with_progress(args.design, _project(args), args.jobs, args.scheduler, args.force, args.quiet)
+    report = render_with_progress(args.design, _project(args), args.jobs, args.scheduler, args.force, args.quiet,
+                                  args.prune)
     print(report.summary())
     return 0
 
@@ -618,6 +619,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="Dask distributed scheduler address (tcp://host:port) to render on instead; its "
                          "workers must see the project folder (pip install 'facestim[dask]')")
     rd.add_argument("--force", action="store_true", help="render every image again")
+    rd.add_argument("--prune", action="store_true",
+                    help="move files in renders/<design>/ that the design no longer makes into "
+                         "renders/<design>/stale/ (without it they are kept and listed in a warning)")
     rd.set_defaults(func=cmd_render)
 
     g = sub.add_parser("figures", help="write PNG figures of the model (scree plot, components, averages)",

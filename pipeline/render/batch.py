@@ -70,17 +70,22 @@ from pipeline.render.design import Design, DesignError, Row, level_table
 log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.csv"
+#: Seconds per image of the last run (file, compose_seconds, render_seconds): kept out of the
+#: manifest, so the same design gives the same manifest bytes.
+TIMINGS = "timings.csv"
+#: Sub-folder that ``prune`` moves stale files into.
+STALE = "stale"
 CONTACT_SHEET = "contact_sheet.png"
 #: File suffix of each format.
 SUFFIXES = {"exr": ".exr", "png8": ".png", "png16": "_16bit.png"}
 #: manifest.csv columns, in order (every name a Python identifier: PsychoPy importConditions).
 MANIFEST_COLUMNS = (
     "file", "exr", "png16", "labels", "identity", "expression", "expression_spec", "aus", "gaze", "gaze_azimuth_deg",
-    "gaze_elevation_deg", "gaze_distance_mm", "gaze_target", "eye_l_azimuth_deg", "eye_l_elevation_deg",
+    "gaze_elevation_deg", "gaze_distance_mm", "gaze_target", "gaze_target_kind", "eye_l_azimuth_deg", "eye_l_elevation_deg",
     "eye_r_azimuth_deg", "eye_r_elevation_deg", "vergence_deg", "pose", "head_yaw_deg", "head_pitch_deg",
     "head_roll_deg", "view", "camera_azimuth_deg", "camera_elevation_deg", "camera_distance_mm",
     "camera_position", "camera_target", "focal_length", "vertical_aperture", "lighting", "lights", "width",
-    "height", "spp", "quality", "seed", "mitsuba_variant", "clipped_share", "equalised", "render_seconds",
+    "height", "spp", "quality", "seed", "mitsuba_variant", "clipped_share", "equalised",
     "recipe_hash", "facestim_version", "mitsuba_version", "usd_version",
 )
 
@@ -170,6 +175,7 @@ class BatchReport:
     folder: Path
     rendered: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
+    stale: list[str] = field(default_factory=list)
     seconds: dict = field(default_factory=dict)
     render_seconds: list[float] = field(default_factory=list)
     compose_seconds: list[float] = field(default_factory=list)
@@ -180,7 +186,8 @@ class BatchReport:
             compose = np.mean(self.compose_seconds)
             per = (f", {np.mean(self.render_seconds):.2f} s per image in the workers ({compose:.2f} s variant "
                    f"selection and scene update, {np.mean(self.render_seconds) - compose:.2f} s mi.render)")
-        return (f"{self.design}: {len(self.rendered)} rendered, {len(self.skipped)} up to date in "
+        stale = f", {len(self.stale)} stale (see the warning)" if self.stale else ""
+        return (f"{self.design}: {len(self.rendered)} rendered, {len(self.skipped)} up to date{stale} in "
                 f"{self.seconds.get('total', 0.0):.1f} s{per} -> {self.folder}")
 
 
@@ -243,14 +250,16 @@ def plan(design: Design, project: Project | str | os.PathLike, force: bool = Fal
         }
         target, eyes = None, {}
         if design.has_gaze:
-            solution = sl.gaze_of(design, gaze, rigs, row.identity)
-            target = solution.target.tolist()
+            at = sl.gaze_of(design, gaze, rigs, row.identity, pose, view)
+            solution = at.solution
+            target = at.target.tolist()  # stage space (world), whatever the pose
             for side in "LR":
                 rotation = solution.rotations[side]
                 eyes[f"eye_{side.lower()}_azimuth_deg"] = f"{rotation.azimuth_deg:.4f}"
                 eyes[f"eye_{side.lower()}_elevation_deg"] = f"{rotation.elevation_deg:.4f}"
             eyes["vergence_deg"] = f"{solution.vergence_deg:.4f}"
-            recipe["gaze"]["target"] = np.round(solution.target, 9).tolist()
+            recipe["gaze"]["target"] = np.round(at.target, 9).tolist()
+            recipe["gaze"]["head_target"] = np.round(solution.target, 9).tolist()
             recipe["eyes"] = {side: np.round(rigs.eye_centres[row.identity][side], 9).tolist() for side in "LR"}
         digest = _hash(recipe)
         files = {fmt: folder / f"{row.stem}{SUFFIXES[fmt]}" for fmt in r.formats}
@@ -261,6 +270,7 @@ def plan(design: Design, project: Project | str | os.PathLike, force: bool = Fal
         up_to_date = (not force and old is not None and old.get("recipe_hash") == digest
                       and all(p.is_file() for p in files.values()))
         task = ImageTask(str(stimulus), row, seed, r.width, r.height, r.spp, r.quality, r.labels)
+        camera_gaze = design.has_gaze and gaze.at_camera
         info = {**eyes, 
             "identity": row.identity, "expression": row.expression, "expression_spec": expression.spec,
             "aus": " ".join(f"{t}={w:g}" for t, w in aus.items()), "gaze": row.gaze,
@@ -269,6 +279,8 @@ def plan(design: Design, project: Project | str | os.PathLike, force: bool = Fal
             "gaze_distance_mm": "" if not design.has_gaze or gaze.target is not None else
             (gaze.distance if gaze.distance is not None else design.camera.distance),
             "gaze_target": "" if target is None else " ".join(f"{v:.3f}" for v in target),
+            "gaze_target_kind": "" if not design.has_gaze else
+            ("camera" if camera_gaze else "point" if gaze.target is not None else "angles"),
             "pose": row.pose, "head_yaw_deg": pose.yaw, "head_pitch_deg": pose.pitch, "head_roll_deg": pose.roll,
             "view": row.view, "camera_azimuth_deg": view.azimuth, "camera_elevation_deg": view.elevation,
             "camera_distance_mm": distance,
@@ -282,7 +294,7 @@ def plan(design: Design, project: Project | str | os.PathLike, force: bool = Fal
             "mitsuba_version": versions["mitsuba"], "usd_version": versions["usd-core"],
         }
         if up_to_date:
-            for key in ("mitsuba_variant", "clipped_share", "equalised", "render_seconds"):
+            for key in ("mitsuba_variant", "clipped_share", "equalised"):
                 info[key] = old.get(key, "")
         images.append(PlannedImage(row, task, recipe, digest, files, info, not up_to_date))
     return Plan(design, project, stimulus, stage, images, folder)
@@ -424,8 +436,7 @@ def _write_image(image: PlannedImage, result: TaskResult) -> dict:
             clipped = f"{exposed.clipped_high:.6f}"
         elif fmt == "labels" and result.labels is not None:
             _write_labels(path, result.labels)
-    return {"mitsuba_variant": result.variant, "clipped_share": clipped, "equalised": "",
-            "render_seconds": f"{result.seconds['compose'] + result.seconds['render']:.3f}"}
+    return {"mitsuba_variant": result.variant, "clipped_share": clipped, "equalised": ""}
 
 
 def _write_labels(path: Path, labels: np.ndarray) -> None:
@@ -500,23 +511,93 @@ def _single_levels(design: Design) -> list[bool]:
     return [len(tables[k]) == 1 for k in ("identity", "gaze", "pose", "view", "lighting")]
 
 
+#: Label ids of the face region (render.equalise region "face"): skin and both eyes' parts.
+FACE_LABELS = tuple(LABELS[k] for k in ("skin", "sclera_L", "sclera_R", "iris_L", "iris_R", "pupil_L", "pupil_R"))
+
+
+def face_mask(labels: np.ndarray) -> np.ndarray:
+    """(h, w) bool: the face region (:data:`FACE_LABELS`) of a label image ((h, w) uint8 ids)."""
+    return np.isin(np.asarray(labels), FACE_LABELS)
+
+
 def _equalise(plan_: Plan, done: dict[str, dict]) -> None:
     """Rewrite every PNG from its EXR with mean luminance and RMS contrast matched (design
-    render.equalise); the EXRs stay as rendered."""
+    render.equalise) over the whole image, or with region "face" over each image's face region
+    (:func:`face_mask` of its label image; the background keeps its rendered values); the EXRs
+    stay as rendered."""
+    from PIL import Image
+
     from pipeline.render.colour import equalise, read_exr, write_png
 
     mean, rms = plan_.design.render.equalise
+    by_face = plan_.design.render.equalise_region == "face"
     images = [i for i in plan_.images if i.files["exr"].is_file()]
     pixels = [read_exr(i.files["exr"])[0][..., :3] for i in images]
     try:
-        results = equalise(pixels, mean, rms)
+        if by_face:
+            results = []
+            for image, rgb in zip(images, pixels):
+                with Image.open(image.files["labels"]) as png:
+                    mask = face_mask(np.asarray(png))
+                if not mask.any():
+                    raise ValueError(f"{image.row.stem} shows no face (its label image has no skin or eye pixels)")
+                results.extend(equalise([rgb], mean, rms, mask=mask))
+        else:
+            results = equalise(pixels, mean, rms)
     except ValueError as exc:
         raise DesignError(f"render.equalise: {exc}", plan_.design.path) from None
     for image, result in zip(images, results):
         for fmt in ("png8", "png16"):
             if fmt in image.files:
                 write_png(image.files[fmt], result.image, bits=8 if fmt == "png8" else 16)
-        done.setdefault(image.row.key, {})["equalised"] = f"mean {result.mean:.6g} rms {result.rms:.6g}"
+        done.setdefault(image.row.key, {})["equalised"] = (f"mean {result.mean:.6g} rms {result.rms:.6g}"
+                                                           + (" face" if by_face else ""))
+
+
+def stale_files(plan_: Plan) -> list[Path]:
+    """Files in the design's render folder that the design no longer makes (images of removed
+    levels or rows, old formats), sorted; the manifest, contact sheet, timings, hidden temporary
+    files and sub-folders (``stale/``) are not stale."""
+    if not plan_.folder.is_dir():
+        return []
+    expected = {MANIFEST, CONTACT_SHEET, TIMINGS} | {p.name for i in plan_.images for p in i.files.values()}
+    return sorted(p for p in plan_.folder.iterdir()
+                  if p.is_file() and p.name not in expected and not p.name.startswith("."))
+
+
+def _handle_stale(plan_: Plan, prune: bool) -> list[str]:
+    """Warn about :func:`stale_files` (or, with ``prune``, move them into ``stale/``); their names."""
+    stale = stale_files(plan_)
+    if not stale:
+        return []
+    names = [p.name for p in stale]
+    shown = ", ".join(names[:8]) + (f" and {len(names) - 8} more" if len(names) > 8 else "")
+    if prune:
+        target = plan_.folder / STALE
+        target.mkdir(exist_ok=True)
+        for path in stale:
+            os.replace(path, target / path.name)
+        log.warning("%s: moved %d file(s) the design no longer makes into %s: %s", plan_.design.name, len(names),
+                    target, shown)
+    else:
+        log.warning("%s: %d file(s) in %s are not in the design (not in manifest.csv): %s; "
+                    "`facestim render --prune` moves them into %s/", plan_.design.name, len(names), plan_.folder,
+                    shown, STALE)
+    return names
+
+
+def timings_text(plan_: Plan, seconds: dict[str, dict]) -> str:
+    """timings.csv text: file, compose_seconds, render_seconds of the images rendered in this run."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(("file", "compose_seconds", "render_seconds"))
+    for image in plan_.images:
+        if image.row.key in seconds:
+            files = image.files
+            primary = files.get("png8", files.get("png16", files.get("exr")))
+            t = seconds[image.row.key]
+            writer.writerow((_relative(primary, plan_.folder), f"{t['compose']:.3f}", f"{t['render']:.3f}"))
+    return buffer.getvalue()
 
 
 # ============================================================================ the batch
@@ -542,14 +623,16 @@ def demo_design(project: Project | str | os.PathLike) -> Design:
 
 def render_design(design: Design, project: Project | str | os.PathLike, *, jobs: int = 1, scheduler=None,
                   force: bool = False, progress: Callable[[str], None] | None = None,
-                  on_plan: Callable[[Plan], None] | None = None) -> BatchReport:
+                  on_plan: Callable[[Plan], None] | None = None, prune: bool = False) -> BatchReport:
     """Render ``design`` into ``<project>/renders/<design>/`` (module docstring); returns what was
     rendered and skipped, and seconds spent (plan, render, write, total).
 
     jobs : local processes (1: this process); scheduler : a Dask scheduler address, cluster or
     Client (overrides ``jobs``); force : render every image again; progress : called with each
     image's file stem as it is written; on_plan : called with the plan before rendering (the CLI
-    sizes its progress bar from ``len(plan.todo)``)."""
+    sizes its progress bar from ``len(plan.todo)``); prune : move files of the render folder that
+    the design no longer makes into ``stale/`` (without it they are listed in a warning and kept;
+    :func:`stale_files`). Seconds per image go to ``timings.csv`` and the log, not the manifest."""
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise InputError(f"jobs must be a positive integer, got {jobs!r}")
     from pipeline.usd.layers import save_stage
@@ -563,12 +646,16 @@ def render_design(design: Design, project: Project | str | os.PathLike, *, jobs:
         on_plan(plan_)
     todo = {image.row.key: image for image in plan_.todo}
     done: dict[str, dict] = {}
+    timings: dict[str, dict] = {}
     write_seconds = 0.0
     try:
         for result in _executor_results([image.task for image in todo.values()], jobs, scheduler):
             image = todo[result.key]
             t = time.perf_counter()
             done[result.key] = _write_image(image, result)
+            timings[result.key] = result.seconds
+            log.info("%s: %.3f s compose, %.3f s render", image.row.stem, result.seconds["compose"],
+                     result.seconds["render"])
             write_seconds += time.perf_counter() - t
             report.rendered.append(image.row.stem)
             report.render_seconds.append(result.seconds["compose"] + result.seconds["render"])
@@ -581,9 +668,12 @@ def render_design(design: Design, project: Project | str | os.PathLike, *, jobs:
             if design.render.equalise is not None and done and len(done) == len(todo):
                 _equalise(plan_, done)
             atomic_write_bytes(plan_.folder / MANIFEST, manifest_text(plan_, done).encode("utf-8"))
+            if timings:
+                atomic_write_bytes(plan_.folder / TIMINGS, timings_text(plan_, timings).encode("utf-8"))
             sheet = contact_sheet(plan_)
             if sheet is not None:
                 atomic_write_bytes(plan_.folder / CONTACT_SHEET, sheet)
+            report.stale = _handle_stale(plan_, prune)
     end = time.perf_counter()
     report.seconds = {"plan": planned - start, "render": rendered - planned - write_seconds, "write": write_seconds
                       + end - rendered, "total": end - start}

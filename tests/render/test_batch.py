@@ -223,3 +223,109 @@ def test_environment_map_lights_the_render(project, tmp_path):
     image = read_exr(project / "renders" / "tiny" / "face_a_neutral_none_upright_frontal_sky.exr")[0]
     assert image[0, 0] == pytest.approx([0, 0, 0.5], abs=1e-3)  # the background is the environment
     assert image[..., 0].max() == 0 and image[..., 2].mean() > 0.05
+
+
+def test_gaze_at_the_camera_and_world_targets_under_a_posed_head_in_the_manifest(project):
+    """Issue 10 gaps 1-2: target = "camera" follows each view's camera; the manifest's
+    gaze_target is the stage-space point in every case (camera position; a fixed world point
+    whatever the pose; an angle target turned with the head)."""
+    from tests.stimulus_rigs import add_eyes
+
+    add_eyes(project / "faces" / "face_a" / "rig.usdc")
+    text = DESIGN.replace('identities = ["face_a", "face_b"]', 'identities = ["face_a"]').replace(
+        'smile = "6D+12E"\n', '') + ('[gaze]\nme = {target = "camera"}\nleft15 = {azimuth = 15}\n'
+                                      'point = {target = [0, 40, 650]}\n[poses]\nupright = {}\nturned = {yaw = 25}\n')
+    report = batch.render_design(_design(text), project)
+    rows = _manifest(project / "renders" / "tiny")
+    assert len(report.rendered) == len(rows) == 12
+
+    def vec(text):
+        return np.array([float(v) for v in text.split()])
+
+    for row in rows:
+        kind = {"me": "camera", "left15": "angles", "point": "point"}[row["gaze"]]
+        assert row["gaze_target_kind"] == kind
+        if kind == "camera":
+            assert vec(row["gaze_target"]) == pytest.approx(vec(row["camera_position"]), abs=2e-3)
+        if kind == "point":
+            assert vec(row["gaze_target"]) == pytest.approx([0, 40, 650], abs=2e-3)
+    left = {r["pose"]: r for r in rows if r["gaze"] == "left15" and r["view"] == "frontal"}
+    me = {r["view"]: r for r in rows if r["gaze"] == "me" and r["pose"] == "upright"}
+    # angles are in the head: the same eye angles, the stage target turned by the yaw
+    assert left["turned"]["eye_l_azimuth_deg"] == left["upright"]["eye_l_azimuth_deg"]
+    assert vec(left["turned"]["gaze_target"])[0] > vec(left["upright"]["gaze_target"])[0] + 100
+    # the camera orbits 30 deg to the subject's left about the head centre, behind the eyes: they
+    # turn a little more than 30 deg (parallax)
+    assert 30 < float(me["left30"]["eye_l_azimuth_deg"]) - float(me["frontal"]["eye_l_azimuth_deg"]) < 36
+
+
+def test_manifest_bytes_are_the_same_for_a_rerun_and_a_forced_run(project):
+    """Issue 10 gap 6: no timing in manifest.csv (timings.csv holds it)."""
+    design = _design(DESIGN.replace('identities = ["face_a", "face_b"]', 'identities = ["face_a"]'))
+    folder = project / "renders" / "tiny"
+    batch.render_design(design, project)
+    first = (folder / batch.MANIFEST).read_bytes()
+    assert b"seconds" not in first
+    batch.render_design(design, project)  # all up to date
+    assert (folder / batch.MANIFEST).read_bytes() == first
+    assert len(batch.render_design(design, project, force=True).rendered) == 4
+    assert (folder / batch.MANIFEST).read_bytes() == first
+    with open(folder / batch.TIMINGS, newline="", encoding="utf-8") as handle:
+        timings = list(csv.DictReader(handle))
+    assert len(timings) == 4 and all(float(t["render_seconds"]) > 0 for t in timings)
+
+
+def test_stale_images_are_listed_and_pruned_into_stale(project, caplog):
+    """Issue 10 gap 5: files the design no longer makes are kept and listed in a warning, or
+    moved into stale/ with prune."""
+    one = DESIGN.replace('identities = ["face_a", "face_b"]', 'identities = ["face_a"]')
+    batch.render_design(_design(one), project)
+    folder = project / "renders" / "tiny"
+    smaller = _design(one.replace('smile = "6D+12E"\n', ''))
+    gone = sorted(p.name for p in folder.iterdir() if "_smile_" in p.name)
+    assert len(gone) == 4  # exr + png, two views
+    with caplog.at_level("WARNING", logger="pipeline.render.batch"):
+        report = batch.render_design(smaller, project)
+    assert report.stale == gone and all((folder / name).is_file() for name in gone)
+    assert f"4 file(s) in {folder} are not in the design" in caplog.text and gone[0] in caplog.text
+    assert "--prune" in caplog.text and all("_smile_" not in r["file"] for r in _manifest(folder))
+    report = batch.render_design(smaller, project, prune=True)
+    assert report.stale == gone and not any((folder / name).exists() for name in gone)
+    assert sorted(p.name for p in (folder / batch.STALE).iterdir()) == gone
+    assert batch.render_design(smaller, project).stale == []  # stale/ itself is left alone
+
+
+def test_equalise_over_the_face_region_hits_the_target_there(project):
+    """Issue 10 gap 4: with region = "face" mean and RMS of luminance over each image's face
+    mask (skin + eyes of its label image) match the target within 0.5 %; the background stays."""
+    import zlib
+
+    from PIL import Image
+
+    from pipeline.geometry.mesh import luminance
+    from pipeline.render.colour import read_exr, srgb_decode
+
+    def png16(path):  # Pillow reads 16-bit RGB as 8 bit: one IDAT, filter 0 (write_png's layout)
+        data = path.read_bytes()
+        raw = np.frombuffer(zlib.decompress(data[data.index(b"IDAT") + 4:data.index(b"IEND") - 8]), np.uint8)
+        raw = raw.reshape(32, 1 + 32 * 6)
+        assert (raw[:, 0] == 0).all()
+        return srgb_decode(raw[:, 1:].copy().view(">u2").reshape(32, 32, 3) / 65535)
+
+    design = _design(DESIGN.replace('identities = ["face_a", "face_b"]', 'identities = ["face_a"]').replace(
+        "seed = 11", 'seed = 11\nlabels = true\nequalise = {mean = 0.3, rms = 0.05, region = "face"}').replace(
+        'formats = ["exr", "png8"]', 'formats = ["exr", "png16"]'))
+    batch.render_design(design, project)
+    folder = project / "renders" / "tiny"
+    rows = _manifest(folder)
+    assert len(rows) == 4 and all(r["equalised"].endswith(" face") for r in rows)
+    for row in rows:
+        linear = png16(folder / row["png16"])
+        with Image.open(folder / row["labels"]) as png:
+            face = batch.face_mask(np.asarray(png))
+        assert 0.1 < face.mean() < 0.9
+        y = luminance(linear)[face]
+        assert y.mean() == pytest.approx(0.3, rel=0.005) and y.std() == pytest.approx(0.05, rel=0.005)
+        rendered = np.clip(read_exr(folder / row["exr"])[0], 0, 1)
+        assert np.abs(linear[~face] - rendered[~face]).max() < 1e-3  # the background as rendered
+        assert np.abs(linear[face] - rendered[face]).max() > 0.01  # the face was changed
