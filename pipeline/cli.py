@@ -629,7 +629,102 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_expression_parser(sub)
     _add_gaze_parser(sub)
+    _add_standardise_parser(sub)
     return parser
+
+
+# ============================================================================ regions, standardise, swap
+
+
+def _part_of(args) -> str:
+    return "shape" if args.shape else "texture" if args.texture else "both"
+
+
+def _print_standardised(results, rig_them: bool, args) -> None:
+    from pipeline.stages import rig
+
+    for r in results:
+        print(f"{r.path}: {r.description}; {r.exact} samples exactly the standard's, {r.changed} changed; "
+              f"as coefficients it would lose {r.shape_rms_mm:.3f} mm RMS (shape), {r.texture_rms:.4f} (texture)")
+        if rig_them:
+            report = rig.run(_project(args), r.name, rig.Config(), force=True)
+            for layer in report.details:
+                print(f"{layer}: rigged")
+
+
+def cmd_standardise(args) -> int:
+    """``facestim standardise``: faces sharing regions of a standard (:mod:`pipeline.stages.standardise`)."""
+    from pipeline.stages import standardise
+
+    results = standardise.standardise(_project(args), args.faces, args.standard, args.regions, part=_part_of(args),
+                                      blend_mm=args.blend, prefix=args.out_prefix)
+    _print_standardised(results, args.rig, args)
+    return 0
+
+
+def cmd_swap(args) -> int:
+    """``facestim swap``: the donor's regions in the host's face."""
+    from pipeline.stages import standardise
+
+    result = standardise.swap(_project(args), args.donor, args.host, args.regions, args.name, part=_part_of(args),
+                              blend_mm=args.blend)
+    _print_standardised([result], args.rig, args)
+    return 0
+
+
+def cmd_regions(args) -> int:
+    """``facestim regions``: the region masks of the model's layout (counts; optional figure)."""
+    from pipeline.model import regions as R
+    from pipeline.stages.face import load_model
+
+    model = load_model(_project(args).root)
+    region_set = R.model_regions(model)
+    for name in R.PRIORITY:
+        print(f"{name}: {int(region_set.hard[name].sum())} samples")
+    print(f"(none): {int((region_set.label_image() < 0).sum())} samples")
+    if args.figure:
+        from pipeline.render.region_figure import write_region_figure
+
+        print(f"wrote {write_region_figure(model, args.figure)}")
+    return 0
+
+
+def _add_standardise_parser(sub) -> None:
+    from pipeline.model import regions as R
+
+    names = ", ".join(R.REGION_NAMES)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--project", required=True, help="project directory")
+    common.add_argument("--regions", required=True, help=f"comma-separated regions: {names}")
+    part = common.add_mutually_exclusive_group()
+    part.add_argument("--shape", action="store_true", help="take only the shape of the regions")
+    part.add_argument("--texture", action="store_true", help="take only the texture (colours) of the regions")
+    part.add_argument("--both", action="store_true", help="take shape and texture (the default)")
+    common.add_argument("--blend", type=float, default=R.DEFAULT_BLEND_MM, metavar="MM",
+                        help=f"width of the smooth border band in mm (default {R.DEFAULT_BLEND_MM:g}; 0 = hard cut)")
+    common.add_argument("--rig", action="store_true", help="also write each output's rig.usdc (facestim rig defaults)")
+    s = sub.add_parser("standardise", parents=[common], help="make faces share regions of a standard face",
+                       description="Write faces/<PREFIX><FACE>/face.usdc for each face: the chosen regions of the "
+                                   "standard (shape, texture or both), the rest the face's own, blended smoothly "
+                                   "over --blend mm. Faces and the standard: 'average' (the model mean), a face "
+                                   "under faces/, or a training subject id.")
+    s.add_argument("--faces", required=True, help="comma-separated face names")
+    s.add_argument("--standard", default="average", help="the standard face (default: average)")
+    s.add_argument("--out-prefix", default="std_", help="output names are PREFIX + face name (default std_)")
+    s.set_defaults(func=cmd_standardise)
+    w = sub.add_parser("swap", parents=[common], help="put the regions of one face into another",
+                       description="Write faces/<NAME>/face.usdc: the host face with the donor's regions "
+                                   "(e.g. --regions eyes: the eyes of the donor in the face of the host).")
+    w.add_argument("--donor", required=True, help="the face whose regions are taken")
+    w.add_argument("--host", required=True, help="the face that receives them")
+    w.add_argument("--name", required=True, help="name of the new face (folder under faces/)")
+    w.set_defaults(func=cmd_swap)
+    g = sub.add_parser("regions", help="list the facial regions of the model's layout (optionally draw them)",
+                       description="Print the sample count of each region (pipeline/model/regions.py) on the "
+                                   "model's mean face; --figure writes a PNG of the regions and a blend band.")
+    g.add_argument("--project", required=True, help="project directory")
+    g.add_argument("--figure", metavar="PNG", help="write the region figure here")
+    g.set_defaults(func=cmd_regions)
 
 
 def main(argv: list[str] | None = None) -> int:
