@@ -65,3 +65,14 @@ def write_region_figure(model: MorphableModel, path: str | os.PathLike, size: in
     """Write :func:`region_figure` as a PNG (atomically)."""
     image = region_figure(model, size)
     return atomic_write(path, lambda tmp: image.save(tmp, format="PNG"))
+
+
+def faces_figure(model: MorphableModel, rows: list[list[tuple[np.ndarray, np.ndarray]]], row_labels: list[str],
+                 col_labels: list[str], title: str, size: int = 240) -> Image.Image:
+    """A grid of faces in the model's layout: rows of (points (n, 3) mm, colors (n, 3) linear),
+    one framing for all (e.g. originals above, their standardised versions below)."""
+    points, _ = model.mean_face()
+    view = fit_view(np.concatenate([points, *(p for row in rows for p, _ in row)]), size, size, margin=0.04)
+    panels = [[render_srgb(p, model.layout.faces, np.clip(c, 0, 1), view, TEXTURE_AMBIENT) for p, c in row]
+              for row in rows]
+    return panel_grid(panels, row_labels, col_labels, title, label_width=90)

@@ -108,5 +108,11 @@ def test_the_cli_writes_the_set_and_lists_the_regions(project, capsys):
     assert main(["-q", "regions", "--project", str(project), "--figure", str(project / "regions.png")]) == 0
     out = capsys.readouterr().out
     assert "eye_r: " in out and (project / "regions.png").is_file()
+    from pipeline.render.region_figure import faces_figure
+    model = face_stage.load_model(project)
+    faces = [[(f.points, f.colors) for f in (S.load_face(project, model, n) for n in row)]
+             for row in (("a", "b"), ("cli_a", "cli_b"))]
+    image = faces_figure(model, faces, ["own", "mouth"], ["a", "b"], "title", size=48)
+    assert image.size == (90 + 2 * 48, 52 + 2 * 48)
     with pytest.raises(InputError, match="part 'eyes' is not one of shape, texture, both"):
         S.standardise(project, ["a"], "average", "eyes", part="eyes", prefix="p_")
