@@ -663,12 +663,29 @@ def cmd_standardise(args) -> int:
 
 
 def cmd_swap(args) -> int:
-    """``facestim swap``: the donor's regions in the host's face."""
+    """``facestim swap``: the donor's regions in the host's face, or a whole swap set (--faces)."""
+    from pipeline.atomic import atomic_write_bytes
     from pipeline.stages import standardise
 
-    result = standardise.swap(_project(args), args.donor, args.host, args.regions, args.name, part=_part_of(args),
-                              blend_mm=args.blend)
-    _print_standardised([result], args.rig, args)
+    if args.faces:
+        if args.donor or args.host or args.name:
+            raise InputError("give either --faces (a swap set) or --donor, --host and --name")
+        results = standardise.swap_set(_project(args), args.faces, args.regions, part=_part_of(args),
+                                       blend_mm=args.blend)
+    elif args.donor and args.host and args.name:
+        if args.design:
+            raise InputError("--design goes with --faces (a swap set)")
+        results = [standardise.swap(_project(args), args.donor, args.host, args.regions, args.name,
+                                    part=_part_of(args), blend_mm=args.blend)]
+    else:
+        raise InputError("swap needs --donor, --host and --name, or --faces A,B,... for a swap set")
+    _print_standardised(results, args.rig, args)
+    if args.design:
+        from pathlib import Path
+
+        originals = list(dict.fromkeys(r.source for r in results))
+        text = standardise.design_toml(Path(args.design).stem, originals + [r.name for r in results])
+        print(f"wrote {atomic_write_bytes(args.design, text.encode())} (rig every face before rendering it)")
     return 0
 
 
@@ -714,10 +731,15 @@ def _add_standardise_parser(sub) -> None:
     s.set_defaults(func=cmd_standardise)
     w = sub.add_parser("swap", parents=[common], help="put the regions of one face into another",
                        description="Write faces/<NAME>/face.usdc: the host face with the donor's regions "
-                                   "(e.g. --regions eyes: the eyes of the donor in the face of the host).")
-    w.add_argument("--donor", required=True, help="the face whose regions are taken")
-    w.add_argument("--host", required=True, help="the face that receives them")
-    w.add_argument("--name", required=True, help="name of the new face (folder under faces/)")
+                                   "(e.g. --regions eyes: the eyes of the donor in the face of the host); with "
+                                   "--faces, every ordered pair of the faces (a feature-swap design).")
+    w.add_argument("--donor", help="the face whose regions are taken")
+    w.add_argument("--host", help="the face that receives them")
+    w.add_argument("--name", help="name of the new face (folder under faces/)")
+    w.add_argument("--faces", help="instead: a swap set, every face with the regions of every other "
+                                   "(faces/HOST-REGIONS-of-DONOR)")
+    w.add_argument("--design", metavar="TOML", help="with --faces: also write a starter design file that renders "
+                                                    "the originals and the swaps")
     w.set_defaults(func=cmd_swap)
     g = sub.add_parser("regions", help="list the facial regions of the model's layout (optionally draw them)",
                        description="Print the sample count of each region (pipeline/model/regions.py) on the "

@@ -111,7 +111,7 @@ def _part(part: str) -> tuple[bool, bool]:
 
 
 def standardise(project, faces, standard: str, regions, *, part: str = "both", blend_mm: float = R.DEFAULT_BLEND_MM,
-                prefix: str = "std_", names=None, verb: str = "standardised") -> list[StandardisedFace]:
+                prefix: str = "std_", names=None) -> list[StandardisedFace]:
     """Write ``faces/<prefix><face>/face.usdc`` (or ``names``) for every face: its ``regions`` taken
     from ``standard`` (``part`` "shape", "texture" or "both"), blended over ``blend_mm`` mm.
 
@@ -119,33 +119,80 @@ def standardise(project, faces, standard: str, regions, *, part: str = "both", b
     valid regions otherwise). Everything is checked before anything is written; the outputs land
     together. Returns one :class:`StandardisedFace` per face, in order.
     """
-    project = _project(project)
-    chosen = R.parse_regions(regions)
-    use_shape, use_texture = _part(part)
-    faces = [f.strip() for f in (faces.split(",") if isinstance(faces, str) else faces)]
-    if not faces or any(not f for f in faces):
-        raise InputError(f"no face named in {faces!r}")
-    if len(set(faces)) != len(faces):
-        raise InputError(f"a face is named twice in {', '.join(faces)}")
+    faces = _names(faces)
     out_names = list(names) if names is not None else [f"{prefix}{f}" for f in faces]
     if len(out_names) != len(faces):
         raise InputError(f"{len(out_names)} output names for {len(faces)} faces")
+    return _write(project, [(f, standard, out) for f, out in zip(faces, out_names)], regions, part, blend_mm,
+                  "standardised", "choose another --out-prefix")
+
+
+def swap(project, donor: str, host: str, regions, name: str, *, part: str = "both",
+         blend_mm: float = R.DEFAULT_BLEND_MM) -> StandardisedFace:
+    """``faces/<name>/face.usdc``: the host face with the donor's ``regions`` (shape, texture or both)."""
+    return _write(project, [(host, donor, name)], regions, part, blend_mm, "with swapped features",
+                  "choose another --name")[0]
+
+
+def swap_name(host: str, regions, donor: str) -> str:
+    """The name of ``host`` with the ``regions`` of ``donor`` in a swap set: ``host-eyes_mouth-of-donor``."""
+    label = "_".join(r.strip() for r in (regions.split(",") if isinstance(regions, str) else regions))
+    return f"{host}-{label}-of-{donor}"
+
+
+def swap_set(project, faces, regions, *, part: str = "both", blend_mm: float = R.DEFAULT_BLEND_MM) -> list[StandardisedFace]:
+    """A feature-swap design: every face with the ``regions`` of every other face, named by
+    :func:`swap_name` (k faces give k (k - 1) outputs, host-major order); all land together."""
+    faces = _names(faces)
+    if len(faces) < 2:
+        raise InputError(f"a swap set needs at least two faces, got {', '.join(faces)}")
+    jobs = [(host, donor, swap_name(host, regions, donor)) for host in faces for donor in faces if donor != host]
+    return _write(project, jobs, regions, part, blend_mm, "with swapped features", "rename the faces")
+
+
+def design_toml(name: str, identities, expression: str = "neutral", resolution: int = 512, spp: int = 32) -> str:
+    """A starter design (format: :mod:`pipeline.render.design`) that renders ``identities`` (faces
+    that have a rig) frontally with one expression, looking ahead: e.g. the faces of a swap set
+    and their originals. Edit it to add expressions, gaze and views."""
+    listed = ", ".join(f'"{i}"' for i in identities)
+    return (f'name = "{name}"\nidentities = [{listed}]\n\n[expressions]\n{expression} = "{expression}"\n\n'
+            '[gaze]\nstraight = {azimuth = 0}\n\n[views]\nfrontal = {azimuth = 0}\n\n'
+            '[camera]\ndistance = 700\nfocal_length = 50\nvertical_aperture = 20\n\n'
+            f'[render]\nresolution = [{resolution}, {resolution}]\nspp = {spp}\nseed = 1\nquality = "preview"\n'
+            'formats = ["exr", "png8"]\n')
+
+
+def _names(faces) -> list[str]:
+    names = [f.strip() for f in (faces.split(",") if isinstance(faces, str) else faces)]
+    if not names or any(not f for f in names):
+        raise InputError(f"no face named in {faces!r}")
+    if len(set(names)) != len(names):
+        raise InputError(f"a face is named twice in {', '.join(names)}")
+    return names
+
+
+def _write(project, jobs, regions, part: str, blend_mm: float, verb: str, hint: str) -> list[StandardisedFace]:
+    """jobs : (face, standard, output name) triples. Checks everything, then stages every output."""
+    project = _project(project)
+    chosen = R.parse_regions(regions)
+    use_shape, use_texture = _part(part)
+    out_names = [out for _, _, out in jobs]
     for out in out_names:
         face_path(project, out)                         # InputError for a name that is not a folder name
-    clash = sorted(set(out_names) & (set(faces) | {standard}))
-    if clash or len(set(out_names)) != len(out_names):
-        raise InputError(f"output name {(clash or out_names)[0]!r} would overwrite an input or another output "
-                         "(choose another --out-prefix / --name)")
+    inputs = {f for f, _, _ in jobs} | {s for _, s, _ in jobs}
+    clash = sorted(set(out_names) & inputs) or [n for n in out_names if out_names.count(n) > 1]
+    if clash:
+        raise InputError(f"output name {clash[0]!r} would overwrite an input or another output ({hint})")
     model = load_model(project)
     region_set = R.model_regions(model)
     weights = region_set.weights(chosen, blend_mm)
-    reference = load_face(project, model, standard)
-    inputs = [load_face(project, model, f) for f in faces]
+    loaded = {n: load_face(project, model, n) for n in sorted(inputs)}
     what = {"shape": "shape", "texture": "texture", "both": "shape and texture"}[part]
     model_hash = file_sha256(project.model_layer)
     results = []
     with Staging() as batch:
-        for face, out in zip(inputs, out_names):
+        for face_name, standard_name, out in jobs:
+            face, reference = loaded[face_name], loaded[standard_name]
             points = R.blend_faces(face.points, reference.points, weights) if use_shape else face.points
             colors = R.blend_faces(face.colors, reference.colors, weights) if use_texture else face.colors
             description = (f"{face.source} {verb}: {what} of {'+'.join(chosen)} from {reference.source} "
@@ -164,10 +211,3 @@ def standardise(project, faces, standard: str, regions, *, part: str = "both", b
     for r in results:
         log.debug("wrote %s: %s", r.path, r.description)
     return results
-
-
-def swap(project, donor: str, host: str, regions, name: str, *, part: str = "both",
-         blend_mm: float = R.DEFAULT_BLEND_MM) -> StandardisedFace:
-    """``faces/<name>/face.usdc``: the host face with the donor's ``regions`` (shape, texture or both)."""
-    return standardise(project, [host], donor, regions, part=part, blend_mm=blend_mm, names=[name],
-                       verb="with swapped features")[0]

@@ -88,6 +88,9 @@ def test_texture_only_keeps_the_shape_and_a_swap_takes_the_donor(project):
     (["standardise", "--faces", "a,nobody", "--regions", "eyes"], "no face 'nobody': not 'average'"),
     (["standardise", "--faces", "a", "--regions", "eyes", "--out-prefix", ""], "output name 'a' would overwrite"),
     (["swap", "--donor", "a", "--host", "b", "--regions", "lips", "--name", "x"], "unknown region 'lips'"),
+    (["swap", "--faces", "a,b", "--regions", "eyes,lips", "--design", "d.toml"], "unknown region 'lips'"),
+    (["swap", "--faces", "a", "--regions", "eyes"], "a swap set needs at least two faces, got a"),
+    (["swap", "--donor", "a", "--regions", "eyes"], "swap needs --donor, --host and --name, or --faces"),
     (["standardise", "--faces", "a", "--regions", "eyes", "--blend", "-2"], "blend width -2.0 mm must be"),
 ])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(project, argv, pattern, capsys):
@@ -97,6 +100,25 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(project, argv, pattern,
     assert err.startswith("facestim: error: ") and err.count("\n") == 1 and pattern in err, err
     assert _faces(project) == before
     assert not list((project / "faces").rglob(".*.tmp*"))
+
+
+def test_a_swap_set_gives_every_face_the_regions_of_every_other_and_a_design(project, tmp_path, capsys):
+    design = tmp_path / "swaps.toml"
+    assert main(["-q", "swap", "--project", str(project), "--faces", "a,b,s002", "--regions", "eyes",
+                 "--design", str(design)]) == 0
+    names = ["a-eyes-of-b", "a-eyes-of-s002", "b-eyes-of-a", "b-eyes-of-s002", "s002-eyes-of-a", "s002-eyes-of-b"]
+    assert set(names) <= set(_faces(project))
+    model = face_stage.load_model(project)
+    eyes = R.model_regions(model).mask("eyes")
+    b = S.load_face(project, model, "b")
+    for host in ("a", "s002"):
+        out = read_face_layer(project / "faces" / f"{host}-eyes-of-b" / "face.usdc")
+        assert np.allclose(out.points[eyes], b.points[eyes], atol=1e-5)
+        assert np.array_equal(out.colors[eyes], b.colors[eyes].astype(np.float32))
+    from pipeline.render.design import load_design
+    loaded = load_design(design)
+    assert list(loaded.identities) == ["a", "b", "s002", *names]
+    assert "rig every face before rendering it" in capsys.readouterr().out
 
 
 def test_the_cli_writes_the_set_and_lists_the_regions(project, capsys):
