@@ -644,8 +644,9 @@ def _print_standardised(results, rig_them: bool, args) -> None:
     from pipeline.stages import rig
 
     for r in results:
-        print(f"{r.path}: {r.description}; {r.exact} samples exactly the standard's, {r.changed} changed; "
-              f"as coefficients it would lose {r.shape_rms_mm:.3f} mm RMS (shape), {r.texture_rms:.4f} (texture)")
+        print(f"{r.path}: {r.description}; {r.exact} samples exactly the standard's, {r.changed} changed, "
+              f"border slope {r.border_slope:.2f} (p99; a wider --blend lowers it); as coefficients it would lose "
+              f"{r.shape_rms_mm:.3f} mm RMS (shape), {r.texture_rms:.4f} (texture)")
         if rig_them:
             report = rig.run(_project(args), r.name, rig.Config(), force=True)
             for layer in report.details:

@@ -14,9 +14,9 @@ the demo model) and ``y_row`` for the y of a row's midline point.
 region      rule (hard mask; x-y of the mean face's samples)
 ==========  ================================================================================
 eye_r/_l    ellipse centred between the eye's corners (eye:eye_outer, eye:eye_inner), major axis
-            along the corner line, semi-axes 1.3 h along and 0.85 h across: the fissure, the
+            along the corner line, semi-axes 1.3 h along and 0.75 h across: the fissure, the
             lids and the canthi (the texture model's own eye mask is 1.1 h x 0.55 h)
-brow_r/_l   within 0.45 h of the brow-row segment from brow:eye_inner to brow:eye_outer, the
+brow_r/_l   within 0.4 h of the brow-row segment from brow:eye_inner to brow:eye_outer, the
             segment extended 0.3 h beyond the outer end (the brow's tail reaches past the corner)
 nose        polygon: the root at 0.25 of the way from y_eye up to y_brow, 0.35 x the inner eye
             corners' x; the sides through the alar points (nose_base:eye_inner) widened 1.15 x
@@ -71,7 +71,7 @@ from pipeline.model.facs import _smoothstep
 
 __all__ = ["BASE_REGIONS", "GROUPS", "REGION_NAMES", "PRIORITY", "DEFAULT_BLEND_MM", "MAX_SLOPE",
            "RegionError", "RegionSet", "face_regions", "model_regions", "grid_lattice", "parse_regions", "region_weights", "blend_faces",
-           "PARTS"]
+           "PARTS", "mesh_edges", "border_slope"]
 
 #: Disjoint regions, in priority order (an earlier one wins a sample in two rules).
 PRIORITY: tuple[str, ...] = ("eye_r", "eye_l", "brow_r", "brow_l", "nose", "mouth", "chin", "outline",
@@ -93,8 +93,8 @@ MAX_SLOPE = 1.5
 
 # rule constants (module docstring), in h unless said otherwise
 EYE_HALF_LENGTH = 1.3
-EYE_HALF_HEIGHT = 0.85
-BROW_RADIUS = 0.45
+EYE_HALF_HEIGHT = 0.75
+BROW_RADIUS = 0.4
 BROW_TAIL = 0.3
 NOSE_ROOT_UP = 0.25
 NOSE_ROOT_WIDTH = 0.35
@@ -333,6 +333,28 @@ def region_weights(regions: RegionSet, names, blend_mm: float = DEFAULT_BLEND_MM
     if blend_mm == 0:
         return (d == 0).astype(np.float64)
     return 1.0 - _smoothstep(np.clip(d / blend_mm, 0.0, 1.0))
+
+
+def mesh_edges(layout: GridLayout) -> np.ndarray:
+    """(e, 2) int64: every edge of the layout's triangulation once, (i < j)."""
+    f = layout.faces
+    return np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+
+
+def border_slope(regions: RegionSet, shift: np.ndarray, weights: np.ndarray, percentile: float = 99.0) -> float:
+    """How steep the blend makes the border: the ``percentile`` of |shift_i - shift_j| / |p_i - p_j|
+    over the mesh edges with an end in the band (0 < w < 1), p on the mean face.
+
+    shift : (n, 3) float64 mm, the output minus the face (``w (S - F)``); weights : (n,). A slope of
+    0.5 tilts the surface by ~27 deg against the face's own; it falls as the band widens
+    (~1.5 |S - F| / blend). 0.0 when there is no band."""
+    i, j = mesh_edges(regions.layout).T
+    band = ((weights[i] > 0) & (weights[i] < 1)) | ((weights[j] > 0) & (weights[j] < 1))
+    if not band.any():
+        return 0.0
+    i, j = i[band], j[band]
+    length = np.linalg.norm(regions.points[i] - regions.points[j], axis=1)
+    return float(np.percentile(np.linalg.norm(shift[i] - shift[j], axis=1) / length, percentile))
 
 
 def blend_faces(own: np.ndarray, standard: np.ndarray, weights: np.ndarray) -> np.ndarray:

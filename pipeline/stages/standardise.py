@@ -69,7 +69,9 @@ class StandardisedFace:
     """path : the written face.usdc; name : its face name; source : the face it was made from;
     changed : samples whose value changed (w > 0); exact : samples carrying the standard exactly
     (w = 1); shape_rms_mm / texture_rms : error of its projection into the model (eq. 1), i.e.
-    what a coefficient-only path loses; description : the recipe recorded in the layer."""
+    what a coefficient-only path loses; border_slope : how steep the shape blend is
+    (:func:`pipeline.model.regions.border_slope`, 99th percentile; 0 for texture only);
+    description : the recipe recorded in the layer."""
 
     path: Path
     name: str
@@ -78,6 +80,7 @@ class StandardisedFace:
     exact: int
     shape_rms_mm: float
     texture_rms: float
+    border_slope: float
     description: str
 
 
@@ -207,7 +210,8 @@ def _write(project, jobs, regions, part: str, blend_mm: float, verb: str, hint: 
                                     Provenance(NAME, config, {MODEL_LAYER: model_hash}), staging=batch)
             projection = synthesis.project(model, points, colors)
             results.append(StandardisedFace(path, out, face.name, int((weights > 0).sum()), int((weights == 1).sum()),
-                                            projection.shape_rms_mm, projection.texture_rms, description))
+                                            projection.shape_rms_mm, projection.texture_rms,
+                                            R.border_slope(region_set, points - face.points, weights), description))
     for r in results:
         log.debug("wrote %s: %s", r.path, r.description)
     return results

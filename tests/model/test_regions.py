@@ -29,9 +29,7 @@ def region_set(faces):
 
 
 def _edges(layout):
-    f = layout.faces
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    return np.unique(np.sort(e, axis=1), axis=0)
+    return R.mesh_edges(layout)
 
 
 def test_region_names_expand_sides_and_keep_priority_order():
@@ -114,6 +112,10 @@ def test_standardised_regions_are_identical_and_the_border_has_no_step_beyond_th
         cut = R.blend_faces(own_p, standard_p, R.region_weights(region_set, R.parse_regions("eyes,mouth"), 0.0)) - own_p
         cut_step = np.linalg.norm(cut[i] - cut[j], axis=1)
         assert (cut_step > bound + 1e-4).any()
+        # a wider band gives a gentler border
+        slopes = [R.border_slope(region_set, R.blend_faces(own_p, standard_p, region_set.weights("eyes,mouth", b)) - own_p,
+                                 region_set.weights("eyes,mouth", b)) for b in (3.0, 6.0, 12.0)]
+        assert slopes[0] > slopes[1] > slopes[2] > 0, slopes
 
 
 def test_the_grid_lattice_needs_the_named_patch_layout():
