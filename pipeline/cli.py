@@ -507,6 +507,54 @@ def _positive_int(text: str) -> int:
     return value
 
 
+# ============================================================================ morph
+
+
+def cmd_morph(args) -> int:
+    """``facestim morph``: a morph file, or --from/--to, into renders/<name>/ (:mod:`pipeline.render.morph`)."""
+    from pipeline.render import morph
+
+    if args.spec is not None:
+        if args.source or args.target:
+            raise InputError("give a morph file or --from/--to, not both")
+        spec = morph.load_morph(args.spec)
+    else:
+        if not (args.source and args.target):
+            raise InputError("give a morph file, or both --from FACE and --to FACE")
+        expression = tuple(args.expression.split(":", 1)) if args.expression else None
+        if expression is not None and len(expression) != 2:
+            raise InputError(f"--expression {args.expression!r} must be FROM:TO, e.g. neutral:happiness")
+        outputs = ["mp4"] + [o for o in ("gif", "png") if getattr(args, o)]
+        spec = morph.simple_morph(args.source, args.target, args.frames, args.fps, args.out, expression,
+                                  args.easing, outputs, (args.size, args.size), args.spp, args.quality)
+    report = morph.render_morph(spec, _project(args))
+    print(report.summary())
+    return 0
+
+
+def _add_morph_parser(sub) -> None:
+    m = sub.add_parser("morph", help="render a morph video (identity, expression, gaze, pose, camera key frames)",
+                       description="Render a morph into <project>/renders/<name>/: an MP4 (H.264, exact frame "
+                                   "rate), optionally a GIF and every frame as PNG, and manifest.csv with each "
+                                   "frame's recipe. Give a morph file (TOML; format in pipeline/render/morph.py) "
+                                   "or --from/--to for a plain identity morph.")
+    m.add_argument("spec", nargs="?", help="morph file (.toml)")
+    m.add_argument("--project", required=True, help="project directory (its faces/<name>/rig.usdc)")
+    m.add_argument("--from", dest="source", metavar="FACE", help="first face (faces/FACE/rig.usdc)")
+    m.add_argument("--to", dest="target", metavar="FACE", help="last face")
+    m.add_argument("--frames", type=_positive_int, default=60, help="number of frames (default 60)")
+    m.add_argument("--fps", default="30", help="frame rate, exact: 30, 29.97 or 30000/1001 (default 30)")
+    m.add_argument("--expression", metavar="FROM:TO", help="also morph the expression, e.g. neutral:happiness")
+    m.add_argument("--easing", default="smoothstep", help="easing (pipeline.model.morph.EASINGS; default smoothstep)")
+    m.add_argument("--size", type=_positive_int, default=256, help="frame width and height in pixels (even; default 256)")
+    m.add_argument("--spp", type=_positive_int, default=16, help="samples per pixel (default 16)")
+    m.add_argument("--quality", choices=("preview", "photoreal"), default="preview")
+    m.add_argument("--gif", action="store_true", help="also write a GIF")
+    m.add_argument("--png", action="store_true", help="also write every frame as PNG (frames/)")
+    m.add_argument("--out", metavar="NAME", help="output name: renders/NAME/ (default FROM_to_TO)")
+    m.set_defaults(func=cmd_morph)
+
+
 def build_parser() -> argparse.ArgumentParser:
     stages = _stage_modules()
     parser = argparse.ArgumentParser(prog="facestim", description=__doc__.splitlines()[0])
@@ -629,6 +677,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_expression_parser(sub)
     _add_gaze_parser(sub)
+    _add_morph_parser(sub)
     return parser
 
 

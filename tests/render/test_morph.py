@@ -1,0 +1,142 @@
+"""Morph videos (pipeline.render.morph): tiny renders (32 x 32, 2 spp) of two rigs written straight
+from the generic model. The MP4 read back has exactly the requested frames and rate; the manifest
+holds every frame's recipe; the scene is built once; bad morph files are one-line errors and
+leave renders/ untouched."""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import shutil
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+import pipeline.usd  # noqa: F401  (registers the schema plugin first)
+from pipeline.cli import main
+from pipeline.model.morph import MorphError
+from pipeline.model.rig import evaluate_rig
+from pipeline.render import morph as rm
+from tests.stimulus_rigs import add_eyes, make_rigs
+
+SPEC = '''
+name = "tiny"
+frames = 5
+fps = 24
+outputs = ["mp4", "gif", "png"]
+identity = [{t = 0, face = "face_a"}, {t = 1, face = "face_b"}]
+expression = [{t = 0, spec = "neutral"}, {t = 1, spec = "1E+12E"}]
+gaze = [{t = 0, azimuth = 0}, {t = 1, azimuth = 15}]
+pose = [{t = 0}, {t = 1, yaw = 10}]
+view = [{t = 0}, {t = 1, azimuth = 20}]
+[timing]
+brows = [0, 0.5]
+[render]
+resolution = [32, 32]
+spp = 2
+'''
+
+
+@pytest.fixture(scope="module")
+def rigs_root(anny, tmp_path_factory):
+    project = make_rigs(tmp_path_factory.mktemp("rigs"))
+    add_eyes(project.rig_layer("face_a"))
+    add_eyes(project.rig_layer("face_b"), offset=2.0)
+    return project.root
+
+
+@pytest.fixture
+def project(rigs_root, tmp_path):
+    root = tmp_path / "project"
+    shutil.copytree(rigs_root, root)
+    return root
+
+
+def _manifest(folder):
+    with open(folder / rm.MANIFEST, newline="", encoding="utf-8") as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_morph_writes_video_gif_frames_and_manifest(project, caplog):
+    spec = rm.parse_morph(SPEC, project / "tiny.toml")
+    with caplog.at_level(logging.INFO, logger="pipeline.render.bridge"):
+        report = rm.render_morph(spec, project)
+    assert not [r for r in caplog.records if "rebuilding" in r.getMessage()]   # one scene, updated per frame
+    folder = project / "renders" / "tiny"
+    info = rm.read_video_info(folder / "tiny.mp4")
+    assert info == {"frames": 5, "fps": 24.0, "size": (32, 32)}
+    from PIL import Image
+
+    with Image.open(folder / "tiny.gif") as gif:
+        assert gif.n_frames == 5
+    rows = _manifest(folder)
+    assert [int(r["frame"]) for r in rows] == list(range(5))
+    assert [float(r["time_s"]) for r in rows] == pytest.approx([k / 24 for k in range(5)], abs=1e-6)
+    mid = rows[2]
+    assert json.loads(mid["shape"]) == {"face_a": 0.5, "face_b": 0.5} == json.loads(mid["texture"])
+    assert json.loads(mid["expression"]) == {"AU01": 1.0, "AU12": 0.5}   # the brows are at apex by t = 0.5
+    assert float(mid["gaze_azimuth"]) == 7.5 and float(mid["yaw"]) == 5.0 and float(mid["view_azimuth"]) == 10.0
+    frames = [np.asarray(Image.open(folder / r["file"])) for r in rows]
+    assert all(f.shape == (32, 32, 3) for f in frames)
+    assert not np.array_equal(frames[0], frames[-1])
+    assert set(report.seconds) == {"compose", "evaluate", "render", "encode"}
+
+
+def test_exact_ntsc_rate_is_kept(project):
+    spec = rm.simple_morph("face_a", "face_b", frames=4, fps="30000/1001", name="ntsc", resolution=(32, 32), spp=1)
+    assert spec.fps == Fraction(30000, 1001)
+    rm.render_morph(spec, project)
+    info = rm.read_video_info(project / "renders" / "ntsc" / "ntsc.mp4")
+    assert info["frames"] == 4 and info["fps"] == pytest.approx(29.97, abs=0.005)
+
+
+def test_rig_mix_is_the_affine_mix_of_the_posed_rigs(project):
+    from pipeline.project import Project
+
+    sources = list(rm.load_sources(Project(project), ["face_a", "face_b"]).values())
+    weights = {"AU12": 0.7}
+    mixed = rm.mixed_head(sources, np.array([0.5, 0.5]), weights)
+    a, b = (evaluate_rig(s.head, weights) for s in sources)
+    assert np.abs(mixed - 0.5 * (a + b)).max() < 1e-9
+    anti = rm.mixed_head(sources, np.array([-1.0, 2.0]), weights)   # b's caricature away from a
+    assert np.abs(anti - (2 * b - a)).max() < 1e-9
+
+
+@pytest.mark.parametrize("edit, message", [
+    (("{t = 1, face = \"face_b\"}]", "{t = 0.5, face = \"face_b\"}, {t = 0.2, face = \"face_a\"}]"),
+     r"tiny.toml: identity: key 3 at t = 0.2 is before key 2 at t = 0.5 \(key frames must be in time order\)"),
+    (("{t = 1, yaw = 10}", "{t = 1.5, yaw = 10}"), r"tiny.toml: pose: key 2 at t = 1.5 is outside \[0, 1\]"),
+    (("brows = [0, 0.5]", "ears = [0, 0.5]"), r"tiny.toml: expression.timing: 'ears' is neither a face region"),
+    (("resolution = [32, 32]", "resolution = [33, 32]"), r"tiny.toml: an H.264 MP4 needs an even width and height"),
+    (("fps = 24", "fps = 0"), r"tiny.toml: fps: "),
+    (("{t = 1, spec = \"1E+12E\"}", "{t = 1, spec = \"12Q\"}"), r"tiny.toml: expression: key 2: "),
+    (("frames = 5", "frames = 5\nspin = 1"), r"tiny.toml: unknown key 'spin'"),
+])
+def test_bad_morph_files_are_one_line_errors(edit, message, tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text(SPEC.replace(*edit), encoding="utf-8")
+    with pytest.raises(MorphError, match=message) as info:
+        rm.load_morph(path)
+    assert "\n" not in str(info.value)
+
+
+def test_unknown_face_and_gaze_without_eyes_write_nothing(project):
+    spec = rm.parse_morph(SPEC.replace('face = "face_b"', 'face = "nobody"'), project / "tiny.toml")
+    with pytest.raises(MorphError, match="unknown face 'nobody': no .*faces/nobody/rig.usdc"):
+        rm.render_morph(spec, project)
+    shutil.rmtree(project / "faces" / "face_b" / "rig.usdc", ignore_errors=True)
+    make_rigs(project)   # rigs without eyes again
+    with pytest.raises(MorphError, match="a gaze track needs rigs with eyes"):
+        rm.render_morph(rm.parse_morph(SPEC, project / "tiny.toml"), project)
+    assert not (project / "renders").exists() or not any((project / "renders").rglob("*"))
+
+
+def test_cli_morph_and_bad_input_exit_code(project, capsys):
+    code = main(["-q", "morph", "--project", str(project), "--from", "face_a", "--to", "face_b", "--frames", "3",
+                 "--fps", "10", "--size", "32", "--spp", "1", "--out", "cli"])
+    assert code == 0, capsys.readouterr().err
+    assert rm.read_video_info(project / "renders" / "cli" / "cli.mp4")["frames"] == 3
+    assert main(["-q", "morph", "--project", str(project), "--from", "face_a", "--to", "ghost"]) == 2
+    assert "unknown face 'ghost'" in capsys.readouterr().err
