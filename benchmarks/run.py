@@ -36,6 +36,7 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     "gaze": ("bench_gaze", [], ["--repeat", "200", "--seconds", "2", "--fixations", "5"]),
     "render": ("bench_render", [], ["--size", "64", "--spp", "4", "--batch", "3", "--repeat", "1"]),
     "demo": ("bench_demo", [], ["--women", "3", "--men", "3", "--no-rerun"]),
+    "morph": ("bench_morph", [], ["--frames", "6", "--size", "32", "--spp", "2"]),
 }
 
 

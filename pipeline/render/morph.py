@@ -449,7 +449,7 @@ class MorphReport:
     frames: int
     fps: Fraction
     files: list[Path]
-    seconds: dict           # compose, evaluate, render, encode (s, totals)
+    seconds: dict           # load, build, compose, evaluate, render, encode (s, totals over the frames)
     variant: str = ""
 
     def summary(self) -> str:
@@ -477,8 +477,9 @@ def _texture_keys(renderer, source_key: str, shape) -> list[str]:
 
 def render_frames(spec: MorphSpec, project, on_frame=None) -> tuple[list[np.ndarray], list[FrameRecipe], dict, str,
                                                                    list[Source]]:
-    """Render every frame: (frames (h, w, 3) float32 linear, recipes, seconds {compose, evaluate,
-    render}, Mitsuba variant, the sources in spec order). MorphError before anything renders for a missing rig, rigs that
+    """Render every frame: (frames (h, w, 3) float32 linear, recipes, seconds {load (the rigs,
+    textures and stimulus stage), build (the Mitsuba scene, once), compose (session-layer overrides), evaluate (rig mix, gaze, texture mix in numpy),
+    render (StageRenderer.update + render)}, Mitsuba variant, the sources in spec order). MorphError before anything renders for a missing rig, rigs that
     cannot be mixed, a gaze track on rigs without eyes or an expression the rigs cannot show."""
     from pxr import Gf, Usd, UsdGeom, Vt
 
@@ -491,6 +492,7 @@ def render_frames(spec: MorphSpec, project, on_frame=None) -> tuple[list[np.ndar
     from pipeline.usd import stimulus_layer as sl
 
     project = project if isinstance(project, Project) else Project(project)
+    loading = time.perf_counter()
     sources_by_name = load_sources(project, spec.sources)
     sources = [sources_by_name[n] for n in spec.sources]
     tokens = sources[0].head.tokens
@@ -512,7 +514,7 @@ def render_frames(spec: MorphSpec, project, on_frame=None) -> tuple[list[np.ndar
     texture_varies = sources[0].albedo is not None and any(
         not np.array_equal(spec.texture.keys[0].value, k.value) for k in spec.texture.keys)
     eye_varies = has_eyes and len(sources) > 1
-    seconds = {"compose": 0.0, "evaluate": 0.0, "render": 0.0}
+    seconds = {"load": time.perf_counter() - loading, "build": 0.0, "compose": 0.0, "evaluate": 0.0, "render": 0.0}
     session = stage.GetSessionLayer()
     head = stage.GetPrimAtPath(sl.HEAD)
     anim = stage.GetPrimAtPath(sl.ANIMATION)
@@ -523,6 +525,7 @@ def render_frames(spec: MorphSpec, project, on_frame=None) -> tuple[list[np.ndar
                             spp=spec.design.render.spp, seed=spec.design.render.seed,
                             quality=spec.design.render.quality)
     renderer = None
+    previous = None
     images = []
     texture_keys = []
     for r, au in zip(frame_recipes, resolved):
@@ -545,7 +548,9 @@ def render_frames(spec: MorphSpec, project, on_frame=None) -> tuple[list[np.ndar
                        if eye_varies else None)
         eye_points = ({k: mm.mix_arrays(r.shape, [src.eye_points[k] for src in sources])
                        for k in sources[0].eye_points} if eye_varies else {})
-        albedo = mm.mix_arrays(r.texture, [s.albedo for s in sources]).astype(np.float32) if texture_varies else None
+        albedo = None
+        if texture_varies and (previous is None or not np.array_equal(r.texture, previous)):
+            albedo, previous = _mix_float32(r.texture, [s.albedo for s in sources]), r.texture
         evaluated = time.perf_counter()
         with Usd.EditContext(stage, session):
             UsdGeom.Mesh(head).GetPointsAttr().Set(_vec3f(points), zeros)
@@ -567,6 +572,9 @@ def render_frames(spec: MorphSpec, project, on_frame=None) -> tuple[list[np.ndar
         composed = time.perf_counter()
         if renderer is None:
             renderer = StageRenderer(stage, options, zeros)
+            built = time.perf_counter()
+            seconds["build"] = built - composed
+            composed = built
             if texture_varies:
                 head_source = next(s for s in renderer.sources if s.path == str(sl.HEAD))
                 texture_keys = _texture_keys(renderer, head_source.key, sources[0].albedo.shape)
@@ -588,6 +596,17 @@ def render_frames(spec: MorphSpec, project, on_frame=None) -> tuple[list[np.ndar
         if on_frame is not None:
             on_frame(r.frame)
     return images, frame_recipes, seconds, renderer.variant, sources
+
+
+def _mix_float32(weights: np.ndarray, arrays) -> np.ndarray:
+    """``sum_j w_j a_j`` in float32 (the albedo textures: 1024 x 1024 x 3 in ~10 ms, 7x less than float64)."""
+    out = np.zeros(arrays[0].shape, np.float32)
+    scratch = np.empty_like(out)
+    for w, a in zip(weights, arrays):
+        if w != 0.0:
+            np.multiply(a, np.float32(w), out=scratch)
+            out += scratch
+    return out
 
 
 def _gif_durations(frames: int, fps: Fraction) -> list[int]:

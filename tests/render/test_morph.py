@@ -81,7 +81,7 @@ def test_morph_writes_video_gif_frames_and_manifest(project, caplog):
     frames = [np.asarray(Image.open(folder / r["file"])) for r in rows]
     assert all(f.shape == (32, 32, 3) for f in frames)
     assert not np.array_equal(frames[0], frames[-1])
-    assert set(report.seconds) == {"compose", "evaluate", "render", "encode"}
+    assert set(report.seconds) == {"load", "build", "compose", "evaluate", "render", "encode"}
 
 
 def test_exact_ntsc_rate_is_kept(project):
