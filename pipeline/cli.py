@@ -514,7 +514,21 @@ def cmd_morph(args) -> int:
     """``facestim morph``: a morph file, or --from/--to, into renders/<name>/ (:mod:`pipeline.render.morph`)."""
     from pipeline.render import morph
 
-    if args.spec is not None:
+    if args.continuum is not None:
+        if args.spec is not None or args.source or args.target:
+            raise InputError("give --continuum FACE alone (not with a morph file or --from/--to)")
+        values = _numbers(args.strengths, tuple(range(2, 101)), "--strengths",
+                          "2 to 100 comma-separated strengths such as -1,0,1,1.5")
+        steps = morph.continuum_faces(_project(args), args.continuum, values, args.reference)
+        for step in steps:
+            print(f"{step.name}: strength {step.strength:g}, model distance from the {args.reference} mean "
+                  f"{step.distance:.3f} SD (shape {step.shape_distance:.3f}, texture {step.texture_distance:.3f}), "
+                  f"{step.seconds:.1f} s")
+        outputs = ["mp4"] + [o for o in ("gif", "png") if getattr(args, o)]
+        spec = morph.continuum_morph(steps, max(1, (args.frames - 1) // (len(steps) - 1)), args.fps,
+                                     args.out or f"{args.continuum}_continuum", outputs, (args.size, args.size),
+                                     args.spp)
+    elif args.spec is not None:
         if args.source or args.target:
             raise InputError("give a morph file or --from/--to, not both")
         spec = morph.load_morph(args.spec)
@@ -552,6 +566,14 @@ def _add_morph_parser(sub) -> None:
     m.add_argument("--gif", action="store_true", help="also write a GIF")
     m.add_argument("--png", action="store_true", help="also write every frame as PNG (frames/)")
     m.add_argument("--out", metavar="NAME", help="output name: renders/NAME/ (default FROM_to_TO)")
+    m.add_argument("--continuum", metavar="FACE",
+                   help="identity-strength continuum of FACE: writes faces/FACE_s<s>/ (face and rig, one real rig "
+                        "per step) for each --strengths value and renders a morph through them")
+    m.add_argument("--strengths", default="-1,-0.5,0,0.5,1,1.5",
+                   help="continuum strengths, written --strengths=-1,0,1 (-1 anti-face, 0 reference mean, 1 the face, >1 caricature; equally "
+                        "spaced = equal Mahalanobis steps; default -1,-0.5,0,0.5,1,1.5)")
+    m.add_argument("--reference", choices=("all", "female", "male"), default="all",
+                   help="continuum reference: the model mean (all) or a sex's average")
     m.set_defaults(func=cmd_morph)
 
 

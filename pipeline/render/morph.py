@@ -716,3 +716,75 @@ def render_morph(spec: MorphSpec, project, on_frame=None) -> MorphReport:
         files.append(staging.write(folder / MANIFEST, lambda tmp: tmp.write_text(text, encoding="utf-8")))
     seconds["encode"] = time.perf_counter() - start
     return MorphReport(folder, spec.frames, spec.fps, files, seconds, variant)
+
+
+# ============================================================================ identity continua
+
+
+@dataclass(frozen=True)
+class ContinuumStep:
+    """One face of an identity-strength continuum: its name (faces/<name>/), strength, model
+    distance from the reference (SD units, shape and texture together, and each), seconds spent
+    on its face and rig."""
+
+    name: str
+    strength: float
+    distance: float
+    shape_distance: float
+    texture_distance: float
+    seconds: float
+
+
+def _strength_label(value: float) -> str:
+    return f"{value:g}".replace("-", "m").replace(".", "p")
+
+
+def continuum_faces(project, face: str, values, reference: str = "all", rig: bool = True,
+                    rig_config=None) -> list[ContinuumStep]:
+    """Write the faces ``reference + s (face - reference)`` for each strength ``s`` in ``values``
+    as ``faces/<face>_s<s>/face.usdc`` (``-1`` -> ``_sm1``, ``1.5`` -> ``_s1p5``) through the face
+    stage, and, with ``rig``, their rigs through the rig stage (a real rig per step: ~20 s each here
+    with eyes). face : a project face (faces/<face>/face.usdc, projected into the model) or a
+    training subject id; reference : "all" (the model mean), "female" or "male". Equally spaced
+    strengths give equal Mahalanobis steps (:func:`pipeline.model.morph.continuum`)."""
+    from pipeline.model import synthesis
+    from pipeline.project import Project
+    from pipeline.stages import face as face_stage
+
+    project = project if isinstance(project, Project) else Project(project)
+    model = face_stage.load_model(project.root)
+    of = face if face in model.subjects else project.face_layer(face)
+    if not (face in model.subjects or Path(of).is_file()):
+        raise mm.MorphError(f"unknown face {face!r}: neither a training subject nor {of}")
+    coefficients, label, sex, age = face_stage._source(project.root, model, of)
+    try:
+        ref = synthesis.group_mean(model, reference)
+    except ValueError as exc:
+        raise mm.MorphError(str(exc)) from None
+    values = [float(v) for v in values]
+    steps = mm.continuum(coefficients, ref, values)
+    out = []
+    for s, c in zip(values, steps.faces):
+        start = time.perf_counter()
+        name = f"{face}_s{_strength_label(s)}"
+        face_stage.write_face(project.root, name, model, c,
+                              f"identity strength {s:g} of {label} relative to the {reference} mean", sex, age)
+        if rig:
+            from pipeline.stages import rig as rig_stage
+
+            rig_stage.run(project, name, rig_config or rig_stage.Config())
+        out.append(ContinuumStep(name, s, mm.mahalanobis(c, ref), mm.mahalanobis(c, ref, "shape"),
+                                 mm.mahalanobis(c, ref, "texture"), time.perf_counter() - start))
+    return out
+
+
+def continuum_morph(steps: list[ContinuumStep], frames_per_step: int = 15, fps="30", name: str = "continuum",
+                    outputs=("mp4",), resolution=(256, 256), spp: int = 16) -> MorphSpec:
+    """A morph through the continuum's rigs, key frames equally spaced in time (linear easing, so
+    the model distance covered per frame is constant between real rigs)."""
+    m = len(steps)
+    keys = ", ".join(f'{{t = {i / (m - 1)!r}, face = "{s.name}"}}' for i, s in enumerate(steps))
+    text = (f'name = "{name}"\nframes = {(m - 1) * frames_per_step + 1}\nfps = "{fps}"\neasing = "linear"\n'
+            f"outputs = {json.dumps(list(outputs))}\nidentity = [{keys}]\n[render]\n"
+            f"resolution = [{int(resolution[0])}, {int(resolution[1])}]\nspp = {int(spp)}\n")
+    return parse_morph(text)

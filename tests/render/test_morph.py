@@ -140,3 +140,40 @@ def test_cli_morph_and_bad_input_exit_code(project, capsys):
     assert rm.read_video_info(project / "renders" / "cli" / "cli.mp4")["frames"] == 3
     assert main(["-q", "morph", "--project", str(project), "--from", "face_a", "--to", "ghost"]) == 2
     assert "unknown face 'ghost'" in capsys.readouterr().err
+
+
+def test_continuum_faces_are_equal_model_steps_apart(tmp_path):
+    """Face stage only (no rigs): the written faces are the continuum's, equally spaced in model distance."""
+    from pipeline.geometry.layout import GridLayout
+    from pipeline.model import synthesis
+    from pipeline.project import Project
+    from pipeline.stages import face as face_stage
+    from pipeline.stages import pca as pca_stage
+    from tests.synthetic_faces import write_synthetic_subjects
+
+    write_synthetic_subjects(tmp_path, GridLayout(2, 3, 6, 5), 4, 4, seed=3)
+    pca_stage.run(Project(tmp_path), pca_stage.Config(components=99))
+    model = face_stage.load_model(tmp_path)
+    subject = model.subjects[2]
+    steps = rm.continuum_faces(tmp_path, subject, [-1.0, 0.0, 1.0, 2.0], rig=False)
+    assert [s.name for s in steps] == [f"{subject}_sm1", f"{subject}_s0", f"{subject}_s1", f"{subject}_s2"]
+    d = synthesis.training_coefficients(model, 2).radius
+    assert [s.distance for s in steps] == pytest.approx([np.hypot(*d) * abs(v) for v in (-1, 0, 1, 2)])
+    assert (tmp_path / "faces" / f"{subject}_sm1" / "face.usdc").is_file()
+    with pytest.raises(MorphError, match="unknown face 'ghost'"):
+        rm.continuum_faces(tmp_path, "ghost", [0, 1], rig=False)
+
+
+def test_shape_and_texture_morph_separately_and_strength_keys_are_affine():
+    spec = rm.parse_morph(SPEC + '\n', "/m/tiny.toml")
+    text = SPEC.replace('[timing]', 'texture = [{t = 0, face = "face_a"}]\n[timing]')
+    separate = rm.recipes(rm.parse_morph(text, "/m/tiny.toml"))
+    assert [r.shape.tolist() for r in separate][2] == [0.5, 0.5]
+    assert all(r.texture.tolist() == [1.0, 0.0] for r in separate)
+    assert spec.sources == ("face_a", "face_b")
+    anti = rm.parse_morph(SPEC.replace('{t = 0, face = "face_a"}', '{t = 0, face = "face_b", strength = -1}'),
+                          "/m/tiny.toml")
+    assert anti.sources == ("face_b", "mean")
+    first = rm.recipes(anti)[0]
+    assert first.shape.tolist() == [-1.0, 2.0] and first.shape.sum() == 1.0
+    assert rm.recipes(anti)[-1].shape.tolist() == [1.0, 0.0]
