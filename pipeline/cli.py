@@ -260,6 +260,10 @@ def cmd_render(args) -> int:
     """``facestim render``: a design's images into renders/<design>/ (:mod:`pipeline.render.batch`)."""
     report = render_with_progress(args.design, _project(args), args.jobs, args.scheduler, args.force, args.quiet)
     print(report.summary())
+    from pipeline.render import design, morph
+
+    for spec in morph.design_morphs(design.load_design(args.design)):   # [morphs.NAME] tables
+        print(morph.render_morph(spec, _project(args), force=args.force).summary())
     return 0
 
 
@@ -541,7 +545,7 @@ def cmd_morph(args) -> int:
         outputs = ["mp4"] + [o for o in ("gif", "png") if getattr(args, o)]
         spec = morph.simple_morph(args.source, args.target, args.frames, args.fps, args.out, expression,
                                   args.easing, outputs, (args.size, args.size), args.spp, args.quality)
-    report = morph.render_morph(spec, _project(args))
+    report = morph.render_morph(spec, _project(args), force=args.force)
     print(report.summary())
     return 0
 
@@ -566,6 +570,7 @@ def _add_morph_parser(sub) -> None:
     m.add_argument("--gif", action="store_true", help="also write a GIF")
     m.add_argument("--png", action="store_true", help="also write every frame as PNG (frames/)")
     m.add_argument("--out", metavar="NAME", help="output name: renders/NAME/ (default FROM_to_TO)")
+    m.add_argument("--force", action="store_true", help="render again even when the recipe is unchanged")
     m.add_argument("--continuum", metavar="FACE",
                    help="identity-strength continuum of FACE: writes faces/FACE_s<s>/ (face and rig, one real rig "
                         "per step) for each --strengths value and renders a morph through them")

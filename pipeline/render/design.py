@@ -60,6 +60,11 @@ Format (every table optional except ``identities``)::
     expression = "smile"                   #   be left out)
     gaze = "left15"
 
+Morph videos (:mod:`pipeline.render.morph`) may be part of a design: each ``[morphs.NAME]`` table
+holds a morph file's key frames (identity, expression -- a ``spec`` may name an expression level --,
+gaze, pose, view, timing, frames, fps, easing, outputs, ``lighting = "LEVEL"``) and uses the design's
+camera and render settings; ``facestim render`` renders it into ``renders/<design>/<NAME>/``.
+
 Lights: ``type`` one of :data:`LIGHT_TYPES`; ``intensity`` and ``exposure`` (stops) and ``color``
 (linear RGB) per UsdLux (radiance = intensity x 2^exposure x color); RectLight ``size`` (mm, width
 x height), SphereLight ``radius`` (mm), DistantLight ``direction`` (the way the light travels) and
@@ -100,7 +105,7 @@ NO_GAZE = "none"
 
 _LEVEL = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
 _TOP_KEYS = ("name", "identities", "presets", "crossing", "expressions", "gaze", "poses", "views", "lighting",
-             "camera", "render", "rows")
+             "camera", "render", "rows", "morphs")
 
 
 # ============================================================================ levels
@@ -246,6 +251,7 @@ class Design:
     crossing: str = "factorial"
     listed: tuple[Row, ...] = ()
     presets: dict[str, Preset] = field(default_factory=dict)
+    morphs: dict[str, dict] = field(default_factory=dict)   # [morphs.NAME] tables (pipeline.render.morph)
 
     @property
     def has_gaze(self) -> bool:
@@ -581,6 +587,16 @@ def parse_design(text: str, path: str | Path | None = None, name: str | None = N
     design = Design(design_name, path, tuple(identities), expressions, gaze, poses, views, lighting,
                     _camera(reader, data.get("camera", {})), _render(reader, data.get("render", {})), crossing,
                     listed, presets)
+    if "morphs" in data:
+        morphs = data["morphs"]
+        if not isinstance(morphs, dict) or not morphs or not all(isinstance(v, dict) for v in morphs.values()):
+            raise reader.fail("morphs must be a table of morph tables ([morphs.NAME], pipeline/render/morph.py)")
+        for morph_name in morphs:
+            reader.name(morph_name, "morphs")
+        object.__setattr__(design, "morphs", dict(morphs))
+        from pipeline.render.morph import design_morphs
+
+        design_morphs(design)   # checks them (DesignError naming the morph)
     if design.render.equalise is not None and "exr" not in design.render.formats:
         raise reader.fail("render.equalise works from the linear EXRs: add \"exr\" to render.formats")
     seen: dict[str, Row] = {}

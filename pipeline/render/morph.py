@@ -107,6 +107,8 @@ class MorphSpec:
     expression: mm.ExpressionTrack | None
     tracks: dict = field(default_factory=dict)   # gaze / pose / view -> Track of (3,) values
     design: object = None                 # pipeline.render.design.Design (camera, lighting, render)
+    folder: str = ""                      # below <project>/renders/ (default: the name)
+    recipe: dict = field(default_factory=dict)   # what the frames depend on, for the recipe hash
 
     @property
     def times(self) -> np.ndarray:
@@ -147,18 +149,74 @@ def _number(path, value, where: str) -> float:
 
 def parse_morph(text: str, path: str | os.PathLike | None = None, name: str | None = None) -> MorphSpec:
     """A morph spec from its TOML text (format: module docstring); MorphSpecError naming ``path``."""
-    from pipeline.project import check_name
-    from pipeline.render import design as dz
-
     path = None if path is None else Path(path)
-    folder = path.parent if path is not None else Path.cwd()
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise _fail(path, f"not a TOML file: {str(exc).splitlines()[0]}") from None
-    unknown = sorted(set(data) - set(_TOP_KEYS))
+    return parse_morph_data(data, path, name)
+
+
+def design_morphs(design) -> list[MorphSpec]:
+    """The ``[morphs.NAME]`` tables of a design (:class:`pipeline.render.design.Design`), each a
+    morph file's keys without name, presets, camera and render (the design's are used; ``lighting``
+    names one of its lighting levels, default the first; an expression key's ``spec`` may name one
+    of its expression levels). Rendered into ``renders/<design>/<NAME>/``. DesignError naming the
+    design file and the morph."""
+    from pipeline.render.design import DesignError
+
+    out = []
+    for name, table in design.morphs.items():
+        try:
+            out.append(parse_morph_data(dict(table), design.path, name, design))
+        except mm.MorphError as exc:
+            raise DesignError(f"morphs.{name}: {exc.problem}", design.path) from None
+    return out
+
+
+#: Keys of a design's [morphs.NAME] table (the others come from the design).
+DESIGN_MORPH_KEYS = ("frames", "fps", "easing", "outputs", "identity", "shape", "texture", "expression", "gaze",
+                     "pose", "view", "timing", "lighting")
+
+
+def _design_tables(path: Path | None, data: dict, folder: Path):
+    """(Camera, RenderSettings, {level: Lighting}) of a morph file's camera / render / lighting
+    tables, read by the design's own readers (:mod:`pipeline.render.design`)."""
+    from pipeline.render import design as dz
+
+    reader = dz._Reader(path)
+    try:
+        camera = dz._camera(reader, data.get("camera", {}))
+        render = data.get("render", {})
+        if not isinstance(render, dict):
+            raise _fail(path, "render must be a table")
+        bad = sorted(set(render) - set(_RENDER_KEYS))
+        if bad:
+            raise _fail(path, f"render: unknown key {bad[0]!r} (keys: {', '.join(_RENDER_KEYS)})")
+        render = dz._render(reader, render)
+        if "lighting" in data:
+            raw = data["lighting"]
+            if not isinstance(raw, dict) or len(raw) != 1:
+                raise _fail(path, "lighting must hold one lighting level ([lighting.NAME])")
+            (level, lights), = raw.items()
+            lighting = {reader.name(level, "lighting"): dz._lighting(reader, level, lights, folder)}
+        else:
+            lighting = {"studio": dz.Lighting("studio", dz.DEFAULT_LIGHTS)}
+    except dz.DesignError as exc:
+        raise MorphSpecError(exc.problem, path) from None
+    return camera, render, lighting
+
+
+def parse_morph_data(data: dict, path: Path | None, name: str | None = None, base=None) -> MorphSpec:
+    """A morph spec from its parsed TOML tables; ``base``: the design it is part of (:func:`design_morphs`)."""
+    from pipeline.project import check_name
+    from pipeline.render import design as dz
+
+    folder = path.parent if path is not None else Path.cwd()
+    allowed = DESIGN_MORPH_KEYS if base is not None else _TOP_KEYS
+    unknown = sorted(set(data) - set(allowed))
     if unknown:
-        raise _fail(path, f"unknown key {unknown[0]!r} (keys: {', '.join(_TOP_KEYS)})")
+        raise _fail(path, f"unknown key {unknown[0]!r} (keys: {', '.join(allowed)})")
     spec_name = data.get("name", name or (path.stem if path is not None else "morph"))
     try:
         check_name(spec_name, "morph name")
@@ -227,7 +285,8 @@ def parse_morph(text: str, path: str | os.PathLike | None = None, name: str | No
         except ExpressionError as exc:
             raise MorphSpecError(exc.problem, exc.path or path) from None
     else:
-        presets = all_presets()
+        presets = base.presets if base is not None else all_presets()
+    levels = {n: level.spec for n, level in base.expressions.items()} if base is not None else {}
     timing = {}
     if "timing" in data:
         if not isinstance(data["timing"], dict):
@@ -247,7 +306,7 @@ def parse_morph(text: str, path: str | os.PathLike | None = None, name: str | No
             if not isinstance(key.get("spec"), str):
                 raise _fail(path, f"expression: key {i} needs spec = \"6C+12E\" or a preset name")
             try:
-                weights.append(parse_expression(key["spec"], presets))
+                weights.append(parse_expression(levels.get(key["spec"], key["spec"]), presets))
             except ExpressionError as exc:
                 raise _fail(path, f"expression: key {i}: {exc.problem}") from None
         try:
@@ -259,26 +318,13 @@ def parse_morph(text: str, path: str | os.PathLike | None = None, name: str | No
         raise _fail(path, "timing is given but there is no expression track")
 
     # design tables: camera, lighting, render
-    reader = dz._Reader(path)
-    try:
-        camera = dz._camera(reader, data.get("camera", {}))
-        render = data.get("render", {})
-        if not isinstance(render, dict):
-            raise _fail(path, "render must be a table")
-        bad = sorted(set(render) - set(_RENDER_KEYS))
-        if bad:
-            raise _fail(path, f"render: unknown key {bad[0]!r} (keys: {', '.join(_RENDER_KEYS)})")
-        render = dz._render(reader, render)
-        if "lighting" in data:
-            raw = data["lighting"]
-            if not isinstance(raw, dict) or len(raw) != 1:
-                raise _fail(path, "lighting must hold one lighting level ([lighting.NAME])")
-            (level, lights), = raw.items()
-            lighting = {reader.name(level, "lighting"): dz._lighting(reader, level, lights, folder)}
-        else:
-            lighting = {"studio": dz.Lighting("studio", dz.DEFAULT_LIGHTS)}
-    except dz.DesignError as exc:
-        raise MorphSpecError(exc.problem, path) from None
+    if base is not None:
+        level = data.get("lighting", next(iter(base.lighting)))
+        if level not in base.lighting:
+            raise _fail(path, f"lighting {level!r} is not a lighting level of the design ({', '.join(base.lighting)})")
+        camera, render, lighting = base.camera, base.render, {level: base.lighting[level]}
+    else:
+        camera, render, lighting = _design_tables(path, data, folder)
 
     tracks = {}
     defaults = {"gaze": (0.0, 0.0, camera.distance), "pose": (0.0, 0.0, 0.0), "view": (0.0, 0.0, camera.distance)}
@@ -306,8 +352,11 @@ def parse_morph(text: str, path: str | os.PathLike | None = None, name: str | No
     design = dz.Design(spec_name, path, (sources[0],), {"neutral": dz.Expression("neutral", "neutral", ())},
                        {dz.NO_GAZE: dz.Gaze(dz.NO_GAZE)}, {"upright": dz.Pose("upright")},
                        {"frontal": dz.View("frontal")}, lighting, camera, render, presets=presets)
+    recipe = {"data": data, "camera": camera, "render": render, "lighting": lighting,
+              "expression": None if expression is None else [expression.tokens, [k.value.tolist() for k in
+                                                                                 expression.track.keys]]}
     return MorphSpec(spec_name, path, frames, fps, tuple(dict.fromkeys(outputs)), sources, shape, texture,
-                     expression, tracks, design)
+                     expression, tracks, design, f"{base.name}/{spec_name}" if base is not None else spec_name, recipe)
 
 
 def load_morph(path: str | os.PathLike) -> MorphSpec:
@@ -451,8 +500,11 @@ class MorphReport:
     files: list[Path]
     seconds: dict           # load, build, compose, evaluate, render, encode (s, totals over the frames)
     variant: str = ""
+    skipped: bool = False
 
     def summary(self) -> str:
+        if self.skipped:
+            return f"{self.folder}: up to date, nothing rendered (--force renders it again)"
         total = sum(self.seconds.values())
         split = ", ".join(f"{k} {v:.2f} s" for k, v in self.seconds.items())
         return (f"{self.frames} frames at {self.fps} fps in {self.folder} ({total:.1f} s: {split}; "
@@ -509,7 +561,7 @@ def render_frames(spec: MorphSpec, project, on_frame=None) -> tuple[list[np.ndar
             raise MorphSpecError(f"expression: {exc.problem} ({project.rig_layer(spec.sources[0])})", spec.path) from None
     rigs = sl.inspect_rigs({n: project.rig_layer(n) for n in spec.sources}, spec.path)
     centre = sl.head_centre(spec.design, rigs)
-    stimulus_path = project.renders_dir / spec.name / "stimulus.usda"
+    stimulus_path = project.renders_dir / spec.folder / "stimulus.usda"
     stage = sl.build_stimulus_stage(spec.design, rigs, stimulus_path)
     texture_varies = sources[0].albedo is not None and any(
         not np.array_equal(spec.texture.keys[0].value, k.value) for k in spec.texture.keys)
@@ -645,7 +697,7 @@ def read_video_info(path: str | os.PathLike) -> dict:
 MANIFEST_COLUMNS = ("frame", "file", "time_s", "t", "shape", "texture", "shape_coefficients", "texture_coefficients",
                     "expression", "gaze_azimuth", "gaze_elevation", "gaze_distance", "yaw", "pitch", "roll",
                     "view_azimuth", "view_elevation", "view_distance", "width", "height", "spp", "seed", "quality",
-                    "variant", "clipped_high")
+                    "variant", "clipped_high", "recipe_hash")
 
 
 def _coefficients(sources: list, weights: np.ndarray, what: str) -> str:
@@ -656,7 +708,7 @@ def _coefficients(sources: list, weights: np.ndarray, what: str) -> str:
 
 
 def manifest_text(spec: MorphSpec, frame_recipes: list[FrameRecipe], files: list[str], variant: str,
-                  sources: list | None = None, clipped: list | None = None) -> str:
+                  sources: list | None = None, clipped: list | None = None, recipe_hash: str = "") -> str:
     """manifest.csv: one row per frame, its full recipe (source weights as JSON {face: weight}, the
     mixed model coefficients when every rig records them, AU weights as JSON)."""
     buffer = io.StringIO()
@@ -676,13 +728,46 @@ def manifest_text(spec: MorphSpec, frame_recipes: list[FrameRecipe], files: list
                          _coefficients(sources, r.texture, "texture") if sources else "",
                          json.dumps({k: round(v, 6) for k, v in r.expression.items()}), *g, *r.pose, *r.view,
                          render.width, render.height, render.spp, render.seed, render.quality, variant,
-                         clip if clip == "" else f"{clip:.6f}"])
+                         clip if clip == "" else f"{clip:.6f}", recipe_hash])
     return buffer.getvalue()
 
 
-def render_morph(spec: MorphSpec, project, on_frame=None) -> MorphReport:
-    """Render ``spec`` into ``<project>/renders/<name>/``: frames/frame_NNNN.png (output png),
-    <name>.mp4, <name>.gif, manifest.csv -- all moved into place together."""
+def recipe_hash(spec: MorphSpec, project) -> str:
+    """SHA-256 of what the frames depend on: the spec (its tables and the design's camera, render
+    and lighting), every source's rig.usdc and texture files, and the software versions."""
+    from pipeline.provenance import file_sha256
+    from pipeline.render.batch import _hash, software_versions
+
+    files = {}
+    for name in spec.sources:
+        rig = project.rig_layer(name)
+        if rig.is_file():
+            files[str(rig.relative_to(project.root))] = file_sha256(rig)
+        textures = rig.parent / "textures"
+        if textures.is_dir():
+            for texture in sorted(textures.iterdir()):
+                files[str(texture.relative_to(project.root))] = file_sha256(texture)
+    return _hash({"spec": spec.recipe, "frames": spec.frames, "fps": str(spec.fps), "outputs": spec.outputs,
+                  "files": files, "software": software_versions()})
+
+
+def _up_to_date(spec: MorphSpec, folder: Path, digest: str) -> bool:
+    manifest = folder / MANIFEST
+    if not manifest.is_file():
+        return False
+    with open(manifest, newline="", encoding="utf-8") as handle:
+        rows = list(csv.DictReader(handle))
+    wanted = [folder / f"{spec.name}.{o}" for o in ("mp4", "gif") if o in spec.outputs]
+    wanted += [folder / r["file"] for r in rows if r.get("file")]
+    return (len(rows) == spec.frames and all(r.get("recipe_hash") == digest for r in rows)
+            and ("png" not in spec.outputs or all(r.get("file") for r in rows)) and all(p.is_file() for p in wanted))
+
+
+def render_morph(spec: MorphSpec, project, on_frame=None, force: bool = False) -> MorphReport:
+    """Render ``spec`` into ``<project>/renders/<folder>/``: frames/frame_NNNN.png (output png),
+    <name>.mp4, <name>.gif, manifest.csv -- all moved into place together. Skipped (report.skipped)
+    when the manifest's recipe hash (:func:`recipe_hash`) is unchanged and every file is there,
+    unless ``force``."""
     from PIL import Image
 
     from pipeline.atomic import Staging
@@ -690,9 +775,13 @@ def render_morph(spec: MorphSpec, project, on_frame=None) -> MorphReport:
     from pipeline.render.colour import encode_png, expose, srgb_encode
 
     project = project if isinstance(project, Project) else Project(project)
+    folder = project.renders_dir / spec.folder
+    digest = recipe_hash(spec, project)
+    if not force and _up_to_date(spec, folder, digest):
+        logger.info("%s: up to date (recipe %s), nothing rendered", folder, digest[:12])
+        return MorphReport(folder, spec.frames, spec.fps, [], {}, "", skipped=True)
     images, frame_recipes, seconds, variant, sources = render_frames(spec, project, on_frame)
     start = time.perf_counter()
-    folder = project.renders_dir / spec.name
     exposed = [expose(im) for im in images]
     encoded = [np.round(srgb_encode(e.image) * 255).astype(np.uint8) for e in exposed]
     files = []
@@ -712,7 +801,7 @@ def render_morph(spec: MorphSpec, project, on_frame=None) -> MorphReport:
                 pictures[0].save(tmp, format="GIF", save_all=True, append_images=pictures[1:], loop=0,
                                  duration=_gif_durations(len(pictures), spec.fps), optimize=False)
             files.append(staging.write(folder / f"{spec.name}.gif", gif))
-        text = manifest_text(spec, frame_recipes, names, variant, sources, [e.clipped_high for e in exposed])
+        text = manifest_text(spec, frame_recipes, names, variant, sources, [e.clipped_high for e in exposed], digest)
         files.append(staging.write(folder / MANIFEST, lambda tmp: tmp.write_text(text, encoding="utf-8")))
     seconds["encode"] = time.perf_counter() - start
     return MorphReport(folder, spec.frames, spec.fps, files, seconds, variant)

@@ -177,3 +177,45 @@ def test_shape_and_texture_morph_separately_and_strength_keys_are_affine():
     first = rm.recipes(anti)[0]
     assert first.shape.tolist() == [-1.0, 2.0] and first.shape.sum() == 1.0
     assert rm.recipes(anti)[-1].shape.tolist() == [1.0, 0.0]
+
+
+DESIGN = '''
+name = "tiny"
+identities = ["face_a", "face_b"]
+[expressions]
+neutral = "neutral"
+smile = "6D+12E"
+[render]
+resolution = [32, 32]
+spp = 2
+[morphs.grow]
+frames = 3
+fps = 12
+identity = [{t = 0, face = "face_a"}, {t = 1, face = "face_b"}]
+expression = [{t = 0, spec = "neutral"}, {t = 1, spec = "smile"}]
+'''
+
+
+def test_design_morph_rows_render_with_the_design_and_skip_when_unchanged(project, capsys):
+    from pipeline.render.design import parse_design
+
+    design = parse_design(DESIGN, project / "tiny.toml")
+    (spec,) = rm.design_morphs(design)
+    assert spec.folder == "tiny/grow" and spec.design.render.width == 32
+    assert spec.expression(1.0) == {"AU06": 0.75, "AU12": 1.0}      # the design's level "smile"
+    (project / "tiny.toml").write_text(DESIGN, encoding="utf-8")
+    assert main(["-q", "render", str(project / "tiny.toml"), "--project", str(project)]) == 0
+    folder = project / "renders" / "tiny" / "grow"
+    assert rm.read_video_info(folder / "grow.mp4")["frames"] == 3
+    assert len({r["recipe_hash"] for r in _manifest(folder)}) == 1
+    assert rm.render_morph(spec, project).skipped
+    assert not rm.render_morph(spec, project, force=True).skipped
+
+
+def test_bad_design_morph_names_the_design_and_the_morph():
+    from pipeline.render.design import DesignError, parse_design
+
+    with pytest.raises(DesignError, match=r"tiny.toml: morphs.grow: pose: key 2 at t = 2 is outside \[0, 1\]"):
+        parse_design(DESIGN + "pose = [{t = 0}, {t = 2, yaw = 5}]\n", "/d/tiny.toml")
+    with pytest.raises(DesignError, match=r"tiny.toml: morphs.grow: unknown key 'camera'"):
+        parse_design(DESIGN + "camera = {distance = 500}\n", "/d/tiny.toml")
