@@ -109,6 +109,7 @@ class MorphSpec:
     design: object = None                 # pipeline.render.design.Design (camera, lighting, render)
     folder: str = ""                      # below <project>/renders/ (default: the name)
     recipe: dict = field(default_factory=dict)   # what the frames depend on, for the recipe hash
+    coefficients: dict = field(default_factory=dict)   # face -> (shape, texture) SD-unit coefficients to make
 
     @property
     def times(self) -> np.ndarray:
@@ -179,6 +180,19 @@ DESIGN_MORPH_KEYS = ("frames", "fps", "easing", "outputs", "identity", "shape", 
                      "pose", "view", "timing", "lighting")
 
 
+def _coefficient_table(path, value, where: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(shape, texture) of ``{shape = [...], texture = [...]}`` (SD units; either may be left out)."""
+    if not isinstance(value, dict) or not value or set(value) - {"shape", "texture"}:
+        raise _fail(path, f"{where} must be a table {{shape = [c1, c2, ...], texture = [...]}} (SD units)")
+    out = []
+    for part in ("shape", "texture"):
+        numbers = value.get(part, [])
+        if not isinstance(numbers, list):
+            raise _fail(path, f"{where}.{part} must be a list of numbers")
+        out.append(tuple(_number(path, v, f"{where}.{part}[{j}]") for j, v in enumerate(numbers)))
+    return out[0], out[1]
+
+
 def _design_tables(path: Path | None, data: dict, folder: Path):
     """(Camera, RenderSettings, {level: Lighting}) of a morph file's camera / render / lighting
     tables, read by the design's own readers (:mod:`pipeline.render.design`)."""
@@ -242,12 +256,17 @@ def parse_morph_data(data: dict, path: Path | None, name: str | None = None, bas
     if "identity" not in data and not ("shape" in data and "texture" in data):
         raise _fail(path, "no identity: give identity = [{t = 0, face = \"NAME\"}, ...] (or both shape and texture)")
     raw_keys = {}
+    coefficients: dict[str, tuple] = {}
     for part in ("identity", "shape", "texture"):
         if part in data:
             keys = []
             for i, key in enumerate(_keys_list(path, data, part), 1):
-                _check_key(path, part, i, key, ("face", "strength", "reference"))
+                _check_key(path, part, i, key, ("face", "strength", "reference", "coefficients"))
                 face = key.get("face")
+                if "coefficients" in key:
+                    given = _coefficient_table(path, key["coefficients"], f"{part}: key {i} coefficients")
+                    if coefficients.setdefault(face, given) != given:
+                        raise _fail(path, f"{part}: key {i} gives face {face!r} other coefficients than an earlier key")
                 for what, value in (("face", face), ("reference", key.get("reference", "mean"))):
                     try:
                         check_name(value if isinstance(value, str) else repr(value), f"{part}: key {i} {what}")
@@ -356,7 +375,8 @@ def parse_morph_data(data: dict, path: Path | None, name: str | None = None, bas
               "expression": None if expression is None else [expression.tokens, [k.value.tolist() for k in
                                                                                  expression.track.keys]]}
     return MorphSpec(spec_name, path, frames, fps, tuple(dict.fromkeys(outputs)), sources, shape, texture,
-                     expression, tracks, design, f"{base.name}/{spec_name}" if base is not None else spec_name, recipe)
+                     expression, tracks, design, f"{base.name}/{spec_name}" if base is not None else spec_name, recipe,
+                     coefficients)
 
 
 def load_morph(path: str | os.PathLike) -> MorphSpec:
@@ -481,6 +501,22 @@ def load_sources(project, names) -> dict[str, Source]:
     return out
 
 
+def make_coefficient_rigs(spec: MorphSpec, project) -> float:
+    """For every key face given by model coefficients: ``faces/<face>/face.usdc`` (face stage) and
+    its rig (rig stage; skipped when the face is unchanged). Returns the seconds spent. A real rig per
+    such key, since a rig is not linear in its face (benchmarks/bench_morph.py --midpoint)."""
+    if not spec.coefficients:
+        return 0.0
+    from pipeline.stages import face as face_stage
+    from pipeline.stages import rig as rig_stage
+
+    start = time.perf_counter()
+    for name, (shape, texture) in spec.coefficients.items():
+        face_stage.from_coefficients(project.root, name, shape, texture)
+        rig_stage.run(project, name)
+    return time.perf_counter() - start
+
+
 def mixed_head(sources: list[Source], weights: np.ndarray, au_weights: dict) -> np.ndarray:
     """(n, 3) float64 mm: ``sum_j w_j evaluate_rig(head_j, au_weights)`` (sources of weight 0 skipped)."""
     from pipeline.model.rig import evaluate_rig
@@ -527,12 +563,15 @@ def _texture_keys(renderer, source_key: str, shape) -> list[str]:
     return keys
 
 
-def render_frames(spec: MorphSpec, project, on_frame=None) -> tuple[list[np.ndarray], list[FrameRecipe], dict, str,
-                                                                   list[Source]]:
-    """Render every frame: (frames (h, w, 3) float32 linear, recipes, seconds {load (the rigs,
-    textures and stimulus stage), build (the Mitsuba scene, once), compose (session-layer overrides), evaluate (rig mix, gaze, texture mix in numpy),
-    render (StageRenderer.update + render)}, Mitsuba variant, the sources in spec order). MorphError before anything renders for a missing rig, rigs that
-    cannot be mixed, a gaze track on rigs without eyes or an expression the rigs cannot show."""
+def render_frames(spec: MorphSpec, project, on_frame=None,
+                  make_rigs: bool = True) -> tuple[list[np.ndarray], list[FrameRecipe], dict, str, list[Source]]:
+    """Render every frame: (frames (h, w, 3) float32 linear, recipes, seconds, Mitsuba variant, the
+    sources in spec order). seconds: rig (faces given by coefficients made and rigged first when
+    ``make_rigs``, :func:`make_coefficient_rigs`), load (the rigs, textures and stimulus stage),
+    build (the Mitsuba scene, once), compose (session-layer overrides), evaluate (rig mix, gaze,
+    texture mix in numpy), render (StageRenderer.update + render). MorphError before anything
+    renders for a missing rig, rigs that cannot be mixed, a gaze track on rigs without eyes or an
+    expression the rigs cannot show."""
     from pxr import Gf, Usd, UsdGeom, Vt
 
     import pipeline.usd  # noqa: F401  (registers the schema plugin first)
@@ -545,6 +584,7 @@ def render_frames(spec: MorphSpec, project, on_frame=None) -> tuple[list[np.ndar
 
     project = project if isinstance(project, Project) else Project(project)
     loading = time.perf_counter()
+    rigging = make_coefficient_rigs(spec, project) if make_rigs else 0.0
     sources_by_name = load_sources(project, spec.sources)
     sources = [sources_by_name[n] for n in spec.sources]
     tokens = sources[0].head.tokens
@@ -566,7 +606,8 @@ def render_frames(spec: MorphSpec, project, on_frame=None) -> tuple[list[np.ndar
     texture_varies = sources[0].albedo is not None and any(
         not np.array_equal(spec.texture.keys[0].value, k.value) for k in spec.texture.keys)
     eye_varies = has_eyes and len(sources) > 1
-    seconds = {"load": time.perf_counter() - loading, "build": 0.0, "compose": 0.0, "evaluate": 0.0, "render": 0.0}
+    seconds = {"rig": rigging, "load": time.perf_counter() - loading - rigging, "build": 0.0, "compose": 0.0,
+               "evaluate": 0.0, "render": 0.0}
     session = stage.GetSessionLayer()
     head = stage.GetPrimAtPath(sl.HEAD)
     anim = stage.GetPrimAtPath(sl.ANIMATION)
@@ -776,11 +817,13 @@ def render_morph(spec: MorphSpec, project, on_frame=None, force: bool = False) -
 
     project = project if isinstance(project, Project) else Project(project)
     folder = project.renders_dir / spec.folder
+    rigging = make_coefficient_rigs(spec, project)
     digest = recipe_hash(spec, project)
     if not force and _up_to_date(spec, folder, digest):
         logger.info("%s: up to date (recipe %s), nothing rendered", folder, digest[:12])
-        return MorphReport(folder, spec.frames, spec.fps, [], {}, "", skipped=True)
-    images, frame_recipes, seconds, variant, sources = render_frames(spec, project, on_frame)
+        return MorphReport(folder, spec.frames, spec.fps, [], {"rig": rigging}, "", skipped=True)
+    images, frame_recipes, seconds, variant, sources = render_frames(spec, project, on_frame, make_rigs=False)
+    seconds["rig"] = rigging
     start = time.perf_counter()
     exposed = [expose(im) for im in images]
     encoded = [np.round(srgb_encode(e.image) * 255).astype(np.uint8) for e in exposed]

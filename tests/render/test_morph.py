@@ -81,7 +81,7 @@ def test_morph_writes_video_gif_frames_and_manifest(project, caplog):
     frames = [np.asarray(Image.open(folder / r["file"])) for r in rows]
     assert all(f.shape == (32, 32, 3) for f in frames)
     assert not np.array_equal(frames[0], frames[-1])
-    assert set(report.seconds) == {"load", "build", "compose", "evaluate", "render", "encode"}
+    assert set(report.seconds) == {"rig", "load", "build", "compose", "evaluate", "render", "encode"}
 
 
 def test_exact_ntsc_rate_is_kept(project):
@@ -219,3 +219,14 @@ def test_bad_design_morph_names_the_design_and_the_morph():
         parse_design(DESIGN + "pose = [{t = 0}, {t = 2, yaw = 5}]\n", "/d/tiny.toml")
     with pytest.raises(DesignError, match=r"tiny.toml: morphs.grow: unknown key 'camera'"):
         parse_design(DESIGN + "camera = {distance = 500}\n", "/d/tiny.toml")
+
+
+def test_identity_keys_by_model_coefficients():
+    text = SPEC.replace('{t = 1, face = "face_b"}', '{t = 1, face = "mix1", coefficients = {shape = [0.5, -1]}}')
+    spec = rm.parse_morph(text, "/m/tiny.toml")
+    assert spec.sources == ("face_a", "mix1") and spec.coefficients == {"mix1": ((0.5, -1.0), ())}
+    clash = text.replace('{t = 0, face = "face_a"}', '{t = 0, face = "mix1", coefficients = {shape = [1]}}')
+    with pytest.raises(MorphError, match="identity: key 2 gives face 'mix1' other coefficients than an earlier key"):
+        rm.parse_morph(clash, "/m/tiny.toml")
+    with pytest.raises(MorphError, match=r"identity: key 2 coefficients.shape\[0\] 'x' is not a finite number"):
+        rm.parse_morph(text.replace("[0.5, -1]", '["x"]'), "/m/tiny.toml")
