@@ -15,7 +15,9 @@ file, :mod:`pipeline.render.design`, read by the same code)::
     identity = [{t = 0, face = "average_female"}, {t = 1, face = "average_male"}]
     # shape = [...] / texture = [...]: the same keys for shape or texture alone (default: identity);
     # a strength key: {t = 0, face = "alice", strength = -1, reference = "mean"} (anti-face), where
-    # "mean" is a face made of the model mean (facestim face --average) with a rig
+    # "mean" is the model mean (made from zero coefficients when faces/mean/ has no rig); a point of the
+    # model: {t = 1, face = "pc1plus", coefficients = {shape = [2.0], texture = [1.0]}} (SD units):
+    # faces/pc1plus/ is made by the face and rig stages before rendering (make_coefficient_rigs)
     expression = [{t = 0, spec = "neutral"}, {t = 1, spec = "happiness", easing = "cubic"}]
     gaze = [{t = 0, azimuth = 0}, {t = 1, azimuth = 15, elevation = 5}]   # degrees; distance mm
     pose = [{t = 0, yaw = 0}, {t = 1, yaw = 20}]                          # degrees (design poses)
@@ -79,6 +81,9 @@ from pipeline.model.facs import all_presets, parse_expression, parse_fps
 logger = logging.getLogger(__name__)
 
 OUTPUTS = ("mp4", "gif", "png")
+#: The face name of the model mean: a strength key's default reference; made from zero coefficients
+#: when the project has no faces/mean/rig.usdc.
+MEAN = "mean"
 MANIFEST = "manifest.csv"
 FRAME_TRACKS = ("gaze", "pose", "view")
 _TOP_KEYS = ("name", "frames", "fps", "easing", "outputs", "presets", "identity", "shape", "texture", "expression",
@@ -502,16 +507,20 @@ def load_sources(project, names) -> dict[str, Source]:
 
 
 def make_coefficient_rigs(spec: MorphSpec, project) -> float:
-    """For every key face given by model coefficients: ``faces/<face>/face.usdc`` (face stage) and
+    """For every key face given by model coefficients (and for :data:`MEAN` when a key refers to it
+    and the project has no such rig: the model mean): ``faces/<face>/face.usdc`` (face stage) and
     its rig (rig stage; skipped when the face is unchanged). Returns the seconds spent. A real rig per
     such key, since a rig is not linear in its face (benchmarks/bench_morph.py --midpoint)."""
-    if not spec.coefficients:
+    todo = dict(spec.coefficients)
+    if MEAN in spec.sources and MEAN not in todo and not project.rig_layer(MEAN).is_file():
+        todo[MEAN] = ((), ())     # the model mean, zero coefficients
+    if not todo:
         return 0.0
     from pipeline.stages import face as face_stage
     from pipeline.stages import rig as rig_stage
 
     start = time.perf_counter()
-    for name, (shape, texture) in spec.coefficients.items():
+    for name, (shape, texture) in todo.items():
         face_stage.from_coefficients(project.root, name, shape, texture)
         rig_stage.run(project, name)
     return time.perf_counter() - start
@@ -692,14 +701,16 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
 
 
 def _mix_float32(weights: np.ndarray, arrays) -> np.ndarray:
-    """``sum_j w_j a_j`` in float32 (the albedo textures: 1024 x 1024 x 3 in ~10 ms, 7x less than float64)."""
+    """``sum_j w_j a_j`` in float32, clipped to [0, 1] (an extrapolating mix -- anti-face,
+    caricature -- can leave the albedo range, and the face stage clips a face's colours the same
+    way); 1024 x 1024 x 3 in ~10 ms, 7x less than float64."""
     out = np.zeros(arrays[0].shape, np.float32)
     scratch = np.empty_like(out)
     for w, a in zip(weights, arrays):
         if w != 0.0:
             np.multiply(a, np.float32(w), out=scratch)
             out += scratch
-    return out
+    return np.clip(out, 0.0, 1.0, out=out)
 
 
 def _gif_durations(frames: int, fps: Fraction) -> list[int]:
