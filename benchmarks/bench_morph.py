@@ -112,7 +112,8 @@ def _midpoint_rows(root: Path, source: str, target: str) -> list[Row]:
     d = np.linalg.norm(mixed - real.head.vertices, axis=1)
     rows = [Row("midpoint rig", "rig stage on the midpoint face", f"{rig_seconds:.1f} s (the cost of one real rig "
                                                                   "per continuum step)"),
-            Row("midpoint rig", "neutral head: max / RMS vertex distance", f"{d.max():.3f} / {np.sqrt((d**2).mean()):.3f} mm"),
+            Row("midpoint rig", "neutral head: max / RMS vertex distance",
+                f"{d.max():.3f} / {np.sqrt((d**2).mean()):.3f} mm"),
             Row("midpoint rig", "neutral head: A-B max distance (scale)",
                 f"{np.linalg.norm(sa.head.vertices - sb.head.vertices, axis=1).max():.2f} mm")]
     au_rms, au_max, worst = 0.0, 0.0, ""
@@ -125,8 +126,8 @@ def _midpoint_rows(root: Path, source: str, target: str) -> list[Row]:
     rows.append(Row("midpoint rig", "AU offsets: largest per-AU RMS / max difference",
                     f"{au_rms:.4f} mm ({worst}) / {au_max:.3f} mm"))
     if real.eye_centres is not None and sa.eye_centres is not None:
-        centre = max(float(np.linalg.norm(mm.mix_arrays(w, [sa.eye_centres[s], sb.eye_centres[s]]) - real.eye_centres[s]))
-                     for s in "LR")
+        centre = max(float(np.linalg.norm(mm.mix_arrays(w, [sa.eye_centres[s], sb.eye_centres[s]])
+                                          - real.eye_centres[s])) for s in "LR")
         points = max(float(np.linalg.norm(mm.mix_arrays(w, [sa.eye_points[k], sb.eye_points[k]]) - v, axis=1).max())
                      for k, v in real.eye_points.items())
         rows.append(Row("midpoint rig", "eyes: rotation centre / mesh point max distance",

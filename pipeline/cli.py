@@ -564,7 +564,8 @@ def _add_morph_parser(sub) -> None:
     m.add_argument("--fps", default="30", help="frame rate, exact: 30, 29.97 or 30000/1001 (default 30)")
     m.add_argument("--expression", metavar="FROM:TO", help="also morph the expression, e.g. neutral:happiness")
     m.add_argument("--easing", default="smoothstep", help="easing (pipeline.model.morph.EASINGS; default smoothstep)")
-    m.add_argument("--size", type=_positive_int, default=256, help="frame width and height in pixels (even; default 256)")
+    m.add_argument("--size", type=_positive_int, default=256,
+                   help="frame width and height in pixels (even; default 256)")
     m.add_argument("--spp", type=_positive_int, default=16, help="samples per pixel (default 16)")
     m.add_argument("--quality", choices=("preview", "photoreal"), default="preview")
     m.add_argument("--gif", action="store_true", help="also write a GIF")
@@ -575,7 +576,8 @@ def _add_morph_parser(sub) -> None:
                    help="identity-strength continuum of FACE: writes faces/FACE_s<s>/ (face and rig, one real rig "
                         "per step) for each --strengths value and renders a morph through them")
     m.add_argument("--strengths", default="-1,-0.5,0,0.5,1,1.5",
-                   help="continuum strengths, written --strengths=-1,0,1 (-1 anti-face, 0 reference mean, 1 the face, >1 caricature; equally "
+                   help="continuum strengths, written --strengths=-1,0,1 (-1 anti-face, 0 reference mean, 1 the "
+                        "face, >1 caricature; equally "
                         "spaced = equal Mahalanobis steps; default -1,-0.5,0,0.5,1,1.5)")
     m.add_argument("--reference", choices=("all", "female", "male"), default="all",
                    help="continuum reference: the model mean (all) or a sex's average")

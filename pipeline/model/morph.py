@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from itertools import pairwise
 
 import numpy as np
 
@@ -214,7 +215,8 @@ class ExpressionTrack:
                      easings: Sequence[str | None] | None = None, timing: Mapping[str, Window] | None = None,
                      where: str = "expression") -> ExpressionTrack:
         """From one AU-weight mapping per key (AUs a key leaves out are 0 there)."""
-        tokens = tuple(sorted({t for w in weights for t in w}, key=lambda t: (parse_token(t)[0], parse_token(t)[1] or "")))
+        tokens = tuple(sorted({t for w in weights for t in w},
+                              key=lambda t: (parse_token(t)[0], parse_token(t)[1] or "")))
         easings = easings or [None] * len(times)
         keys = tuple(Key(t, [float(w.get(tok, 0.0)) for tok in tokens], e) for t, w, e in zip(times, weights, easings))
         track = Track(where, keys, easing)
@@ -330,7 +332,7 @@ def continuum(face: Coefficients, reference: Coefficients | None, values: Sequen
         reference = Coefficients(np.zeros_like(face.shape), np.zeros_like(face.texture))
     faces = tuple(reference + (face - reference).scaled(float(s)) for s in values)
     distances = np.array([mahalanobis(f, reference) for f in faces])
-    steps = np.array([mahalanobis(a, b) for a, b in zip(faces, faces[1:])])
+    steps = np.array([mahalanobis(a, b) for a, b in pairwise(faces)])
     return Continuum(values, faces, distances, steps)
 
 

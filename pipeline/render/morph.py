@@ -279,7 +279,8 @@ def parse_morph_data(data: dict, path: Path | None, name: str | None = None, bas
                         raise _fail(path, exc.problem) from None
                 strength = _number(path, key.get("strength", 1.0), f"{part}: key {i} strength")
                 keys.append(mm.IdentityKey(float(key["t"]), face, strength,
-                                           key.get("reference", "mean" if strength != 1.0 else None), key.get("easing")))
+                                           key.get("reference", MEAN if strength != 1.0 else None),
+                                           key.get("easing")))
             raw_keys[part] = keys
     built = {}
     try:
@@ -352,19 +353,20 @@ def parse_morph_data(data: dict, path: Path | None, name: str | None = None, bas
 
     tracks = {}
     defaults = {"gaze": (0.0, 0.0, camera.distance), "pose": (0.0, 0.0, 0.0), "view": (0.0, 0.0, camera.distance)}
-    for name in FRAME_TRACKS:
-        if name not in data:
+    for track_name in FRAME_TRACKS:
+        if track_name not in data:
             continue
-        fields = _VECTOR_KEYS[name]
+        fields = _VECTOR_KEYS[track_name]
         keys = []
-        for i, key in enumerate(_keys_list(path, data, name), 1):
-            _check_key(path, name, i, key, fields)
-            value = [_number(path, key.get(f, d), f"{name}: key {i} {f}") for f, d in zip(fields, defaults[name])]
+        for i, key in enumerate(_keys_list(path, data, track_name), 1):
+            _check_key(path, track_name, i, key, fields)
+            value = [_number(path, key.get(f, d), f"{track_name}: key {i} {f}")
+                     for f, d in zip(fields, defaults[track_name])]
             if fields[-1] == "distance" and value[-1] <= 0:
-                raise _fail(path, f"{name}: key {i} distance must be > 0 mm, got {value[-1]:g}")
+                raise _fail(path, f"{track_name}: key {i} distance must be > 0 mm, got {value[-1]:g}")
             keys.append(mm.Key(float(key["t"]), value, key.get("easing")))
         try:
-            tracks[name] = mm.Track(name, tuple(keys), easing)
+            tracks[track_name] = mm.Track(track_name, tuple(keys), easing)
         except mm.MorphError as exc:
             raise _fail(path, exc.problem) from None
     if "mp4" in outputs and (render.width % 2 or render.height % 2):
@@ -498,7 +500,8 @@ def load_sources(project, names) -> dict[str, Source]:
                 problems.append("eyes where the other has none (or none where it has)")
             elif {k: v.shape for k, v in eye_points.items()} != {k: v.shape for k, v in first.eye_points.items()}:
                 problems.append("other eye meshes")
-            if (albedo is None) != (first.albedo is None) or (albedo is not None and albedo.shape != first.albedo.shape):
+            if (albedo is None) != (first.albedo is None) or (
+                    albedo is not None and albedo.shape != first.albedo.shape):
                 problems.append("an albedo texture of another size")
             if problems:
                 raise mm.MorphError(f"cannot morph {first.name!r} into {name!r}: {name} has {problems[0]}", path)
@@ -564,7 +567,7 @@ def _vec3f(points):
 
 def _texture_keys(renderer, source_key: str, shape) -> list[str]:
     keys = []
-    for key in renderer.params.keys():
+    for key in renderer.params.keys():  # noqa: SIM118  (mi.SceneParameters iterates items, not keys)
         if key.startswith(source_key + ".") and key.endswith(".data"):
             value = renderer.params[key]
             if tuple(value.shape) == tuple(shape):
@@ -590,6 +593,7 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
     from pipeline.project import Project
     from pipeline.render.bridge import RenderOptions, StageRenderer
     from pipeline.usd import stimulus_layer as sl
+    from pipeline.usd.stimulus_layer import _matrix as _matrix4d
 
     project = project if isinstance(project, Project) else Project(project)
     loading = time.perf_counter()
@@ -607,7 +611,8 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
         try:
             resolved.append(resolve(r.expression, tokens) if r.expression else {})
         except ExpressionError as exc:
-            raise MorphSpecError(f"expression: {exc.problem} ({project.rig_layer(spec.sources[0])})", spec.path) from None
+            raise MorphSpecError(f"expression: {exc.problem} ({project.rig_layer(spec.sources[0])})",
+                                 spec.path) from None
     rigs = sl.inspect_rigs({n: project.rig_layer(n) for n in spec.sources}, spec.path)
     centre = sl.head_centre(spec.design, rigs)
     stimulus_path = project.renders_dir / spec.folder / "stimulus.usda"
@@ -668,9 +673,9 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
                     w, x, y, z = (float(v) for v in rotations[s].quaternion)
                     stage.GetPrimAtPath(sl.EYES.AppendChild(f"Eye_{s}")).GetAttribute("xformOp:orient").Set(
                         Gf.Quatf(w, x, y, z), zeros)
-            face.GetAttribute("xformOp:transform").Set(Gf.Matrix4d(*pose_about(centre, *r.pose).ravel().tolist()), zeros)
+            face.GetAttribute("xformOp:transform").Set(_matrix4d(pose_about(centre, *r.pose)), zeros)
             position = orbit_position(centre, r.view[0], r.view[1], r.view[2])
-            camera.GetAttribute("xformOp:transform").Set(Gf.Matrix4d(*look_at(position, centre).ravel().tolist()), zeros)
+            camera.GetAttribute("xformOp:transform").Set(_matrix4d(look_at(position, centre)), zeros)
         composed = time.perf_counter()
         if renderer is None:
             renderer = StageRenderer(stage, options, zeros)

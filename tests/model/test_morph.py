@@ -78,7 +78,7 @@ def test_timing_on_an_unknown_region_is_refused():
 
 
 def test_midpoint_of_a_two_face_morph_is_the_model_average_exactly(model):
-    sources, track = morph.identity_track("identity", [IdentityKey(0, "s0"), IdentityKey(1, "s7")])
+    _, track = morph.identity_track("identity", [IdentityKey(0, "s0"), IdentityKey(1, "s7")])
     faces = [synthesis.training_coefficients(model, 0), synthesis.training_coefficients(model, 7)]
     mid = morph.mix_coefficients(track(0.5), faces)
     avg = synthesis.average(model, [0, 7])

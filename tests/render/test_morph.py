@@ -230,3 +230,11 @@ def test_identity_keys_by_model_coefficients():
         rm.parse_morph(clash, "/m/tiny.toml")
     with pytest.raises(MorphError, match=r"identity: key 2 coefficients.shape\[0\] 'x' is not a finite number"):
         rm.parse_morph(text.replace("[0.5, -1]", '["x"]'), "/m/tiny.toml")
+
+
+def test_gif_durations_track_the_exact_rate():
+    for fps in (Fraction(30), Fraction(30000, 1001), Fraction(24)):
+        durations = rm._gif_durations(90, fps)
+        assert all(d % 10 == 0 for d in durations)
+        ends = np.cumsum(durations)
+        assert np.abs(ends - 1000 * np.arange(1, 91) / float(fps)).max() <= 5.0 + 1e-9
