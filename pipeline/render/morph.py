@@ -20,6 +20,7 @@ file, :mod:`pipeline.render.design`, read by the same code)::
     # faces/pc1plus/ is made by the face and rig stages before rendering (make_coefficient_rigs)
     expression = [{t = 0, spec = "neutral"}, {t = 1, spec = "happiness", easing = "cubic"}]
     gaze = [{t = 0, azimuth = 0}, {t = 1, azimuth = 15, elevation = 5}]   # degrees; distance mm
+    # or gaze points: [{t = 0, target = [0, 30, 700]}, {t = 1, target = [200, 30, 300]}] (mm, head frame)
     pose = [{t = 0, yaw = 0}, {t = 1, yaw = 20}]                          # degrees (design poses)
     view = [{t = 0, azimuth = 0}, {t = 1, azimuth = 30}]                  # camera orbit (design views)
 
@@ -115,6 +116,7 @@ class MorphSpec:
     folder: str = ""                      # below <project>/renders/ (default: the name)
     recipe: dict = field(default_factory=dict)   # what the frames depend on, for the recipe hash
     coefficients: dict = field(default_factory=dict)   # face -> (shape, texture) SD-unit coefficients to make
+    gaze_by_target: bool = False          # gaze keys are points [x, y, z] (mm, head frame), not angles
 
     @property
     def times(self) -> np.ndarray:
@@ -352,19 +354,33 @@ def parse_morph_data(data: dict, path: Path | None, name: str | None = None, bas
         camera, render, lighting = _design_tables(path, data, folder)
 
     tracks = {}
+    gaze_by_target = False
     defaults = {"gaze": (0.0, 0.0, camera.distance), "pose": (0.0, 0.0, 0.0), "view": (0.0, 0.0, camera.distance)}
     for track_name in FRAME_TRACKS:
         if track_name not in data:
             continue
         fields = _VECTOR_KEYS[track_name]
+        raw = _keys_list(path, data, track_name)
+        by_target = track_name == "gaze" and any("target" in k for k in raw)
         keys = []
-        for i, key in enumerate(_keys_list(path, data, track_name), 1):
+        for i, key in enumerate(raw, 1):
+            if by_target:   # a gaze point [x, y, z] mm, head frame, at every key
+                target = key.get("target")
+                if not (isinstance(target, list) and len(target) == 3):
+                    raise _fail(path, f"gaze: key {i} needs target = [x, y, z] (mm, head frame): the gaze keys give "
+                                      "target points or angles, not both")
+                _check_key(path, track_name, i, key, ("target",))
+                value = [_number(path, v, f"gaze: key {i} target") for v in target]
+                keys.append(mm.Key(float(key["t"]), value, key.get("easing")))
+                continue
             _check_key(path, track_name, i, key, fields)
             value = [_number(path, key.get(f, d), f"{track_name}: key {i} {f}")
                      for f, d in zip(fields, defaults[track_name])]
             if fields[-1] == "distance" and value[-1] <= 0:
                 raise _fail(path, f"{track_name}: key {i} distance must be > 0 mm, got {value[-1]:g}")
             keys.append(mm.Key(float(key["t"]), value, key.get("easing")))
+        if by_target:
+            gaze_by_target = True
         try:
             tracks[track_name] = mm.Track(track_name, tuple(keys), easing)
         except mm.MorphError as exc:
@@ -378,12 +394,12 @@ def parse_morph_data(data: dict, path: Path | None, name: str | None = None, bas
     design = dz.Design(spec_name, path, (sources[0],), {"neutral": dz.Expression("neutral", "neutral", ())},
                        {dz.NO_GAZE: dz.Gaze(dz.NO_GAZE)}, {"upright": dz.Pose("upright")},
                        {"frontal": dz.View("frontal")}, lighting, camera, render, presets=presets)
-    recipe = {"data": data, "camera": camera, "render": render, "lighting": lighting,
+    recipe = {"gaze_by_target": gaze_by_target, "data": data, "camera": camera, "render": render, "lighting": lighting,
               "expression": None if expression is None else [expression.tokens, [k.value.tolist() for k in
                                                                                  expression.track.keys]]}
     return MorphSpec(spec_name, path, frames, fps, tuple(dict.fromkeys(outputs)), sources, shape, texture,
                      expression, tracks, design, f"{base.name}/{spec_name}" if base is not None else spec_name, recipe,
-                     coefficients)
+                     coefficients, gaze_by_target)
 
 
 def load_morph(path: str | os.PathLike) -> MorphSpec:
@@ -642,7 +658,8 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
         if r.gaze is not None:
             centres = {s: mm.mix_arrays(r.shape, [src.eye_centres[s] for src in sources]) for s in "LR"}
             try:
-                target = target_from_angles(r.gaze[0], r.gaze[1], r.gaze[2], origin=centres)
+                target = (np.asarray(r.gaze, np.float64) if spec.gaze_by_target
+                          else target_from_angles(r.gaze[0], r.gaze[1], r.gaze[2], origin=centres))
                 solution = gaze(centres, target)
             except GazeError as exc:
                 raise MorphSpecError(f"gaze at frame {r.frame}: {exc.problem}", spec.path) from None
@@ -752,7 +769,8 @@ def read_video_info(path: str | os.PathLike) -> dict:
 
 
 MANIFEST_COLUMNS = ("frame", "file", "time_s", "t", "shape", "texture", "shape_coefficients", "texture_coefficients",
-                    "expression", "gaze_azimuth", "gaze_elevation", "gaze_distance", "yaw", "pitch", "roll",
+                    "expression", "gaze_azimuth", "gaze_elevation", "gaze_distance", "gaze_target", "yaw", "pitch",
+                    "roll",
                     "view_azimuth", "view_elevation", "view_distance", "width", "height", "spp", "seed", "quality",
                     "variant", "clipped_high", "recipe_hash")
 
@@ -778,7 +796,12 @@ def manifest_text(spec: MorphSpec, frame_recipes: list[FrameRecipe], files: list
 
     clipped = clipped or [""] * len(files)
     for r, file, clip in zip(frame_recipes, files, clipped):
-        g = r.gaze if r.gaze is not None else ("", "", "")
+        if r.gaze is None:
+            g = ("", "", "", "")
+        elif spec.gaze_by_target:
+            g = ("", "", "", json.dumps([round(v, 6) for v in r.gaze]))
+        else:
+            g = (*r.gaze, "")
         writer.writerow([r.frame, file, f"{float(r.seconds):.6f}", f"{r.t:.9f}", weights_json(r.shape),
                          weights_json(r.texture),
                          _coefficients(sources, r.shape, "shape") if sources else "",

@@ -238,3 +238,15 @@ def test_gif_durations_track_the_exact_rate():
         assert all(d % 10 == 0 for d in durations)
         ends = np.cumsum(durations)
         assert np.abs(ends - 1000 * np.arange(1, 91) / float(fps)).max() <= 5.0 + 1e-9
+
+
+def test_gaze_keys_by_target_point(project):
+    text = SPEC.replace('gaze = [{t = 0, azimuth = 0}, {t = 1, azimuth = 15}]',
+                        'gaze = [{t = 0, target = [0, 38, 700]}, {t = 1, target = [200, 38, 300]}]')
+    spec = rm.parse_morph(text.replace('"gif", "png"', '"png"'), project / "tiny.toml")
+    assert spec.gaze_by_target and rm.recipes(spec)[2].gaze == (100.0, 38.0, 500.0)
+    rm.render_morph(spec, project)
+    rows = _manifest(project / "renders" / "tiny")
+    assert json.loads(rows[4]["gaze_target"]) == [200.0, 38.0, 300.0] and rows[4]["gaze_azimuth"] == ""
+    with pytest.raises(MorphError, match=r"gaze: key 2 needs target = \[x, y, z\]"):
+        rm.parse_morph(text.replace("{t = 1, target = [200, 38, 300]}", "{t = 1, azimuth = 5}"), "/m/tiny.toml")
