@@ -12,7 +12,8 @@ Figures:
 
 * a ``--frames`` morph A -> B with the expression neutral -> happiness (smoothstep), preview
   quality, ``--size``\\ :sup:`2`, ``--spp``, MP4 + GIF + PNG frames: frames per second over the
-  whole call and the cost split (load: rigs, textures and stimulus stage; build: the Mitsuba scene,
+  whole call and the cost split (rig: faces given by coefficients rigged first, 0 here; load:
+  rigs, textures and stimulus stage; build: the Mitsuba scene,
   once; compose: the session-layer overrides per frame; evaluate: rig mix, gaze and texture mix
   in numpy; render: StageRenderer.update + mi.render; encode: sRGB, PNG, MP4, GIF, manifest);
   the MP4 read back (frames, fps);
@@ -78,7 +79,7 @@ def _morph_rows(root: Path, source: str, target: str, frames: int, size: int, sp
             Row(stage, "wall time", f"{wall:.1f} s"),
             Row(stage, "Mitsuba variant", report.variant)]
     for key, value in report.seconds.items():
-        per = f" ({1000 * value / frames:.0f} ms/frame)" if key not in ("load", "build") else ""
+        per = f" ({1000 * value / frames:.0f} ms/frame)" if key not in ("rig", "load", "build") else ""
         rows.append(Row(stage, f"{key}", f"{value:.2f} s{per}"))
     rows.append(Row(stage, "MP4 read back", f"{info['frames']} frames, {info['fps']:g} fps, {info['size']}"))
     return rows
