@@ -528,7 +528,7 @@ def cmd_morph(args) -> int:
             print(f"{step.name}: strength {step.strength:g}, model distance from the {args.reference} mean "
                   f"{step.distance:.3f} SD (shape {step.shape_distance:.3f}, texture {step.texture_distance:.3f}), "
                   f"{step.seconds:.1f} s")
-        outputs = ["mp4"] + [o for o in ("gif", "png") if getattr(args, o)]
+        outputs = ["mp4"] + ["gif"] * args.gif + ["png"] * (not args.no_png)
         spec = morph.continuum_morph(steps, max(1, (args.frames - 1) // (len(steps) - 1)), args.fps,
                                      args.out or f"{args.continuum}_continuum", outputs, (args.size, args.size),
                                      args.spp)
@@ -542,7 +542,7 @@ def cmd_morph(args) -> int:
         expression = tuple(args.expression.split(":", 1)) if args.expression else None
         if expression is not None and len(expression) != 2:
             raise InputError(f"--expression {args.expression!r} must be FROM:TO, e.g. neutral:happiness")
-        outputs = ["mp4"] + [o for o in ("gif", "png") if getattr(args, o)]
+        outputs = ["mp4"] + ["gif"] * args.gif + ["png"] * (not args.no_png)
         spec = morph.simple_morph(args.source, args.target, args.frames, args.fps, args.out, expression,
                                   args.easing, outputs, (args.size, args.size), args.spp, args.quality)
     report = morph.render_morph(spec, _project(args), force=args.force)
@@ -569,7 +569,7 @@ def _add_morph_parser(sub) -> None:
     m.add_argument("--spp", type=_positive_int, default=16, help="samples per pixel (default 16)")
     m.add_argument("--quality", choices=("preview", "photoreal"), default="preview")
     m.add_argument("--gif", action="store_true", help="also write a GIF")
-    m.add_argument("--png", action="store_true", help="also write every frame as PNG (frames/)")
+    m.add_argument("--no-png", action="store_true", help="do not write every frame as PNG (frames/)")
     m.add_argument("--out", metavar="NAME", help="output name: renders/NAME/ (default FROM_to_TO)")
     m.add_argument("--force", action="store_true", help="render again even when the recipe is unchanged")
     m.add_argument("--continuum", metavar="FACE",

@@ -9,7 +9,8 @@ file, :mod:`pipeline.render.design`, read by the same code)::
     frames = 60                      # number of frames (>= 1)
     fps = 30                         # exact rate: an integer, a decimal or "30000/1001"
     easing = "smoothstep"            # default easing of every track (pipeline.model.morph.EASINGS)
-    outputs = ["mp4", "png"]         # any of mp4, gif, png (png: every frame, frames/frame_0000.png)
+    outputs = ["mp4", "png"]         # any of mp4, gif, png (png: every frame, frames/frame_0000.png);
+                                     # the default is ["mp4", "png"]
     presets = "presets.toml"         # optional expression presets (relative to this file)
 
     identity = [{t = 0, face = "average_female"}, {t = 1, face = "average_male"}]
@@ -82,6 +83,8 @@ from pipeline.model.facs import all_presets, parse_expression, parse_fps
 logger = logging.getLogger(__name__)
 
 OUTPUTS = ("mp4", "gif", "png")
+#: What a morph writes unless its file says otherwise: the frames (PNG) and the MP4.
+DEFAULT_OUTPUTS = ("mp4", "png")
 #: The face name of the model mean: a strength key's default reference; made from zero coefficients
 #: when the project has no faces/mean/rig.usdc.
 MEAN = "mean"
@@ -255,7 +258,7 @@ def parse_morph_data(data: dict, path: Path | None, name: str | None = None, bas
         mm.check_easing(easing, "easing")
     except mm.MorphError as exc:
         raise _fail(path, exc.problem) from None
-    outputs = data.get("outputs", ["mp4"])
+    outputs = data.get("outputs", list(DEFAULT_OUTPUTS))
     if not isinstance(outputs, list) or not outputs or any(o not in OUTPUTS for o in outputs):
         raise _fail(path, f"outputs {outputs!r}: give a non-empty list of {', '.join(OUTPUTS)}")
 
@@ -416,7 +419,7 @@ def load_morph(path: str | os.PathLike) -> MorphSpec:
 
 def simple_morph(source: str, target: str, frames: int = 60, fps="30", name: str | None = None,
                  expression: tuple[str, str] | None = None, easing: str = "smoothstep",
-                 outputs=("mp4",), resolution=(256, 256), spp: int = 16, quality: str = "preview") -> MorphSpec:
+                 outputs=DEFAULT_OUTPUTS, resolution=(256, 256), spp: int = 16, quality: str = "preview") -> MorphSpec:
     """The spec of ``facestim morph --from A --to B``: identity A -> B (and optionally expression
     from -> to) over ``frames`` frames."""
     lines = [f'name = "{name or f"{source}_to_{target}"}"', f"frames = {int(frames)}", f'fps = "{fps}"',
@@ -950,7 +953,7 @@ def continuum_faces(project, face: str, values, reference: str = "all", rig: boo
 
 
 def continuum_morph(steps: list[ContinuumStep], frames_per_step: int = 15, fps="30", name: str = "continuum",
-                    outputs=("mp4",), resolution=(256, 256), spp: int = 16) -> MorphSpec:
+                    outputs=DEFAULT_OUTPUTS, resolution=(256, 256), spp: int = 16) -> MorphSpec:
     """A morph through the continuum's rigs, key frames equally spaced in time (linear easing, so
     the model distance covered per frame is constant between real rigs)."""
     m = len(steps)
