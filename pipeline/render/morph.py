@@ -70,7 +70,7 @@ import math
 import os
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from fractions import Fraction
 from pathlib import Path
 
@@ -439,7 +439,8 @@ def simple_morph(source: str, target: str, frames: int = 60, fps="30", name: str
 @dataclass(frozen=True)
 class FrameRecipe:
     """What one frame shows: shape / texture source weights, the expression's AU weights (before
-    the gaze's lid weights), gaze (azimuth, elevation deg, distance mm) or None, pose (yaw, pitch,
+    the gaze's lid weights; ``aus``: the blend-shape weights posed, on the rigs' tokens with the
+    lids combined in, filled in by :func:`render_frames`), gaze (azimuth, elevation deg, distance mm) or None, pose (yaw, pitch,
     roll deg), view (azimuth, elevation deg, distance mm)."""
 
     frame: int
@@ -451,6 +452,7 @@ class FrameRecipe:
     gaze: tuple | None
     pose: tuple
     view: tuple
+    aus: dict = field(default_factory=dict)
 
 
 def recipes(spec: MorphSpec) -> list[FrameRecipe]:
@@ -653,6 +655,7 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
     renderer = None
     previous = None
     images = []
+    applied = []   # per frame: the blend-shape weights posed (rig tokens, gaze lids combined in)
     texture_keys = []
     for r, au in zip(frame_recipes, resolved):
         start = time.perf_counter()
@@ -670,6 +673,7 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
             lids = {k: v for k, v in solution.lid_weights.items() if k in tokens}
             if any(lids.values()):
                 weights = {k: float(v) for k, v in combine_lids(lids, weights).items() if k in tokens}
+        applied.append({k: float(v) for k, v in weights.items() if v})
         points = mixed_head(sources, r.shape, weights)
         eye_centres = ({s: mm.mix_arrays(r.shape, [src.eye_centres[s] for src in sources]) for s in "LR"}
                        if eye_varies else None)
@@ -722,6 +726,7 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
         images.append(image)
         if on_frame is not None:
             on_frame(r.frame)
+    frame_recipes = [replace(r, aus=dict(sorted(a.items()))) for r, a in zip(frame_recipes, applied)]
     return images, frame_recipes, seconds, renderer.variant, sources
 
 
@@ -772,7 +777,7 @@ def read_video_info(path: str | os.PathLike) -> dict:
 
 
 MANIFEST_COLUMNS = ("frame", "file", "time_s", "t", "shape", "texture", "shape_coefficients", "texture_coefficients",
-                    "expression", "gaze_azimuth", "gaze_elevation", "gaze_distance", "gaze_target", "yaw", "pitch",
+                    "expression", "aus", "gaze_azimuth", "gaze_elevation", "gaze_distance", "gaze_target", "yaw", "pitch",
                     "roll",
                     "view_azimuth", "view_elevation", "view_distance", "width", "height", "spp", "seed", "quality",
                     "variant", "clipped_high", "recipe_hash")
@@ -809,7 +814,8 @@ def manifest_text(spec: MorphSpec, frame_recipes: list[FrameRecipe], files: list
                          weights_json(r.texture),
                          _coefficients(sources, r.shape, "shape") if sources else "",
                          _coefficients(sources, r.texture, "texture") if sources else "",
-                         json.dumps({k: round(v, 6) for k, v in r.expression.items()}), *g, *r.pose, *r.view,
+                         json.dumps({k: round(v, 6) for k, v in r.expression.items()}),
+                         json.dumps({k: round(v, 6) for k, v in r.aus.items()}), *g, *r.pose, *r.view,
                          render.width, render.height, render.spp, render.seed, render.quality, variant,
                          clip if clip == "" else f"{clip:.6f}", recipe_hash])
     return buffer.getvalue()

@@ -77,6 +77,7 @@ def test_morph_writes_video_gif_frames_and_manifest(project, caplog):
     mid = rows[2]
     assert json.loads(mid["shape"]) == {"face_a": 0.5, "face_b": 0.5} == json.loads(mid["texture"])
     assert json.loads(mid["expression"]) == {"AU01": 1.0, "AU12": 0.5}   # the brows are at apex by t = 0.5
+    assert json.loads(mid["aus"])["AU12"] == 0.5 and "AU01" in json.loads(mid["aus"])
     assert float(mid["gaze_azimuth"]) == 7.5 and float(mid["yaw"]) == 5.0 and float(mid["view_azimuth"]) == 10.0
     frames = [np.asarray(Image.open(folder / r["file"])) for r in rows]
     assert all(f.shape == (32, 32, 3) for f in frames)
