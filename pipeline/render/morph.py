@@ -41,10 +41,12 @@ expression, the rig's own eye pose, upright head, frontal view. A gaze track nee
 is the affine mix of the sources' rigs (:func:`pipeline.model.morph.mix_arrays`) -- neutral
 vertices and AU offsets (posed: ``sum_j w_j evaluate_rig(rig_j, weights)``, the same by
 linearity), eye rotation centres and eye meshes by the shape weights, the albedo texture (linear
-values) by the texture weights. The face's identity itself lives in the model: the rig mix is
-exact where a rig is linear in its face (the neutral head's fit) and an approximation where the
-rig stage is not (AU deformation transfer, the eye fit); benchmarks/bench_morph.py measures the
-gap against a rig made from the midpoint face.
+values, clipped to [0, 1]) by the texture weights. The face's identity itself lives in the model
+(exact: :mod:`pipeline.model.morph`); the rig mix approximates the rig of the mixed face, because
+the rig stage is not linear in its face (the head fit, AU deformation transfer, the eye and lid
+fit): benchmarks/bench_morph.py --midpoint measures 0.08 mm RMS / 0.7 mm max on the neutral head
+and up to 0.14 mm RMS per AU (AU45) for the demo's two averages. Faces given by coefficients
+get a real rig each (:func:`make_coefficient_rigs`), as do continuum steps (:func:`continuum_faces`).
 
 **Rendering.** The stimulus stage (:func:`pipeline.usd.stimulus_layer.build_stimulus_stage`, the
 first source's rig) is built once, unsaved; per frame the head's points (posed, with the stage's
@@ -52,7 +54,8 @@ blend-shape weights set to 0), the eyes' translate / orient / mesh points, the f
 camera's transforms are authored as defaults in the session layer, and
 :meth:`pipeline.render.bridge.StageRenderer.update` moves the scene (no rebuild); the texture
 is set in the scene's parameters. Every frame uses the same seed (no noise flicker). Frames are
-kept in memory (w x h x 3 bytes each) and encoded at the end; all files land together
+kept in memory (15 bytes per pixel: the float32 render and its 8-bit encoding; 60 frames at 256^2
+~59 MB) and encoded at the end; all files land together
 (:class:`pipeline.atomic.Staging`) so a failure leaves the folder as it was.
 
 **Video.** MP4: H.264 (libx264, yuv420p, so width and height must be even) through the ffmpeg that
