@@ -38,6 +38,7 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     "demo": ("bench_demo", [], ["--women", "3", "--men", "3", "--no-rerun"]),
     "revcorr": ("bench_revcorr", [], ["--dims", "16", "--noise", "1", "--seeds", "2", "--renders", "2", "--size", "64"]),
     "regions": ("bench_regions", [], []),
+    "morph": ("bench_morph", [], ["--frames", "6", "--size", "32", "--spp", "2"]),
 }
 
 
