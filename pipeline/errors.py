@@ -52,3 +52,15 @@ class RenderError(InputError):
     """A stage or render request cannot be rendered: bad options (resolution, spp), no camera, an
     unsupported light type or material input, an unreadable texture or environment map, or no
     usable Mitsuba variant."""
+
+
+def read_text_file(path: str | os.PathLike, error: type[FaceStimError], what: str) -> str:
+    """The UTF-8 text of ``path``; a missing or unreadable file raises ``error`` naming the file and
+    ``what`` it should have been (e.g. ``"design file"``)."""
+    try:
+        with open(path, encoding="utf-8") as handle:
+            return handle.read()
+    except FileNotFoundError:
+        raise error(f"{what} not found", path) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"cannot read the {what}: {getattr(exc, 'strerror', None) or exc}", path) from None

@@ -36,7 +36,7 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, read_text_file
 
 
 class FixationFileError(InputError):
@@ -74,12 +74,7 @@ def _entry(i: int, time, kind: str, values, path: Path) -> tuple[float, str, tup
 def read_fixations(path: str | os.PathLike) -> FixationFile:
     """Read a fixation file (module docstring)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FixationFileError("fixation file not found", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FixationFileError(f"cannot read the fixation file ({exc})", path) from None
+    text = read_text_file(path, FixationFileError, "fixation file")
     suffix = path.suffix.lower()
     if suffix == ".toml":
         try:

@@ -69,7 +69,7 @@ from typing import Literal
 import numpy as np
 
 from pipeline.config import option
-from pipeline.errors import ExpressionError
+from pipeline.errors import ExpressionError, read_text_file
 
 log = logging.getLogger(__name__)
 
@@ -527,12 +527,7 @@ def presets_from_toml(text: str, path: str | Path | None = None,
 def load_presets(path: str | Path, scale: IntensityScale = DEFAULT_SCALE) -> dict[str, Preset]:
     """The presets of a TOML presets file (only the file's; :func:`all_presets` adds the built-ins)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ExpressionError("presets file not found", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ExpressionError(f"cannot read the presets file: {getattr(exc, 'strerror', None) or exc}", path) from None
+    text = read_text_file(path, ExpressionError, "presets file")
     return presets_from_toml(text, path, scale)
 
 

@@ -91,7 +91,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.errors import ExpressionError, InputError
+from pipeline.errors import ExpressionError, InputError, read_text_file
 from pipeline.model.facs import Preset, all_presets, parse_expression
 
 
@@ -636,12 +636,7 @@ def parse_design(text: str, path: str | Path | None = None, name: str | None = N
 def load_design(path: str | Path) -> Design:
     """Read and check a design file (:func:`parse_design`)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DesignError("design file not found", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DesignError(f"cannot read the design file: {getattr(exc, 'strerror', None) or exc}", path) from None
+    text = read_text_file(path, DesignError, "design file")
     return parse_design(text, path)
 
 

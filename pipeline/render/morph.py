@@ -79,7 +79,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import ExpressionError, InputError
+from pipeline.errors import ExpressionError, InputError, read_text_file
 from pipeline.model import morph as mm
 from pipeline.model.facs import all_presets, parse_expression, parse_fps
 
@@ -411,12 +411,7 @@ def parse_morph_data(data: dict, path: Path | None, name: str | None = None, bas
 def load_morph(path: str | os.PathLike) -> MorphSpec:
     """Read and check a morph file (:func:`parse_morph`)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise MorphSpecError("morph file not found", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MorphSpecError(f"cannot read the morph file: {getattr(exc, 'strerror', None) or exc}", path) from None
+    text = read_text_file(path, MorphSpecError, "morph file")
     return parse_morph(text, path)
 
 

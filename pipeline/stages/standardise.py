@@ -40,7 +40,7 @@ from pipeline.geometry.layout import ResampledFace
 from pipeline.model import regions as R
 from pipeline.model import synthesis
 from pipeline.model.pca import MorphableModel
-from pipeline.project import MODEL_LAYER, Project
+from pipeline.project import MODEL_LAYER
 from pipeline.provenance import Provenance, file_sha256
 from pipeline.records import Subject
 from pipeline.stages.face import _project, face_path, load_model
