@@ -1,5 +1,5 @@
 """Command line: ``facestim demo | cohort | build | scan | normalize | resample | pca | fit | face | rig | render |
-figures | expression``.
+figures | expression | serve``.
 
 Thin: parses, calls library functions, maps errors to exit codes (2: bad input or data, with one
 line naming the file and the problem). Stage options, their defaults and help come from each
@@ -497,6 +497,49 @@ def _add_expression_parser(sub) -> None:
 # ============================================================================ parser
 
 
+# ============================================================================ serve
+
+
+def cmd_serve(args) -> int:
+    """``facestim serve``: render requested stimuli over local HTTP (:mod:`pipeline.serve.server`)."""
+    from pipeline.serve.server import make_server, warm_up
+
+    server = make_server(args.project, args.host, args.port, allow_remote=args.allow_remote)
+    faces = server.engine.faces()
+    if not faces:
+        log.warning("%s has no faces/<name>/rig.usdc yet: every render request will fail until one is made "
+                    "(facestim rig --face NAME)", args.project)
+    if args.warm:
+        for face, seconds in warm_up(server.engine, faces).items():
+            log.info("warm scene of %s built in %.1f s", face, seconds)
+    print(f"facestim serve: {server.url}/ (explorer) and {server.url}/api/render; faces: {', '.join(faces) or 'none'}; "
+          "Ctrl-C stops", flush=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        print("facestim serve: stopped", file=sys.stderr)
+    finally:
+        server.server_close()
+    return 0
+
+
+def _add_serve_parser(sub) -> None:
+    from pipeline.serve.server import DEFAULT_HOST, DEFAULT_PORT
+
+    s = sub.add_parser("serve", help="render faces on request over local HTTP (experiments, the browser explorer)",
+                       description="Serve renders of the project's rigs: POST /api/render with a JSON request "
+                                   "(face, expression, gaze, view, quality, size, spp, seed) answers a PNG with "
+                                   "its latency in X-FaceStim-Latency-Ms; / is a browser explorer with sliders. "
+                                   "Loopback only unless --allow-remote.")
+    s.add_argument("--project", required=True, help="project directory (its faces/<name>/rig.usdc)")
+    s.add_argument("--host", default=DEFAULT_HOST, help=f"address to listen on (default {DEFAULT_HOST})")
+    s.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT}; 0 picks a free one)")
+    s.add_argument("--allow-remote", action="store_true",
+                   help="allow a non-loopback --host (anyone who reaches it can render on this machine)")
+    s.add_argument("--warm", action="store_true", help="build every face's 256x256 preview scene before serving")
+    s.set_defaults(func=cmd_serve)
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -629,6 +672,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_expression_parser(sub)
     _add_gaze_parser(sub)
+    _add_serve_parser(sub)
     return parser
 
 

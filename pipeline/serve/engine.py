@@ -1,0 +1,437 @@
+"""Render one requested stimulus fast: a warm Mitsuba scene per face, only updated between requests.
+
+The online-rendering core behind ``facestim serve`` (:mod:`pipeline.serve.server`), usable
+without HTTP (tests, benchmarks, an experiment that renders in its own process).
+
+A request (:class:`RenderRequest`, from JSON or query parameters by :func:`parse_request`) names
+
+* ``face``: a rig of the project, ``faces/<face>/rig.usdc``;
+* ``expression``: a spec in :mod:`pipeline.model.facs` syntax (``"happiness"``, ``"6C+12E"``,
+  ``"12_L:0.4"``; presets from the built-ins and the project's ``presets.toml`` when it exists)
+  or a mapping AU name -> weight (0-1); default ``neutral``;
+* ``gaze``: None (the rig's eyes as they are), ``"camera"`` (both eyes fixate the camera), angles
+  ``{azimuth, elevation, distance}`` (degrees, + toward the subject's left / up; distance mm from
+  the eyes' midpoint, default the camera distance) or ``{target: [x, y, z]}`` (mm, head frame) --
+  as a design's ``[gaze]`` level (:mod:`pipeline.render.design`);
+* ``view``: ``{azimuth, elevation, distance}``, the camera's orbit about the head centre (as a
+  design's ``[views]`` level; distance default 700 mm);
+* ``quality`` ``preview`` (default) or ``photoreal``; ``width`` x ``height`` (default 256 x
+  256, at most :data:`MAX_SIZE`); ``spp`` (default :data:`PREVIEW_SPP` for preview,
+  :data:`PHOTOREAL_SPP` for photoreal); ``seed`` (default 0).
+
+How an image is made: per face, the stimulus stage of a one-row design
+(:func:`pipeline.usd.stimulus_layer.build_stimulus_stage`: the rig referenced as in
+``facestim render``, the default camera and the ``studio`` lighting of
+:data:`pipeline.render.design.DEFAULT_LIGHTS`) is composed once and kept in memory (never
+written). A request authors its AU weights (with the gaze's lid weights combined in, as in a
+design), its eye orientations and its camera transform as defaults in that stage's *session*
+layer, and the face's :class:`~pipeline.render.bridge.StageRenderer` (built once per face, size and
+quality; :data:`MAX_SCENES` kept, least recently used dropped) updates vertex positions, eye
+transforms and the camera through ``mi.traverse`` before ``mi.render``. Renders are serialised
+(one lock: one Mitsuba scene renders at a time, so requests never compete for the cores), and an
+image depends only on its request: the same request gives the same pixels (the seed is the
+request's, the scene state is fully re-authored per request).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import ExpressionError, InputError
+from pipeline.project import Project
+
+log = logging.getLogger(__name__)
+
+#: Samples per pixel of a preview request without ``spp`` (benchmarks/bench_serve.py: 256² at 8 spp
+#: answers within the issue's targets on this 2-core machine).
+PREVIEW_SPP = 8
+#: Samples per pixel of a photoreal request without ``spp``.
+PHOTOREAL_SPP = 64
+DEFAULT_SIZE = 256
+#: Largest width / height a request may ask for (a typo of 25600 should not take the server down).
+MAX_SIZE = 4096
+MAX_SPP = 4096
+#: Scenes (face x size x quality) kept warm; the least recently used is dropped beyond this.
+MAX_SCENES = 4
+QUALITIES = ("preview", "photoreal")
+REQUEST_KEYS = ("face", "expression", "gaze", "view", "quality", "width", "height", "size", "spp", "seed", "format")
+FORMATS = ("png", "path")
+#: Time code the stage is read at (the rigs' neutral frame; every override is a default).
+TIME = 0.0
+
+
+class RequestError(InputError):
+    """A render request that cannot be rendered (one line naming the field and the value)."""
+
+    #: HTTP status the server answers with.
+    status = 400
+
+
+class UnknownFaceError(RequestError):
+    status = 404
+
+
+@dataclass(frozen=True)
+class RenderRequest:
+    """One image to render (module docstring); build with :func:`parse_request`.
+
+    gaze : None, "camera", or a tuple of (key, value) pairs of a design gaze level;
+    view : (azimuth_deg, elevation_deg, distance_mm or None)."""
+
+    face: str
+    expression: str | tuple = "neutral"
+    gaze: object = None
+    view: tuple[float, float, float | None] = (0.0, 0.0, None)
+    quality: str = "preview"
+    width: int = DEFAULT_SIZE
+    height: int = DEFAULT_SIZE
+    spp: int = PREVIEW_SPP
+    seed: int = 0
+    format: str = "png"
+
+    def recipe(self) -> dict:
+        """The request as plain JSON data (echoed in responses; the key of a saved image)."""
+        out = asdict(self)
+        out["expression"] = self.expression if isinstance(self.expression, str) else dict(self.expression)
+        out["gaze"] = self.gaze if self.gaze is None or isinstance(self.gaze, str) else dict(self.gaze)
+        out["view"] = dict(zip(("azimuth", "elevation", "distance"), self.view))
+        del out["format"]
+        return out
+
+    def digest(self) -> str:
+        return hashlib.sha256(json.dumps(self.recipe(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _number(value, where: str, *, integer: bool = False, low: float | None = None, high: float | None = None,
+            positive: bool = False):
+    raw = value
+    if isinstance(value, str):  # query parameters arrive as text
+        try:
+            value = int(value) if integer else float(value)
+        except ValueError:
+            raise RequestError(f"{where} {value!r} is not {'an integer' if integer else 'a number'}") from None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not float(value).is_integer()):
+        raise RequestError(f"{where} {value!r} is not {'an integer' if integer else 'a number'}")
+    if not math.isfinite(value):
+        raise RequestError(f"{where} {raw!r} is not a finite number")
+    if positive and value <= 0:
+        raise RequestError(f"{where} must be > 0, got {raw!r}")
+    if low is not None and value < low or high is not None and value > high:
+        raise RequestError(f"{where} must be in [{low:g}, {high:g}], got {raw!r}")
+    return int(value) if integer else float(value)
+
+
+def _table(value, where: str, keys: tuple[str, ...]) -> dict:
+    if not isinstance(value, Mapping):
+        raise RequestError(f"{where} must be an object with {', '.join(keys)}, got {value!r}")
+    unknown = sorted(set(value) - set(keys))
+    if unknown:
+        raise RequestError(f"{where}: unknown key {unknown[0]!r} (keys: {', '.join(keys)})")
+    return dict(value)
+
+
+def _gaze(value):
+    if value is None or value == "none":
+        return None
+    if value == "camera":
+        return "camera"
+    g = _table(value, "gaze", ("azimuth", "elevation", "distance", "target"))
+    if "target" in g:
+        if set(g) - {"target"}:
+            raise RequestError("gaze: give either target or azimuth/elevation/distance, not both")
+        target = g["target"]
+        if not isinstance(target, (list, tuple)) or len(target) != 3:
+            raise RequestError(f"gaze.target must be [x, y, z] (mm, head frame), got {target!r}")
+        return (("target", tuple(_number(v, "gaze.target") for v in target)),)
+    out = [("azimuth", _number(g.get("azimuth", 0.0), "gaze.azimuth", low=-90, high=90)),
+           ("elevation", _number(g.get("elevation", 0.0), "gaze.elevation", low=-90, high=90))]
+    if g.get("distance") is not None:
+        out.append(("distance", _number(g["distance"], "gaze.distance", positive=True)))
+    return tuple(out)
+
+
+def _view(value) -> tuple:
+    v = _table(value or {}, "view", ("azimuth", "elevation", "distance"))
+    distance = v.get("distance")
+    return (_number(v.get("azimuth", 0.0), "view.azimuth", low=-360, high=360),
+            _number(v.get("elevation", 0.0), "view.elevation", low=-89, high=89),
+            None if distance is None else _number(distance, "view.distance", positive=True))
+
+
+def _expression(value):
+    if value is None:
+        return "neutral"
+    if isinstance(value, str):
+        if not value.strip():
+            raise RequestError("expression is empty (give a preset such as happiness or AU codes such as 6C+12E)")
+        return value.strip()
+    if isinstance(value, Mapping):
+        return tuple(sorted((str(k), _number(w, f"expression.{k}", low=0, high=1)) for k, w in value.items()))
+    raise RequestError(f"expression must be a spec string or an object AU -> weight, got {value!r}")
+
+
+def parse_request(data: Mapping) -> RenderRequest:
+    """A :class:`RenderRequest` from JSON data (module docstring); RequestError (one line naming
+    the field) for a missing face, an unknown key, a bad number. Whether the face, the preset
+    and the AUs exist is checked when rendering (it needs the project)."""
+    if not isinstance(data, Mapping):
+        raise RequestError(f"a render request must be a JSON object, got {type(data).__name__}")
+    unknown = sorted(set(data) - set(REQUEST_KEYS))
+    if unknown:
+        raise RequestError(f"unknown request key {unknown[0]!r} (keys: {', '.join(REQUEST_KEYS)})")
+    face = data.get("face")
+    if not isinstance(face, str) or not face:
+        raise RequestError("the request names no face (\"face\": a name in faces/<name>/rig.usdc)")
+    quality = data.get("quality", "preview")
+    if quality not in QUALITIES:
+        raise RequestError(f"quality {quality!r} is not one of {', '.join(QUALITIES)}")
+    size = data.get("size")
+    if isinstance(size, (list, tuple)) and len(size) == 2:
+        width, height = size
+    elif size is not None:
+        width = height = size
+    else:
+        width, height = DEFAULT_SIZE, DEFAULT_SIZE
+    width = _number(data.get("width", width), "width", integer=True, low=1, high=MAX_SIZE)
+    height = _number(data.get("height", height), "height", integer=True, low=1, high=MAX_SIZE)
+    spp_default = PREVIEW_SPP if quality == "preview" else PHOTOREAL_SPP
+    spp = _number(data.get("spp", spp_default), "spp", integer=True, low=1, high=MAX_SPP)
+    seed = _number(data.get("seed", 0), "seed", integer=True, low=0, high=2**32 - 1)
+    fmt = data.get("format", "png")
+    if fmt not in FORMATS:
+        raise RequestError(f"format {fmt!r} is not one of {', '.join(FORMATS)}")
+    return RenderRequest(face, _expression(data.get("expression")), _gaze(data.get("gaze")), _view(data.get("view")),
+                         quality, width, height, spp, seed, fmt)
+
+
+@dataclass
+class Result:
+    """A rendered request: ``image`` (h, w, 3) float32 linear Rec.709, ``png`` its 8-bit sRGB PNG
+    bytes (exposure 0, clipped), ``seconds`` {compose, render, encode, total}, ``scene``
+    ``"built"`` (this request built the face's scene) or ``"warm"``, ``info`` (the AU weights on
+    the rig's tokens, the eyes' angles, the Mitsuba variant)."""
+
+    request: RenderRequest
+    image: np.ndarray
+    png: bytes
+    seconds: dict
+    scene: str
+    info: dict = field(default_factory=dict)
+
+
+@dataclass(eq=False)
+class _Face:
+    """What a face keeps between requests: its one-row design, rigs record and composed stage."""
+
+    name: str
+    design: object
+    rigs: object
+    stage: object
+    stamp: tuple
+
+
+class Engine:
+    """Render requests against a project's rigs, keeping scenes warm (module docstring).
+
+    project : the project folder; variant : Mitsuba variant (None: :func:`choose_variant`);
+    max_scenes : scenes kept warm."""
+
+    def __init__(self, project: Project | str, variant: str | None = None, max_scenes: int = MAX_SCENES):
+        self.project = project if isinstance(project, Project) else Project(project)
+        self.variant = variant
+        self.max_scenes = max_scenes
+        self.lock = threading.Lock()
+        self._faces: dict[str, _Face] = {}
+        self._scenes: OrderedDict = OrderedDict()
+
+    # ------------------------------------------------------------------ catalogue
+
+    def faces(self) -> list[str]:
+        """Names of the project's faces that have a rig, sorted."""
+        folder = self.project.faces_dir
+        if not folder.is_dir():
+            return []
+        return sorted(d.name for d in folder.iterdir() if (d / "rig.usdc").is_file())
+
+    def presets(self) -> dict:
+        """name -> Preset: the built-ins and the project's presets.toml (if present)."""
+        from pipeline.model.facs import all_presets
+
+        path = self.presets_path
+        try:
+            return all_presets(path if path.is_file() else None)
+        except ExpressionError as exc:
+            raise RequestError(exc.problem, exc.path) from None
+
+    @property
+    def presets_path(self) -> Path:
+        return self.project.root / "presets.toml"
+
+    def face_info(self, name: str) -> dict:
+        """The face's AU tokens, whether it has eyes, its head centre and eye centres (mm)."""
+        face = self._face(name)
+        rigs = face.rigs
+        return {"face": name, "tokens": list(rigs.tokens), "eyes": bool(rigs.eyes),
+                "centre": [round(float(v), 3) for v in rigs.centre],
+                "eye_centres": {s: [round(float(v), 3) for v in c] for s, c in
+                                (rigs.eye_centres or {}).get(name, {}).items()}}
+
+    # ------------------------------------------------------------------ faces and scenes
+
+    def _face(self, name: str) -> _Face:
+        """The face's composed stage (composed on first use; again when rig.usdc changed)."""
+        from pipeline.project import check_name
+        from pipeline.render.design import DEFAULT_LIGHTS, Camera, Design, Expression, Gaze, Lighting, Pose, View
+        from pipeline.usd import stimulus_layer as sl
+
+        try:
+            check_name(name, "face")
+        except InputError as exc:
+            raise RequestError(exc.problem) from None
+        path = self.project.rig_layer(name)
+        if not path.is_file():
+            known = ", ".join(self.faces()) or "none"
+            raise UnknownFaceError(f"unknown face {name!r}: no faces/{name}/rig.usdc in {self.project.root} "
+                                   f"(faces: {known})")
+        stamp = (path.stat().st_mtime_ns, path.stat().st_size)
+        cached = self._faces.get(name)
+        if cached is not None and cached.stamp == stamp:
+            return cached
+        rigs = sl.inspect_rigs({name: path})
+        design = Design("serve", None, (name,), {"neutral": Expression("neutral", "neutral", ())},
+                        {"none": Gaze("none")}, {"upright": Pose("upright")}, {"frontal": View("frontal")},
+                        {"studio": Lighting("studio", DEFAULT_LIGHTS)}, Camera())
+        stage = sl.build_stimulus_stage(design, rigs, self.project.stimulus_layer("serve"))
+        face = _Face(name, design, rigs, stage, stamp)
+        self._faces[name] = face
+        for key in [k for k in self._scenes if k[0] == name]:  # the rig changed: its scenes are stale
+            del self._scenes[key]
+        return face
+
+    def _author(self, face: _Face, request: RenderRequest) -> dict:
+        """Author the request into the face stage's session layer (cleared first); returns info."""
+        from pxr import Gf, Sdf, Usd, Vt
+
+        from pipeline.model.facs import resolve
+        from pipeline.model.gaze import combine_lids
+        from pipeline.render.design import Gaze, View
+        from pipeline.usd import stimulus_layer as sl
+
+        rigs, design, stage = face.rigs, face.design, face.stage
+        info: dict = {}
+        spec = request.expression if isinstance(request.expression, str) else dict(request.expression)
+        try:
+            weights = resolve(spec, rigs.tokens, presets=self.presets())
+        except ExpressionError as exc:
+            raise RequestError(f"expression {_short(spec)}: {exc.problem}") from None
+        camera = sl.camera_matrix(design, View("request", *request.view), rigs)
+        inside = [light.name for lights in design.lighting.values() for light in lights.lights
+                  if light.type == "SphereLight"
+                  and np.linalg.norm(camera[3, :3] - np.asarray(light.position)) <= light.radius]
+        if inside:  # the default studio fill sits on the 700 mm orbit near azimuth 35-40 degrees
+            info["warning"] = (f"the camera is inside the {inside[0]!r} sphere light: the image is black; "
+                               "change the view azimuth or distance")
+        session = stage.GetSessionLayer()
+        session.Clear()
+        eyes = {}
+        if request.gaze is not None:
+            if not rigs.eyes:
+                raise RequestError(f"face {face.name!r} has no eyes (its rig has no /Rig/Eyes): send no gaze, or "
+                                   f"rebuild the rig with eyes (facestim rig --face {face.name})")
+            if request.gaze == "camera":
+                level = Gaze("request", target=tuple(float(v) for v in camera[3, :3]))
+            else:
+                level = Gaze("request", **dict(request.gaze))
+            try:
+                solution = sl.gaze_of(design, level, rigs, face.name)
+            except InputError as exc:
+                raise RequestError(exc.problem.replace("gaze.request: ", "gaze: ")) from None
+            lids = {k: v for k, v in solution.lid_weights.items() if k in rigs.tokens}
+            if any(lids.values()):
+                weights = {k: float(v) for k, v in combine_lids(lids, weights).items() if k in rigs.tokens}
+            for side in "LR":
+                q = solution.rotations[side]
+                eyes[side] = q
+                info[f"eye_{side}"] = {"azimuth_deg": round(float(q.azimuth_deg), 4),
+                                       "elevation_deg": round(float(q.elevation_deg), 4),
+                                       "clamped": bool(q.clamped)}
+            info["vergence_deg"] = round(float(solution.vergence_deg), 4)
+            info["gaze_target"] = [round(float(v), 3) for v in solution.target]
+        info["aus"] = {t: round(float(w), 6) for t, w in weights.items() if w}
+        vector = np.array([weights.get(t, 0.0) for t in rigs.tokens], np.float32)
+        with Usd.EditContext(stage, session):
+            stage.GetPrimAtPath(sl.ANIMATION).GetAttribute("blendShapeWeights").Set(Vt.FloatArray(vector.tolist()))
+            for side, rotation in eyes.items():
+                w, x, y, z = (float(v) for v in rotation.quaternion)
+                eye = stage.GetPrimAtPath(sl.EYES.AppendChild(f"Eye_{side}"))
+                eye.GetAttribute("xformOp:orient").Set(Gf.Quatf(w, x, y, z))
+            cam = stage.GetPrimAtPath(sl.CAMERA)
+            cam.GetAttribute("xformOp:transform").Set(Gf.Matrix4d(*(float(v) for v in camera.ravel())))
+            cam.GetAttribute("horizontalAperture").Set(
+                float(design.camera.vertical_aperture * request.width / request.height))
+        del Sdf
+        return info
+
+    def _renderer(self, face: _Face, request: RenderRequest):
+        """The warm StageRenderer of (face, size, quality), updated to the authored stage; and
+        whether it was built now."""
+        from pxr import Usd
+
+        from pipeline.render.bridge import RenderOptions, StageRenderer
+
+        key = (face.name, face.stamp, request.width, request.height, request.quality)
+        renderer = self._scenes.get(key)
+        if renderer is not None:
+            self._scenes.move_to_end(key)
+            renderer.update(face.stage, Usd.TimeCode(TIME))
+            return renderer, "warm"
+        options = RenderOptions(width=request.width, height=request.height, spp=request.spp, seed=request.seed,
+                                quality=request.quality, variant=self.variant)
+        renderer = StageRenderer(face.stage, options, Usd.TimeCode(TIME))
+        self._scenes[key] = renderer
+        while len(self._scenes) > self.max_scenes:
+            dropped, _ = self._scenes.popitem(last=False)
+            log.info("dropped the warm scene of %s %dx%d %s", dropped[0], dropped[2], dropped[3], dropped[4])
+        return renderer, "built"
+
+    # ------------------------------------------------------------------ rendering
+
+    def render(self, request: RenderRequest | Mapping) -> Result:
+        """Render one request (serialised: one at a time); RequestError for an unknown face,
+        preset or AU, a gaze the eyes cannot make, a face without eyes asked for a gaze."""
+        from pipeline.render.colour import encode_png, expose
+
+        if not isinstance(request, RenderRequest):
+            request = parse_request(request)
+        with self.lock:
+            start = time.perf_counter()
+            face = self._face(request.face)
+            info = self._author(face, request)
+            renderer, scene = self._renderer(face, request)
+            composed = time.perf_counter()
+            image = renderer.render(seed=request.seed, spp=request.spp)
+            rendered = time.perf_counter()
+        exposed = expose(image)
+        png = encode_png(exposed.image)
+        done = time.perf_counter()
+        info["mitsuba_variant"] = renderer.variant
+        info["clipped_share"] = round(exposed.clipped_high, 6)
+        seconds = {"compose": composed - start, "render": rendered - composed, "encode": done - rendered,
+                   "total": done - start}
+        return Result(request, image, png, seconds, scene, info)
+
+
+def _short(spec) -> str:
+    text = spec if isinstance(spec, str) else json.dumps(spec)
+    return repr(text if len(text) <= 60 else text[:57] + "...")
