@@ -280,12 +280,35 @@ class Engine:
 
     def face_info(self, name: str) -> dict:
         """The face's AU tokens, whether it has eyes, its head centre and eye centres (mm)."""
+        from pipeline.model.facs import describe
+
         face = self._face(name)
         rigs = face.rigs
-        return {"face": name, "tokens": list(rigs.tokens), "eyes": bool(rigs.eyes),
+        labels = {}
+        for token in rigs.tokens:
+            try:
+                labels[token] = describe(token)
+            except ExpressionError:
+                labels[token] = token
+        return {"face": name, "tokens": list(rigs.tokens), "labels": labels, "eyes": bool(rigs.eyes),
                 "centre": [round(float(v), 3) for v in rigs.centre],
                 "eye_centres": {s: [round(float(v), 3) for v in c] for s, c in
                                 (rigs.eye_centres or {}).get(name, {}).items()}}
+
+    def resolve(self, name: str, expression) -> dict:
+        """An expression (spec or mapping) on a face: ``weights`` on its rig tokens (what a
+        render uses) and ``sides`` (every sided AU as ``_L`` / ``_R``, the explorer's sliders)."""
+        from pipeline.model.facs import resolve, split_sides
+
+        face = self._face(name)
+        spec = _expression(expression)
+        spec = spec if isinstance(spec, str) else dict(spec)
+        presets = self.presets()
+        try:
+            return {"weights": resolve(spec, face.rigs.tokens, presets=presets),
+                    "sides": split_sides(spec, presets)}
+        except ExpressionError as exc:
+            raise RequestError(f"expression {_short(spec)}: {exc.problem}") from None
 
     # ------------------------------------------------------------------ faces and scenes
 

@@ -14,6 +14,7 @@ Endpoints (JSON bodies and answers are UTF-8; every error is ``{"error": "<one l
     GET  /api/health            {"ok": true, "faces": [...], "version": ...}
     GET  /api/faces             {"faces": [...]}
     GET  /api/faces/<name>      {"face", "tokens", "eyes", "centre", "eye_centres"}
+    GET  /api/resolve?face=&expression=   {"weights": on the rig's tokens, "sides": L/R split}
     GET  /api/presets           {"presets": {name: {"spec", "description", "source"}}}
     POST /api/render            a render request as JSON (pipeline.serve.engine module docstring)
     GET  /api/render?...        the same as query parameters: face, expression, quality, size,
@@ -39,7 +40,6 @@ import socket
 import threading
 import time
 import warnings
-from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import parse_qs, unquote, urlsplit
@@ -161,6 +161,11 @@ class Handler(BaseHTTPRequestHandler):
                 return self._json(200, {"faces": self.server.engine.faces()})
             if method == "GET" and path.startswith("/api/faces/"):
                 return self._json(200, self.server.engine.face_info(path[len("/api/faces/"):]))
+            if method == "GET" and path == "/api/resolve":
+                params = {k: v[-1] for k, v in parse_qs(url.query).items()}
+                if set(params) != {"face", "expression"}:
+                    raise RequestError("/api/resolve takes face and expression")
+                return self._json(200, self.server.engine.resolve(params["face"], params["expression"]))
             if method == "GET" and path == "/api/presets":
                 presets = self.server.engine.presets()
                 return self._json(200, {"presets": {n: {"spec": p.spec, "description": p.description,

@@ -20,48 +20,12 @@ from PIL import Image
 import pipeline.usd  # noqa: F401  (registers the schema plugin first)
 from pipeline.serve.client import FaceStimClient, ServeRequestError
 from pipeline.serve.engine import Engine, RequestError, parse_request
-from pipeline.serve.server import ServeError, make_server, query_request, start_in_thread
-from tests.stimulus_rigs import add_eyes, make_rigs
+from pipeline.serve.server import ServeError, make_server, query_request
 
 REPO = Path(__file__).resolve().parents[2]
 TINY = {"size": 32, "spp": 2}
 
 
-@pytest.fixture(scope="module")
-def project(anny, tmp_path_factory):
-    root = make_rigs(tmp_path_factory.mktemp("serve")).root
-    rig = root / "faces" / "face_a" / "rig.usdc"
-    add_eyes(rig)
-    _add_pupils(rig)
-    return root
-
-
-def _add_pupils(rig: Path) -> None:
-    """A dark ball on each test eye's optical axis, 130 mm out, so a turned eye shows in the image (the test
-    rigs' eyes are plain spheres)."""
-    from pxr import Gf, Usd, UsdGeom
-
-    stage = Usd.Stage.Open(str(rig))
-    for side in "LR":
-        pupil = UsdGeom.Sphere.Define(stage, f"/Rig/Eyes/Eye_{side}/Pupil")
-        pupil.CreateRadiusAttr(10.0)
-        pupil.AddTranslateOp().Set(Gf.Vec3d(0, 0, 130))  # in front of the face (the eyes are inside it)
-        pupil.CreateDisplayColorAttr([Gf.Vec3f(0.02, 0.02, 0.02)])
-    stage.GetRootLayer().Save()
-
-
-@pytest.fixture(scope="module")
-def server(project):
-    server = make_server(project, "127.0.0.1", 0)
-    start_in_thread(server)
-    yield server
-    server.shutdown()
-    server.server_close()
-
-
-@pytest.fixture(scope="module")
-def client(server):
-    return FaceStimClient(server.url, timeout=300)
 
 
 def _post(url: str, body) -> tuple[int, dict, bytes]:
