@@ -15,6 +15,11 @@ A request (:class:`RenderRequest`, from JSON or query parameters by :func:`parse
   as a design's ``[gaze]`` level (:mod:`pipeline.render.design`);
 * ``view``: ``{azimuth, elevation, distance}``, the camera's orbit about the head centre (as a
   design's ``[views]`` level; distance default 700 mm);
+* ``blend``: an identity mix, ``{other_face: weight}`` (weights in [-1, 2]): the head's neutral
+  shape and the eyes' rotation centres become ``face + sum_i w_i (other_i - face)`` vertex by
+  vertex (every rig of a project has the generic head's topology); the AU blend shapes and the
+  albedo texture stay ``face``'s (a live approximation: a real new identity needs its own rig,
+  ``facestim face`` + ``facestim rig``, ~15 s with eyes);
 * ``quality`` ``preview`` (default) or ``photoreal``; ``width`` x ``height`` (default 256 x
   256, at most :data:`MAX_SIZE`); ``spp`` (default :data:`PREVIEW_SPP` for preview,
   :data:`PHOTOREAL_SPP` for photoreal); ``seed`` (default 0).
@@ -43,7 +48,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -65,7 +70,7 @@ MAX_SPP = 4096
 #: Scenes (face x size x quality) kept warm; the least recently used is dropped beyond this.
 MAX_SCENES = 4
 QUALITIES = ("preview", "photoreal")
-REQUEST_KEYS = ("face", "expression", "gaze", "view", "quality", "width", "height", "size", "spp", "seed", "format")
+REQUEST_KEYS = ("face", "expression", "gaze", "view", "blend", "quality", "width", "height", "size", "spp", "seed", "format")
 FORMATS = ("png", "path")
 #: Time code the stage is read at (the rigs' neutral frame; every override is a default).
 TIME = 0.0
@@ -99,6 +104,7 @@ class RenderRequest:
     spp: int = PREVIEW_SPP
     seed: int = 0
     format: str = "png"
+    blend: tuple = ()
 
     def recipe(self) -> dict:
         """The request as plain JSON data (echoed in responses; the key of a saved image)."""
@@ -106,6 +112,9 @@ class RenderRequest:
         out["expression"] = self.expression if isinstance(self.expression, str) else dict(self.expression)
         out["gaze"] = self.gaze if self.gaze is None or isinstance(self.gaze, str) else dict(self.gaze)
         out["view"] = dict(zip(("azimuth", "elevation", "distance"), self.view))
+        out["blend"] = dict(self.blend)
+        if not self.blend:
+            del out["blend"]
         del out["format"]
         return out
 
@@ -181,6 +190,25 @@ def _expression(value):
     raise RequestError(f"expression must be a spec string or an object AU -> weight, got {value!r}")
 
 
+#: Range of an identity-mix weight (beyond [0, 1]: away from the other face, or past it).
+BLEND_RANGE = (-1.0, 2.0)
+
+
+def _blend(value, face: str) -> tuple:
+    if value is None:
+        return ()
+    if not isinstance(value, Mapping):
+        raise RequestError(f"blend must be an object other_face -> weight, got {value!r}")
+    out = []
+    for other, weight in value.items():
+        if other == face:
+            raise RequestError(f"blend names the request's own face {face!r}")
+        w = _number(weight, f"blend.{other}", low=BLEND_RANGE[0], high=BLEND_RANGE[1])
+        if w:
+            out.append((str(other), w))
+    return tuple(sorted(out))
+
+
 def parse_request(data: Mapping) -> RenderRequest:
     """A :class:`RenderRequest` from JSON data (module docstring); RequestError (one line naming
     the field) for a missing face, an unknown key, a bad number. Whether the face, the preset
@@ -212,7 +240,7 @@ def parse_request(data: Mapping) -> RenderRequest:
     if fmt not in FORMATS:
         raise RequestError(f"format {fmt!r} is not one of {', '.join(FORMATS)}")
     return RenderRequest(face, _expression(data.get("expression")), _gaze(data.get("gaze")), _view(data.get("view")),
-                         quality, width, height, spp, seed, fmt)
+                         quality, width, height, spp, seed, fmt, _blend(data.get("blend"), face))
 
 
 @dataclass
@@ -253,6 +281,7 @@ class Engine:
         self.max_scenes = max_scenes
         self.lock = threading.Lock()
         self._faces: dict[str, _Face] = {}
+        self._shapes: dict[str, tuple] = {}
         self._scenes: OrderedDict = OrderedDict()
 
     # ------------------------------------------------------------------ catalogue
@@ -342,6 +371,39 @@ class Engine:
             del self._scenes[key]
         return face
 
+    def _shape(self, name: str) -> tuple:
+        """(points (n, 3) float64 mm, eye centres {'L', 'R'} or None) of a face's neutral rig head."""
+        from pxr import Usd, UsdGeom
+
+        from pipeline.usd import stimulus_layer as sl
+
+        face = self._face(name)
+        cached = self._shapes.get(name)
+        if cached is not None and cached[0] == face.stamp:
+            return cached[1:]
+        stage = face.stage
+        head = UsdGeom.Mesh(stage.GetPrimAtPath(sl.HEAD))
+        points = np.asarray(head.GetPointsAttr().Get(Usd.TimeCode.EarliestTime()), np.float64)
+        centres = (face.rigs.eye_centres or {}).get(name)
+        self._shapes[name] = (face.stamp, points, centres)
+        return points, centres
+
+    def _mix(self, face: _Face, blend: tuple):
+        """The mixed neutral head points and eye centres (module docstring, ``blend``)."""
+        base, base_centres = self._shape(face.name)
+        points = base.copy()
+        centres = None if base_centres is None else {k: np.array(v, np.float64) for k, v in base_centres.items()}
+        for other, weight in blend:
+            other_points, other_centres = self._shape(other)
+            if other_points.shape != base.shape:
+                raise RequestError(f"blend: face {other!r} has {len(other_points)} head vertices, {face.name!r} "
+                                   f"{len(base)} (a mix needs rigs of one generic head)")
+            points += weight * (other_points - base)
+            if centres is not None and other_centres is not None:
+                for side in centres:
+                    centres[side] += weight * (np.asarray(other_centres[side], np.float64) - base_centres[side])
+        return points, centres
+
     def _author(self, face: _Face, request: RenderRequest) -> dict:
         """Author the request into the face stage's session layer (cleared first); returns info."""
         from pxr import Gf, Sdf, Usd, Vt
@@ -353,6 +415,11 @@ class Engine:
 
         rigs, design, stage = face.rigs, face.design, face.stage
         info: dict = {}
+        mixed = None
+        if request.blend:
+            mixed = self._mix(face, request.blend)
+            if mixed[1] is not None:
+                rigs = replace(rigs, eye_centres={face.name: mixed[1]})
         spec = request.expression if isinstance(request.expression, str) else dict(request.expression)
         try:
             weights = resolve(spec, rigs.tokens, presets=self.presets())
@@ -394,6 +461,12 @@ class Engine:
         info["aus"] = {t: round(float(w), 6) for t, w in weights.items() if w}
         vector = np.array([weights.get(t, 0.0) for t in rigs.tokens], np.float32)
         with Usd.EditContext(stage, session):
+            if mixed is not None:
+                stage.GetPrimAtPath(sl.HEAD).GetAttribute("points").Set(Vt.Vec3fArray.FromNumpy(
+                    mixed[0].astype(np.float32)))
+                for side, centre in (mixed[1] or {}).items():
+                    stage.GetPrimAtPath(sl.EYES.AppendChild(f"Eye_{side}")).GetAttribute("xformOp:translate").Set(
+                        Gf.Vec3d(*(float(v) for v in centre)))
             stage.GetPrimAtPath(sl.ANIMATION).GetAttribute("blendShapeWeights").Set(Vt.FloatArray(vector.tolist()))
             for side, rotation in eyes.items():
                 w, x, y, z = (float(v) for v in rotation.quaternion)

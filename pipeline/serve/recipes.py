@@ -48,6 +48,9 @@ def design_toml(engine: Engine, name: str, request) -> str:
     from pipeline.render.design import View
     from pipeline.usd import stimulus_layer as sl
 
+    if request.blend:
+        raise RequestError("a design row names a face with a rig, and an identity mix has none: make the mix a "
+                           "face (facestim face) and rig it (facestim rig), or save the expression as a preset")
     weights = expression_weights(engine, request)
     spec = preset_from_weights("saved", weights).spec if weights else "neutral"
     lines = [f"# saved by facestim serve from the explorer: {json.dumps(request.recipe())}",

@@ -20,7 +20,8 @@ Endpoints (JSON bodies and answers are UTF-8; every error is ``{"error": "<one l
     GET  /api/render?...        the same as query parameters: face, expression, quality, size,
                                 width, height, spp, seed, format; gaze=camera|none or
                                 gaze_azimuth, gaze_elevation, gaze_distance, or gaze_target=x,y,z;
-                                view_azimuth, view_elevation, view_distance
+                                view_azimuth, view_elevation, view_distance;
+                                blend=face:weight,face:weight
     POST /api/save              save a recipe: {"kind": "preset" | "design", "name", "recipe"}
 
 ``/api/render`` answers ``image/png`` (8-bit sRGB) by default, or with ``format = "path"`` JSON
@@ -89,6 +90,13 @@ def query_request(query: str) -> dict:
         out["gaze"] = value
     elif gaze:
         out["gaze"] = gaze
+    if "blend" in params:
+        out["blend"] = {}
+        for part in filter(None, params.pop("blend").split(",")):
+            name, colon, weight = part.partition(":")
+            if not colon:
+                raise RequestError(f"blend {part!r} must be face:weight")
+            out["blend"][name] = weight
     view = {k[5:]: params.pop(k) for k in list(params) if k in ("view_azimuth", "view_elevation", "view_distance")}
     if view:
         out["view"] = view

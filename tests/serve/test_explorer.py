@@ -112,3 +112,10 @@ def test_sliders_change_the_image_and_the_recipe_round_trips(page, project):
     _change(page, lambda: page.click("#preset-neutral"))
     _change(page, lambda: page.click("#preset-browsed"))
     assert _pixels(page) == shown  # the saved preset renders the same image
+
+    _change(page, lambda: page.fill("#blend-face_b", "1"))
+    assert json.loads(page.evaluate("JSON.stringify(recipe())"))["blend"] == {"face_b": 1}
+    assert _pixels(page) != shown
+    page.click("#save-design")  # a mix has no rig: refused with the reason, nothing saved
+    page.wait_for_function("document.getElementById('error').textContent.includes('identity mix')")
+    assert not page.errors

@@ -105,6 +105,27 @@ def test_bad_requests_get_one_line_json_errors_and_the_server_stays_up(server, c
     assert _decode(client.render("face_a", **TINY)).shape == (32, 32, 3)
 
 
+def test_identity_mix_moves_the_head_toward_the_other_face(project, tmp_path):
+    from pxr import Usd, UsdGeom
+
+    engine = Engine(project)
+    plain = engine.render({"face": "face_a", **TINY})
+    mixed = engine.render({"face": "face_a", "blend": {"face_b": 1.0}, **TINY})
+    stage = engine._faces["face_a"].stage
+    head = UsdGeom.Mesh(stage.GetPrimAtPath("/Stimulus/Face/Head"))
+    points = np.asarray(head.GetPointsAttr().Get(Usd.TimeCode(0)))
+    rig_b = Usd.Stage.Open(str(project / "faces/face_b/rig.usdc"))
+    other = np.asarray(UsdGeom.Mesh(rig_b.GetPrimAtPath("/Rig/Head")).GetPointsAttr().Get(Usd.TimeCode.EarliestTime()))
+    assert np.abs(points - other).max() < 1e-3 and not np.array_equal(plain.image, mixed.image)
+    back = engine.render({"face": "face_a", **TINY})
+    assert np.array_equal(back.image, plain.image)  # nothing of the mix is left behind
+    with pytest.raises(RequestError, match=r"unknown face 'nobody'"):
+        engine.render({"face": "face_a", "blend": {"nobody": 0.5}, **TINY})
+    with pytest.raises(RequestError, match=r"blend.face_b must be in \[-1, 2\], got 3"):
+        parse_request({"face": "face_a", "blend": {"face_b": 3}})
+    assert query_request("face=a&blend=b:0.5")["blend"] == {"b": "0.5"}
+
+
 def test_client_raises_the_servers_message(client):
     with pytest.raises(ServeRequestError, match="unknown face 'nobody'") as caught:
         client.render("nobody", **TINY)

@@ -89,6 +89,11 @@ function recipe() {
             distance: +$("view-distance").value },
     quality: $("quality").value, size: +$("size").value, spp: +$("spp").value, seed: +$("seed").value,
   };
+  const blend = {};
+  for (const input of document.querySelectorAll("#blend input")) {
+    if (+input.value !== 0) blend[input.dataset.face] = +input.value;
+  }
+  if (Object.keys(blend).length) body.blend = blend;
   if (mode === "camera") body.gaze = "camera";
   if (mode === "angles") body.gaze = { azimuth: +$("gaze-azimuth").value, elevation: +$("gaze-elevation").value };
   return body;
@@ -152,7 +157,22 @@ async function setPreset(name) {
   }
 }
 
+function buildBlend() {
+  const box = $("blend");
+  box.textContent = "";
+  for (const other of state.faces.filter((f) => f !== $("face").value)) {
+    const label = document.createElement("label");
+    const input = document.createElement("input");
+    Object.assign(input, { type: "range", id: `blend-${other}`, min: -1, max: 2, step: 0.05, value: 0 });
+    input.dataset.face = other;
+    input.addEventListener("input", changed);
+    label.append(`toward ${other} `, input, document.createElement("output"));
+    box.append(label);
+  }
+}
+
 async function loadFace() {
+  buildBlend();
   const info = await getJSON(`/api/faces/${encodeURIComponent($("face").value)}`);
   buildAUs(info);
   $("gaze-mode").disabled = !info.eyes;
@@ -186,6 +206,7 @@ async function loadPresets() {
 async function main() {
   const { faces } = await getJSON("/api/faces");
   if (!faces.length) { $("error").textContent = "this project has no faces/<name>/rig.usdc yet"; return; }
+  state.faces = faces;
   for (const face of faces) $("face").append(new Option(face, face));
   await loadPresets();
   $("face").addEventListener("change", loadFace);
