@@ -15,6 +15,8 @@ need a demo rig). Figures, preview quality at ``--size``²:
   round trip of ``--requests`` over each ``--spp`` value (target <= 1 s; <= 0.3 s warm);
 * the same request again (deterministic: the same bytes);
 * alternating between two faces, both scenes warm;
+* photoreal (volpath, subsurface skin) at its default spp: the first request (its own scene)
+  and warm ones;
 * the server-side split (compose = session-layer authoring + scene update, render = mi.render,
   encode = PNG) of the warm requests at the default preview spp.
 """
@@ -69,6 +71,7 @@ def rows(argv=None) -> list[Row]:
     parser.add_argument("--size", type=int, default=256)
     parser.add_argument("--spp", type=int, nargs="+", default=[4, PREVIEW_SPP, 16])
     parser.add_argument("--requests", type=int, default=12)
+    parser.add_argument("--no-photoreal", action="store_true", help="skip the photoreal figures")
     args = parser.parse_args(argv)
     out: list[Row] = []
     with tempfile.TemporaryDirectory(prefix="bench_serve_") as tmp:
@@ -121,6 +124,15 @@ def rows(argv=None) -> list[Row]:
                     split[key].append(result.seconds[key])
             out.append(Row("serve", "  server split, warm: compose (author + scene update) / mi.render / PNG",
                            " / ".join(f"{statistics.median(v):.3f}" for v in split.values()) + " s"))
+            if not args.no_photoreal:
+                from pipeline.serve.engine import PHOTOREAL_SPP
+
+                photo = []
+                for body in _requests(face, 3, PHOTOREAL_SPP, s):
+                    client.render(**body, quality="photoreal")
+                    photo.append(client.last_round_trip_ms / 1000)
+                out.append(Row("serve", f"photoreal, {s}², {PHOTOREAL_SPP} spp: first (scene build) / warm",
+                               f"{photo[0]:.2f} s / {statistics.median(photo[1:]):.2f} s"))
         finally:
             server.shutdown()
             server.server_close()

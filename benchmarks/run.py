@@ -35,7 +35,7 @@ BENCHMARKS: dict[str, tuple[str, list[str], list[str]]] = {
     "ict_expressions": ("bench_ict_expressions", [], ["--n", "3", "--rigs", "1"]),
     "gaze": ("bench_gaze", [], ["--repeat", "200", "--seconds", "2", "--fixations", "5"]),
     "render": ("bench_render", [], ["--size", "64", "--spp", "4", "--batch", "3", "--repeat", "1"]),
-    "serve": ("bench_serve", [], ["--size", "64", "--spp", "2", "--requests", "3"]),
+    "serve": ("bench_serve", [], ["--size", "64", "--spp", "2", "--requests", "3", "--no-photoreal"]),
     "demo": ("bench_demo", [], ["--women", "3", "--men", "3", "--no-rerun"]),
 }
 
