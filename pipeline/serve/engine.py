@@ -279,7 +279,7 @@ class Engine:
         self.project = project if isinstance(project, Project) else Project(project)
         self.variant = variant
         self.max_scenes = max_scenes
-        self.lock = threading.Lock()
+        self.lock = threading.RLock()  # one render (and one stage edit) at a time
         self._faces: dict[str, _Face] = {}
         self._shapes: dict[str, tuple] = {}
         self._scenes: OrderedDict = OrderedDict()
@@ -311,7 +311,8 @@ class Engine:
         """The face's AU tokens, whether it has eyes, its head centre and eye centres (mm)."""
         from pipeline.model.facs import describe
 
-        face = self._face(name)
+        with self.lock:
+            face = self._face(name)
         rigs = face.rigs
         labels = {}
         for token in rigs.tokens:
@@ -329,7 +330,8 @@ class Engine:
         render uses) and ``sides`` (every sided AU as ``_L`` / ``_R``, the explorer's sliders)."""
         from pipeline.model.facs import resolve, split_sides
 
-        face = self._face(name)
+        with self.lock:
+            face = self._face(name)
         spec = _expression(expression)
         spec = spec if isinstance(spec, str) else dict(spec)
         presets = self.presets()

@@ -126,6 +126,22 @@ def test_identity_mix_moves_the_head_toward_the_other_face(project, tmp_path):
     assert query_request("face=a&blend=b:0.5")["blend"] == {"b": "0.5"}
 
 
+def test_concurrent_requests_are_serialised_and_each_gets_its_own_image(server, client):
+    from concurrent.futures import ThreadPoolExecutor
+
+    expressions = ["happiness", "sadness", "surprise", "disgust"]
+    serial = [client.render("face_a", expression=e, seed=7, **TINY) for e in expressions]
+    with ThreadPoolExecutor(4) as pool:
+        parallel = list(pool.map(lambda e: FaceStimClient(server.url, timeout=300).render(
+            "face_a", expression=e, seed=7, **TINY), expressions))
+    assert parallel == serial
+
+
+def test_photoreal_is_available(client):
+    pixels = client.render("face_a", quality="photoreal", size=24, spp=2, output="array")
+    assert pixels.shape == (24, 24, 3) and pixels.std() > 0
+
+
 def test_client_raises_the_servers_message(client):
     with pytest.raises(ServeRequestError, match="unknown face 'nobody'") as caught:
         client.render("nobody", **TINY)
@@ -165,6 +181,14 @@ def test_cli_port_in_use_exits_2(server, project, capsys):
     assert main(["serve", "--project", str(project), "--port", str(server.server_address[1])]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "is in use" in err[0]
+
+
+def test_cli_non_loopback_host_exits_2(project, capsys):
+    from pipeline.cli import main
+
+    assert main(["serve", "--project", str(project), "--host", "0.0.0.0", "--port", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a loopback address" in err[0] and "--allow-remote" in err[0]
 
 
 def test_non_loopback_host_needs_allow_remote(project):
