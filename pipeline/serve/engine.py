@@ -448,7 +448,7 @@ class Engine:
             try:
                 solution = sl.gaze_of(design, level, rigs, face.name)
             except InputError as exc:
-                raise RequestError(exc.problem.replace("gaze.request: ", "gaze: ")) from None
+                raise RequestError(exc.problem.replace("gaze.request: ", "")) from None
             lids = {k: v for k, v in solution.lid_weights.items() if k in rigs.tokens}
             if any(lids.values()):
                 weights = {k: float(v) for k, v in combine_lids(lids, weights).items() if k in rigs.tokens}

@@ -90,6 +90,7 @@ def test_gaze_and_view_change_the_image(client):
     ({"face": "face_a", "colour": "red"}, 400, r"unknown request key 'colour'"),
     ({"face": "face_b", "gaze": "camera", **TINY}, 400, r"face 'face_b' has no eyes"),
     ({"face": "face_a", "gaze": {"azimuth": 10, "target": [0, 0, 500]}}, 400, r"either target or azimuth"),
+    ({"face": "face_a", "gaze": {"target": [0, 0, -500]}, **TINY}, 400, r"^gaze target .* is behind the eyes"),
     ({"expression": "happiness"}, 400, r"the request names no face"),
     (b"{not json", 400, r"the request body is not JSON"),
 ])
