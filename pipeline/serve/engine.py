@@ -408,7 +408,7 @@ class Engine:
 
     def _author(self, face: _Face, request: RenderRequest) -> dict:
         """Author the request into the face stage's session layer (cleared first); returns info."""
-        from pxr import Gf, Sdf, Usd, Vt
+        from pxr import Gf, Usd, Vt
 
         from pipeline.model.facs import resolve
         from pipeline.model.gaze import combine_lids
@@ -478,7 +478,6 @@ class Engine:
             cam.GetAttribute("xformOp:transform").Set(Gf.Matrix4d(*(float(v) for v in camera.ravel())))
             cam.GetAttribute("horizontalAperture").Set(
                 float(design.camera.vertical_aperture * request.width / request.height))
-        del Sdf
         return info
 
     def _renderer(self, face: _Face, request: RenderRequest):

@@ -243,6 +243,14 @@ def test_engine_without_http_is_deterministic(project, tmp_path):
     assert set(a.seconds) == {"compose", "render", "encode", "total"}
 
 
+def test_warm_up_builds_the_scene_before_the_first_request(project):
+    from pipeline.serve.server import warm_up
+
+    engine = Engine(project)
+    assert set(warm_up(engine, ["face_a"], size=32)) == {"face_a"}
+    assert engine.render({"face": "face_a", **TINY}).scene == "warm"
+
+
 def test_psychopy_example_compiles(tmp_path):
     source = REPO / "examples" / "psychopy_online.py"
     py_compile.compile(str(source), cfile=str(tmp_path / "example.pyc"), doraise=True)
