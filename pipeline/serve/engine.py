@@ -58,9 +58,11 @@ from pipeline.project import Project
 
 log = logging.getLogger(__name__)
 
-#: Samples per pixel of a preview request without ``spp`` (benchmarks/bench_serve.py: 256² at 8 spp
-#: answers within the issue's targets on this 2-core machine).
-PREVIEW_SPP = 8
+#: Samples per pixel of a preview request without ``spp``. benchmarks/bench_serve.py, 256², warm
+#: scene, new expression + gaze + view per request, the 2 shared cores: 4 spp median 0.27 s at load
+#: averages 4-6 (0.41 s at 9); 8 spp 0.19 / 0.34 / 0.59 s at 4 / 6 / 9 -- only 4 spp keeps the
+#: issue's <= 0.3 s warm target under the usual load here. Both are visibly noisy (64 spp is clean).
+PREVIEW_SPP = 4
 #: Samples per pixel of a photoreal request without ``spp``.
 PHOTOREAL_SPP = 64
 DEFAULT_SIZE = 256

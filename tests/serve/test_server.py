@@ -203,7 +203,7 @@ def test_non_loopback_host_needs_allow_remote(project):
 
 def test_parse_request_defaults():
     request = parse_request({"face": "f"})
-    assert (request.width, request.height, request.spp, request.quality, request.seed) == (256, 256, 8, "preview", 0)
+    assert (request.width, request.height, request.spp, request.quality, request.seed) == (256, 256, 4, "preview", 0)
     assert parse_request({"face": "f", "quality": "photoreal"}).spp == 64
     assert parse_request({"face": "f", "expression": {"AU12_L": 0.5}}).expression == (("AU12_L", 0.5),)
 
