@@ -575,3 +575,23 @@ def test_disk_point_and_colour_temperature_lights():
     assert np.allclose(lights["light_1"]["intensity"]["value"], 8.0 * math.pi * 4.0)   # L * pi r^2
     rgb = np.array(lights["light_2"]["emitter"]["radiance"]["value"])
     assert np.allclose(rgb, np.asarray(UsdLux.BlackbodyTemperatureAsRgb(3000.0))) and rgb[0] > rgb[2]
+
+
+def test_lights_are_sampled_in_proportion_to_their_estimated_irradiance():
+    """Emitter sampling weights (bridge._set_sampling_weights): a bright rect light facing the
+    mesh gets 1, a dim dome its pi L share, a rect light facing away the floor (unbiasedness: the
+    light tests above render to their analytic radiance with these weights)."""
+    import mitsuba as mi
+
+    stage = scenes.new_stage()
+    scenes.add_mesh(stage, "/Quad", *scenes.quad(100.0, 100.0))                 # faces +Z, centre at the origin
+    scenes.add_rect_light(stage, "/Lights/Key", size=(20.0, 20.0), intensity=100.0, translate=(0.0, 0.0, 400.0))
+    scenes.add_rect_light(stage, "/Lights/Back", size=(20.0, 20.0), intensity=100.0, translate=(0.0, 0.0, 400.0),
+                          rotate=(0.0, 180.0, 0.0))                              # emits along +Z: away from the quad
+    UsdLux.DomeLight.Define(stage, "/Lights/Sky").CreateIntensityAttr(0.01)
+    lights = bridge._light_dicts(mi, stage, Usd.TimeCode.Default(), UsdGeom.XformCache())
+    key, back, sky = (lights[f"light_{i}"] for i in range(3))
+    e_key = 100.0 * 400.0 / 400.0 ** 2                                           # L A cos / d^2
+    assert key["emitter"]["sampling_weight"] == pytest.approx(1.0)
+    assert sky["sampling_weight"] == pytest.approx(math.pi * 0.01 / e_key)
+    assert back["emitter"]["sampling_weight"] == pytest.approx(bridge.MIN_SAMPLING_SHARE)
