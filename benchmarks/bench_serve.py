@@ -69,7 +69,7 @@ def rows(argv=None) -> list[Row]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--project", help="project folder (default: a copy of the demo rigs)")
     parser.add_argument("--size", type=int, default=256)
-    parser.add_argument("--spp", type=int, nargs="+", default=[4, PREVIEW_SPP, 16])
+    parser.add_argument("--spp", type=int, nargs="+", default=sorted({4, 8, 16, PREVIEW_SPP}))
     parser.add_argument("--requests", type=int, default=12)
     parser.add_argument("--no-photoreal", action="store_true", help="skip the photoreal figures")
     args = parser.parse_args(argv)

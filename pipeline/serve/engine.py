@@ -59,9 +59,10 @@ from pipeline.project import Project
 log = logging.getLogger(__name__)
 
 #: Samples per pixel of a preview request without ``spp``. benchmarks/bench_serve.py, 256², warm
-#: scene, new expression + gaze + view per request, the 2 shared cores: 4 spp median 0.27 s at load
-#: averages 4-6 (0.41 s at 9); 8 spp 0.19 / 0.34 / 0.59 s at 4 / 6 / 9 -- only 4 spp keeps the
-#: issue's <= 0.3 s warm target under the usual load here. Both are visibly noisy (64 spp is clean).
+#: scene, new expression + gaze + view per request, the 2 shared cores: median 0.16 / 0.20 / 0.29 s
+#: at 4 / 8 / 16 spp under a load average of ~4-5, 0.41 / 0.59 / 0.79 s at ~9 -- 4 spp keeps the
+#: issue's <= 0.3 s warm target under the usual load here. Relative RMSE over the face (96², the
+#: demo rig, studio lights): 0.20 at 4 spp, 0.15 at 8; 64 spp is clean.
 PREVIEW_SPP = 4
 #: Samples per pixel of a photoreal request without ``spp``.
 PHOTOREAL_SPP = 64
