@@ -89,7 +89,7 @@ def test_sliders_change_the_image_and_the_recipe_round_trips(page, project):
     assert "error" not in page.text_content("#status") and not page.errors
 
     recipe = json.loads(page.evaluate("JSON.stringify(recipe())"))
-    assert recipe["gaze"] == {"azimuth": 30, "elevation": 0} and recipe["size"] == 64
+    assert recipe["gaze"] == {"azimuth": 30, "elevation": 0, "distance": 700} and recipe["size"] == 64
 
     page.fill("#save-name", "browsed")
     page.click("#save-design")
@@ -101,6 +101,7 @@ def test_sliders_change_the_image_and_the_recipe_round_trips(page, project):
     expected = resolve(recipe["expression"], tokens)
     assert dict(design.expressions[row.expression].weights) == expected
     assert row.identity == recipe["face"] and design.gaze[row.gaze].azimuth == 30
+    assert design.gaze[row.gaze].distance == 700
     assert (design.render.width, design.render.spp) == (64, 2)
 
     page.click("#save-preset")

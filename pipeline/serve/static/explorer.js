@@ -95,7 +95,10 @@ function recipe() {
   }
   if (Object.keys(blend).length) body.blend = blend;
   if (mode === "camera") body.gaze = "camera";
-  if (mode === "angles") body.gaze = { azimuth: +$("gaze-azimuth").value, elevation: +$("gaze-elevation").value };
+  if (mode === "angles") {
+    body.gaze = { azimuth: +$("gaze-azimuth").value, elevation: +$("gaze-elevation").value,
+                  distance: +$("gaze-distance").value };
+  }
   return body;
 }
 
@@ -210,7 +213,7 @@ async function main() {
   for (const face of faces) $("face").append(new Option(face, face));
   await loadPresets();
   $("face").addEventListener("change", loadFace);
-  for (const id of ["gaze-mode", "gaze-azimuth", "gaze-elevation", "view-azimuth", "view-elevation", "view-distance",
+  for (const id of ["gaze-mode", "gaze-azimuth", "gaze-elevation", "gaze-distance", "view-azimuth", "view-elevation", "view-distance",
                     "size", "quality", "spp", "seed"]) {
     $(id).addEventListener("input", changed);
   }
