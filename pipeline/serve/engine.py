@@ -75,8 +75,6 @@ MAX_SCENES = 4
 QUALITIES = ("preview", "photoreal")
 REQUEST_KEYS = ("face", "expression", "gaze", "view", "blend", "quality", "width", "height", "size", "spp", "seed", "format")
 FORMATS = ("png", "path")
-#: Time code the stage is read at (the rigs' neutral frame; every override is a default).
-TIME = 0.0
 
 
 class RequestError(InputError):
@@ -378,17 +376,13 @@ class Engine:
 
     def _shape(self, name: str) -> tuple:
         """(points (n, 3) float64 mm, eye centres {'L', 'R'} or None) of a face's neutral rig head."""
-        from pxr import Usd, UsdGeom
-
-        from pipeline.usd import stimulus_layer as sl
+        from pipeline.usd.serve_layer import neutral_head_points
 
         face = self._face(name)
         cached = self._shapes.get(name)
         if cached is not None and cached[0] == face.stamp:
             return cached[1:]
-        stage = face.stage
-        head = UsdGeom.Mesh(stage.GetPrimAtPath(sl.HEAD))
-        points = np.asarray(head.GetPointsAttr().Get(Usd.TimeCode.EarliestTime()), np.float64)
+        points = neutral_head_points(face.stage)
         centres = (face.rigs.eye_centres or {}).get(name)
         self._shapes[name] = (face.stamp, points, centres)
         return points, centres
@@ -411,12 +405,11 @@ class Engine:
 
     def _author(self, face: _Face, request: RenderRequest) -> dict:
         """Author the request into the face stage's session layer (cleared first); returns info."""
-        from pxr import Gf, Usd, Vt
-
         from pipeline.model.facs import resolve
         from pipeline.model.gaze import combine_lids
         from pipeline.render.design import Gaze, View
         from pipeline.usd import stimulus_layer as sl
+        from pipeline.usd.serve_layer import author_request
 
         rigs, design, stage = face.rigs, face.design, face.stage
         info: dict = {}
@@ -437,8 +430,6 @@ class Engine:
         if inside:  # the default studio fill sits on the 700 mm orbit near azimuth 35-40 degrees
             info["warning"] = (f"the camera is inside the {inside[0]!r} sphere light: the image is black; "
                                "change the view azimuth or distance")
-        session = stage.GetSessionLayer()
-        session.Clear()
         eyes = {}
         if request.gaze is not None:
             if not rigs.eyes:
@@ -465,40 +456,26 @@ class Engine:
             info["gaze_target"] = [round(float(v), 3) for v in solution.target]
         info["aus"] = {t: round(float(w), 6) for t, w in weights.items() if w}
         vector = np.array([weights.get(t, 0.0) for t in rigs.tokens], np.float32)
-        with Usd.EditContext(stage, session):
-            if mixed is not None:
-                stage.GetPrimAtPath(sl.HEAD).GetAttribute("points").Set(Vt.Vec3fArray.FromNumpy(
-                    mixed[0].astype(np.float32)))
-                for side, centre in (mixed[1] or {}).items():
-                    stage.GetPrimAtPath(sl.EYES.AppendChild(f"Eye_{side}")).GetAttribute("xformOp:translate").Set(
-                        Gf.Vec3d(*(float(v) for v in centre)))
-            stage.GetPrimAtPath(sl.ANIMATION).GetAttribute("blendShapeWeights").Set(Vt.FloatArray(vector.tolist()))
-            for side, rotation in eyes.items():
-                w, x, y, z = (float(v) for v in rotation.quaternion)
-                eye = stage.GetPrimAtPath(sl.EYES.AppendChild(f"Eye_{side}"))
-                eye.GetAttribute("xformOp:orient").Set(Gf.Quatf(w, x, y, z))
-            cam = stage.GetPrimAtPath(sl.CAMERA)
-            cam.GetAttribute("xformOp:transform").Set(Gf.Matrix4d(*(float(v) for v in camera.ravel())))
-            cam.GetAttribute("horizontalAperture").Set(
-                float(design.camera.vertical_aperture * request.width / request.height))
+        author_request(stage, vector, {side: rotation.quaternion for side, rotation in eyes.items()}, camera,
+                       design.camera.vertical_aperture * request.width / request.height,
+                       None if mixed is None else mixed[0], None if mixed is None else mixed[1])
         return info
 
     def _renderer(self, face: _Face, request: RenderRequest):
         """The warm StageRenderer of (face, size, quality), updated to the authored stage; and
         whether it was built now."""
-        from pxr import Usd
-
         from pipeline.render.bridge import RenderOptions, StageRenderer
+        from pipeline.usd.serve_layer import TIME
 
         key = (face.name, face.stamp, request.width, request.height, request.quality)
         renderer = self._scenes.get(key)
         if renderer is not None:
             self._scenes.move_to_end(key)
-            renderer.update(face.stage, Usd.TimeCode(TIME))
+            renderer.update(face.stage, TIME)
             return renderer, "warm"
         options = RenderOptions(width=request.width, height=request.height, spp=request.spp, seed=request.seed,
                                 quality=request.quality, variant=self.variant)
-        renderer = StageRenderer(face.stage, options, Usd.TimeCode(TIME))
+        renderer = StageRenderer(face.stage, options, TIME)
         self._scenes[key] = renderer
         while len(self._scenes) > self.max_scenes:
             dropped, _ = self._scenes.popitem(last=False)
