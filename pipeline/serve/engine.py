@@ -382,7 +382,7 @@ class Engine:
         cached = self._shapes.get(name)
         if cached is not None and cached[0] == face.stamp:
             return cached[1:]
-        points = neutral_head_points(face.stage)
+        points = neutral_head_points(face.rigs.paths[name])
         centres = (face.rigs.eye_centres or {}).get(name)
         self._shapes[name] = (face.stamp, points, centres)
         return points, centres

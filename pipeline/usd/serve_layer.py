@@ -20,9 +20,13 @@ from pipeline.usd import stimulus_layer as sl
 TIME = Usd.TimeCode(0)
 
 
-def neutral_head_points(stage: Usd.Stage) -> np.ndarray:
-    """(n, 3) float64 mm: /Stimulus/Face/Head's points at the earliest time (the rig's neutral head)."""
-    head = UsdGeom.Mesh(stage.GetPrimAtPath(sl.HEAD))
+def neutral_head_points(rig_path) -> np.ndarray:
+    """(n, 3) float64 mm: a rig's /Rig/Head points at the earliest time (its neutral head), read
+    from the rig file (not from a served stage, whose session layer may hold a mix)."""
+    from pipeline.usd.layers import open_stage
+
+    stage = open_stage(rig_path)
+    head = UsdGeom.Mesh(stage.GetPrimAtPath(sl.RIG_HEAD))
     return np.asarray(head.GetPointsAttr().Get(Usd.TimeCode.EarliestTime()), np.float64)
 
 
