@@ -200,7 +200,10 @@ class Expression:
 #: camera, a dimmer fill on the other side and a faint uniform dome (radiance units per UsdLux).
 DEFAULT_LIGHTS = (
     Light("key", "RectLight", intensity=20.0, position=(-350.0, 300.0, 650.0), size=(300.0, 300.0)),
-    Light("fill", "SphereLight", intensity=4.0, position=(450.0, 50.0, 550.0), radius=100.0),
+    # the fill sits ~1 m from the head centre, outside the 700 mm camera orbit (at 450, 50, 550 a
+    # camera orbiting at azimuth 35-40 deg was inside the sphere and rendered black); intensity
+    # scaled by the squared distance ratio (761 -> 1000 mm) so the face gets the same fill
+    Light("fill", "SphereLight", intensity=6.9, position=(590.0, 50.0, 740.0), radius=100.0),
     Light("ambient", "DomeLight", intensity=0.15),
 )
 
