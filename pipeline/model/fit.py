@@ -112,6 +112,11 @@ class FitRules:
         normal offset), for up to ``poke_iterations`` rounds: the scan shows no surface there, so
         nothing of the head may stand in front of it (the underside of a nose larger than the
         sample's).
+        eye_opening_margin_mm : the eye openings given to :func:`fit_generic_model` (the scanned
+        eyeball surface and the lid margins over it) grow by this much (in the x-y plane of the
+        sample's frame) before they are left out of the data term: the openings of the other faces
+        the correspondence serves lie a little apart from the sample's, and a lid vertex paired
+        with the sample's eyeball surface just outside them would be laid onto theirs.
     """
 
     registration: RegistrationRules = field(default_factory=RegistrationRules)
@@ -124,11 +129,14 @@ class FitRules:
     poke_mm: float = 1.0
     poke_depth_mm: float = 0.5
     poke_iterations: int = 3
+    eye_opening_margin_mm: float = 1.0
 
     def __post_init__(self):
         if not 0 <= self.shell_full_mm <= self.shell_mm or not self.shell_weight >= 0:
             raise ValueError(f"shell lengths must satisfy 0 <= shell_full_mm <= shell_mm, and shell_weight >= 0, got "
                              f"{self.shell_full_mm}, {self.shell_mm}, {self.shell_weight}")
+        if not self.eye_opening_margin_mm >= 0:
+            raise ValueError(f"eye_opening_margin_mm must be >= 0, got {self.eye_opening_margin_mm}")
         if not self.anchor_gap_mm > 0 or self.min_anchors < 4:
             raise ValueError(f"anchor_gap_mm must be > 0 and min_anchors >= 4, got {self.anchor_gap_mm}, "
                              f"{self.min_anchors}")
@@ -530,6 +538,19 @@ def frontal(points: np.ndarray, faces: np.ndarray, lift_mm: float = 0.2) -> np.n
     return hit < 0
 
 
+def grown(points: np.ndarray, mask: np.ndarray, margin_mm: float) -> np.ndarray:
+    """(n,) bool: the points within ``margin_mm`` (x-y distance; the layout is a height field over
+    x-y) of a point of ``mask``, the mask itself included."""
+    mask = np.asarray(mask, bool)
+    if not margin_mm > 0 or not mask.any() or mask.all():
+        return mask.copy()
+    xy = np.asarray(points, np.float64)[:, :2]
+    distance, _ = cKDTree(xy[mask]).query(xy[~mask], distance_upper_bound=margin_mm)
+    out = mask.copy()
+    out[np.flatnonzero(~mask)[np.isfinite(distance)]] = True
+    return out
+
+
 def grid_border(layout: GridLayout) -> np.ndarray:
     """(n_points,) bool: the points on the outer ring of the layout's global grid."""
     rc = layout.index_to_global
@@ -582,7 +603,7 @@ def landmark_alignment(model: GenericExpressionModel, landmarks: dict[str, np.nd
 def fit_generic_model(model: GenericExpressionModel, face_points: np.ndarray, layout: GridLayout,
                       landmarks: dict[str, np.ndarray], *, rule: str = RULES[0], rules: FitRules = FitRules(),
                       max_residual_mm: float = FIT_MAX_RESIDUAL_MM, min_coverage: float = FIT_MIN_COVERAGE,
-                      sample: str = "") -> FitCorrespondence:
+                      sample: str = "", eye_openings: np.ndarray | None = None) -> FitCorrespondence:
     """Fit the generic model through a sample face and register the correspondence (module docstring).
 
     face_points : (layout.n_points, 3) float64 mm, the sample face; landmarks : name -> (3,) mm in
@@ -590,6 +611,13 @@ def fit_generic_model(model: GenericExpressionModel, face_points: np.ndarray, la
     rule : the correspondence rule recorded as default; max_residual_mm : the fit fails when the
     face region's mean residual exceeds it; min_coverage : or when a smaller share of the face
     region found the surface. Raises :class:`FitError` (one line, with the residual) then.
+    eye_openings : (layout.n_points,) bool, the sample's eye openings
+    (:func:`pipeline.model.pca.eye_region_mask` of its lattice), or None: those points, grown by
+    ``rules.eye_opening_margin_mm`` (:func:`grown`), give no correspondence targets -- a triangle
+    touching one is treated like the grid's outer ring -- so the generic lids' inner margins, eye
+    sockets and eyeball helpers are not laid onto the scanned eyeball surface (where the
+    anatomical eyeball will sit) but follow their fitted surroundings (step 4), and no vertex is
+    held behind that surface or tied under it. Landmarks there (the eye corners) still pull.
     """
     if rule not in RULES:
         raise ValueError(f"correspondence rule {rule!r} is not one of {', '.join(RULES)}")
@@ -605,11 +633,22 @@ def fit_generic_model(model: GenericExpressionModel, face_points: np.ndarray, la
     interior = model.regions.get("mouth_interior", np.zeros(n, bool))
     data = ~eyes & ~interior & frontal(x, faces)
     region = model.regions.get("face", ~eyes & ~interior) & ~eyes & ~interior
-    surface = Surface(points, layout.faces, grid_border(layout))
-    # landmarks pull only where the surface is (contour points on the sides of the head are beyond it)
+    border = grid_border(layout)
+    left_out = np.zeros(layout.n_points, bool)
+    if eye_openings is not None:
+        left_out = np.asarray(eye_openings, bool)
+        if left_out.shape != (layout.n_points,):
+            raise ValueError(f"eye openings have shape {left_out.shape}; the layout has {layout.n_points} points")
+        left_out = grown(points, left_out, rules.eye_opening_margin_mm)
+        log.info("%s%d resampled points in the eye openings (grown by %g mm) give no fit targets", who,
+                 int(left_out.sum()), rules.eye_opening_margin_mm)
+    surface = Surface(points, layout.faces, border | left_out)
+    # landmarks pull only where the surface is (contour points on the sides of the head are beyond
+    # it); those in the eye openings (the corners) too: they are points of the scan, not targets of it
     ids = np.array([model.landmark_ids[nm] for nm in names], np.int64)
     targets = np.array([landmarks[nm] for nm in names], np.float64)
-    near = surface.closest(targets, rules.registration.capture_mm)
+    near = Surface(points, layout.faces, border).closest(targets, rules.registration.capture_mm) \
+        if left_out.any() else surface.closest(targets, rules.registration.capture_mm)
     pull = data[ids] & ~near.border & (near.distance < rules.registration.capture_mm)
     try:
         reg = register(x, faces, surface, data=data, deformable=~eyes, landmarks=(ids[pull], targets[pull]),

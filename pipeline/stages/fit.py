@@ -7,7 +7,8 @@ resample.usdc / face.usdc layer), by default the resampled subject closest to th
 project's resampled faces (smallest RMS distance over the 90,000 points, in the normalised frame
 as resampled). Its landmarks come from its ``normalize.usda`` (every landmark the generic model
 also has), else from the patch-lattice points its resample.usdc records (eye and mouth corners,
-subnasale, chin, forehead top). The generic model is the CC0 default or ``--model PATH`` (a USD
+subnasale, chin, forehead top). Its eye openings (:func:`pipeline.model.pca.eye_region_mask` of its
+lattice) are left out of the fit's data term (``eye_openings``; :func:`fit_generic_model`). The generic model is the CC0 default or ``--model PATH`` (a USD
 rig, a FACSHuman targets folder, an ICT-FaceKit Light folder;
 :func:`pipeline.assets.expression.load_expression_model`).
 
@@ -63,6 +64,10 @@ class Config:
                        "paper's rule); both are stored")
     max_residual_mm: float = option(FIT_MAX_RESIDUAL_MM, "fail when the mean distance of the fitted face region from "
                                                          "the resampled surface exceeds this (mm)", metavar="MM")
+    eye_openings: bool = option(True, "leave the sample's eye openings (the scanned eyeball surface, "
+                                      "pipeline.model.pca.eye_region_mask of its lattice) out of the fit's data "
+                                      "term, so the lids and eye sockets follow their surroundings instead of "
+                                      "lying on the eyeball (issue 9)")
     rules: FitRules = option(FitRules(), "the fit's constants", cli=False)
 
     def __post_init__(self):
@@ -180,10 +185,16 @@ def run(project: Project, config: Config = Config(), subjects=None, *, force: bo
             layer = project.resample_layer(sample_id)
         normalize = layer.with_name(NORMALIZE_LAYER)
         sample = load_sample(project, sample_id, layer)
+        openings = None
+        if config.eye_openings:
+            from pipeline.model.pca import eye_region_mask
+
+            openings = eye_region_mask(sample.face.points, sample.face.lattice_names, sample.face.lattice_points)
         try:
             fit = fit_generic_model(model, sample.face.points, sample.face.layout, sample.landmarks,
                                     rule=config.correspondence, rules=config.rules,
-                                    max_residual_mm=config.max_residual_mm, sample=sample_id)
+                                    max_residual_mm=config.max_residual_mm, sample=sample_id,
+                                    eye_openings=openings)
         except FitError as exc:
             raise FitError(exc.problem, layer) from None
         scale = read_normalization(normalize).scale if normalize.is_file() else 1.0

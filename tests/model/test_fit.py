@@ -223,3 +223,30 @@ def test_the_lips_stay_apart_on_a_changed_face(generic, resampled):
     for pose in ((), ("AU26",), ("AU26", "AU12")):
         posed = c.head + sum((aus[k] for k in pose), np.zeros_like(c.head))
         assert len(self_intersections(posed, c.faces, mouth)) == 0, pose
+
+
+def test_the_eye_openings_give_no_targets_and_their_vertices_follow(generic, resampled, known):
+    """Issue 9 item 3: with the sample's eye openings (pca.eye_region_mask of its lattice) left out,
+    no inside vertex lands on a triangle touching them (grown by the margin), vertices that sat on
+    the scanned eyeball surface before now follow their surroundings, and the fit still recovers
+    the known similarity (the generic head through itself)."""
+    from pipeline.model.fit import FitRules, grown
+    from pipeline.model.pca import eye_region_mask
+
+    points, plain = known
+    lattice = TRUTH.apply(np.asarray(resampled.lattice_points, np.float64).reshape(-1, 3))
+    openings = eye_region_mask(points, list(resampled.lattice.names), lattice)
+    assert 500 < openings.sum() < 0.1 * len(points)
+    landmarks = {name: TRUTH.apply(p[None])[0] for name, p in generic.landmarks().items()}
+    c = fit_generic_model(generic, points, resampled.layout, landmarks, sample="generic", eye_openings=openings)
+    left_out = grown(points, openings, FitRules().eye_opening_margin_mm)
+    assert left_out.sum() > openings.sum()
+    assert not left_out[c.layout.faces[c.triangles]].any()
+    before = np.isin(plain.inside, c.inside, invert=True)
+    assert before.sum() > 20                                   # lid margins that lay on the eyeball
+    truth = TRUTH.apply(generic.vertices.astype(np.float64))
+    error = np.linalg.norm(c.head - truth, axis=1)
+    assert error.max() < np.linalg.norm(plain.head - truth, axis=1).max() + 0.05   # 0.51 mm either way
+    assert np.linalg.norm(c.head[plain.inside[before]] - truth[plain.inside[before]], axis=1).max() < 0.2  # 0.10
+    with pytest.raises(ValueError, match="eye openings have shape"):
+        fit_generic_model(generic, points, resampled.layout, landmarks, eye_openings=openings[:-1])
