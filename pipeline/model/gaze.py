@@ -136,19 +136,31 @@ class GazeRules:
     clamp : False: a target refused by the two rules above raises :class:`GazeError`; True: it is
         moved onto the nearest allowed point (depth first, then distance) with a :class:`GazeWarning`.
     lid_down_gain, lid_up_gain : the upper lid's rotation per degree of downward / upward gaze
-        (1.0: the lid follows downward gaze about 1:1; 0.6: less upward; e.g. Becker & Fuchs 1988,
-        "Lid-eye coordination during vertical gaze changes in man and monkey", J. Neurophysiol.
-        60:1227-1252: the upper lid follows the eye with similar amplitudes in downgaze).
+        (1.0: the lid follows downward gaze about 1:1; 0.8: less upward, as issue 9 asks; e.g.
+        Becker & Fuchs 1988, "Lid-eye coordination during vertical gaze changes in man and
+        monkey", J. Neurophysiol. 60:1227-1252: the upper lid follows the eye with similar
+        amplitudes in downgaze). 0.8 rather than the earlier 0.6: on the CC0 (MakeHuman / Anny)
+        generic head with its fitted eyes, seen from 0.5 m in front, the upper lid then covers
+        5 % of the 4 mm pupil at 15 deg up and 8 % at 20 deg (0.6: 10 % and 17 %; with the earlier
+        AU63 token 47 % and 71 %, 70 % and 94 % with no coupling at all);
+        tests/model/test_eye_socket.py checks at most 10 % at 15 deg.
     lid_down_token, lid_up_token : the AU blend shapes that move the lids with gaze; per eye the
-        sided tokens (``AU64_L``, ``AU64_R``) get the weights. Default AU64 / AU63 ("eyes down / up"):
-        in ICT-FaceKit the ARKit eyeLookDown/Up shapes move the lids only (its eyeballs are
-        separate meshes), i.e. they are the lid-follows-gaze shapes. Models whose AU63/AU64 also
-        move eyeball geometry, or lack them, can use AU45 (lid lowering as a partial blink) and
-        AU05 (upper lid raiser) instead.
+        sided tokens (``AU64_L``, ``AU64_R``) get the weights. Default AU64 ("eyes down") and AU05
+        (upper lid raiser). AU63 ("eyes up") was the up token: in ICT-FaceKit the ARKit
+        eyeLookDown/Up shapes move the lids only (its eyeballs are separate meshes), i.e. they are
+        the lid-follows-gaze shapes, but the CC0 default model's AU63 raises the upper lid only
+        2.3 mm at weight 1 (about 11 deg over its 12 mm helper eyeball), so the lid could not
+        follow more than ~10 deg of upward gaze at any weight; its AU05 raises it 3.6 mm (17 deg).
+        For ICT-FaceKit rigs ``lid_up_token="AU63", lid_up_full_deg=17.5`` uses its eyeLookUp
+        shapes. Models whose AU64 also moves eyeball geometry, or lacks it, can use AU45 (lid
+        lowering as a partial blink) instead. An expression's own AU05 adds to the gaze's (then
+        clipped to 1, :func:`combine_lids`).
     lid_down_full_deg, lid_up_full_deg : the lid rotation (deg) the token makes at weight 1:
-        measured on ICT-FaceKit's shapes as the largest lid-vertex displacement at weight 1 over a
-        12 mm eyeball radius: eyeLookDown 7.7 mm -> 37 deg, eyeLookUp 3.7 mm -> 17.5 deg
-        (eyeBlink 9.6 mm -> 46 deg, eyeWide 3.6 mm -> 17 deg for the AU45 / AU05 choice).
+        measured as the largest lid-vertex displacement at weight 1 over a 12 mm eyeball radius:
+        ICT-FaceKit eyeLookDown 7.7 mm -> 37 deg, eyeLookUp 3.7 mm -> 17.5 deg, eyeBlink 9.6 mm ->
+        46 deg, eyeWide 3.6 mm -> 17 deg; the CC0 model's AU05 3.6 mm -> 17 deg (its AU64 3.7 mm
+        -> 18 deg; the down default stays ICT's 37 deg, a lid that lags downward gaze uncovers
+        sclera but never the pupil).
     """
 
     kappa_deg: float = KAPPA_DEG
@@ -161,11 +173,11 @@ class GazeRules:
     min_depth_mm: float = 20.0
     clamp: bool = False
     lid_down_gain: float = 1.0
-    lid_up_gain: float = 0.6
+    lid_up_gain: float = 0.8
     lid_down_token: str = "AU64"
-    lid_up_token: str = "AU63"
+    lid_up_token: str = "AU05"
     lid_down_full_deg: float = 37.0
-    lid_up_full_deg: float = 17.5
+    lid_up_full_deg: float = 17.0
 
     def __post_init__(self):
         flags, tokens = ("listing", "clamp"), ("lid_down_token", "lid_up_token")
@@ -404,7 +416,7 @@ def eye_rotation(centre: Sequence[float], target: Sequence[float], side: str,
 
 def lid_weights(elevation_l, elevation_r, rules: GazeRules = DEFAULT_RULES) -> dict[str, float | np.ndarray]:
     """Lid blend-shape weights that follow vertical gaze: {token: weight 0-1} for
-    :attr:`GazeRules.lid_tokens` (``AU63_L``, ``AU63_R``, ``AU64_L``, ``AU64_R`` by default).
+    :attr:`GazeRules.lid_tokens` (``AU05_L``, ``AU05_R``, ``AU64_L``, ``AU64_R`` by default).
 
     elevation_l, elevation_r : visual-axis elevation of each eye, degrees (+ up); scalars or (n,)
     arrays (then every weight is an (n,) array). Downward gaze of theta deg turns the upper lid by

@@ -33,7 +33,7 @@ subject's left (+X), elevation positive up, distance in mm. "Straight ahead at 1
 ``angles=(0, 0, 1000)``: the target ``cyclopean + (0, 0, 1000)`` (:data:`STRAIGHT_AHEAD`).
 
 **Lids** (issue 9 items 5-6). The gaze's lid weights (:func:`pipeline.model.gaze.lid_weights`,
-AU63_L ... AU64_R) are combined with the SkelAnimation's own weights by
+AU05_L ... AU64_R by default) are combined with the SkelAnimation's own weights by
 :func:`pipeline.model.gaze.combine_lids` (blinks on top) on the union of the animation's time codes
 and the gaze's, so AU curves and gaze share one timeline. The change this makes per time code
 (for every token it changes) is recorded in ``faceStim:eyes:lidTokens`` / ``lidWeights``; a later

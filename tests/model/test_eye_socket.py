@@ -218,3 +218,43 @@ def test_facshuman_lids_with_au43_clear_the_eyeballs(shared_data, anny, referenc
                                               {"AU07": 1.0}], 12, seed=3, rules=rules)
     gap, _ = es.min_clearance(bare.vertices, bare.aus, eyes.centres, profiles, poses, faces=bare.faces)
     assert gap >= RANDOM_POSE_CLEARANCE_MM
+
+
+def _pupil_covered(bare, eyes, elevation_deg: float, rules=DEFAULT_RULES) -> dict[str, float]:
+    """Share of each eye's pupil disc (the real pupil, 4 mm, sampled on a polar grid) hidden by the
+    head (the upper lid) from a camera 0.5 m in front at eye height, the eyes looking up at
+    ``elevation_deg`` (1 m away) and the lids following gaze by ``rules`` on the neutral head."""
+    from pipeline.geometry.raycast import first_hits
+    from pipeline.model.gaze import target_from_angles
+
+    target = target_from_angles(0.0, elevation_deg, 1000.0, origin=eyes.centres)
+    g = gaze(eyes.centres, target, rules)
+    vertices = bare.vertices.astype(np.float64)
+    for token, w in g.lid_weights.items():
+        if token in bare.aus:
+            vertices = vertices + w * bare.aus[token]
+    camera = np.array([0.0, 0.5 * (eyes.centres["L"][1] + eyes.centres["R"][1]), 500.0])
+    out = {}
+    for side in "LR":
+        a = eyes.anatomy[side]
+        r, t = np.meshgrid(np.sqrt(np.linspace(0.01, 1.0, 12)) * a.pupil_diameter_mm / 2,
+                           np.linspace(0.0, 2 * np.pi, 36, endpoint=False))
+        disc = np.c_[(r * np.cos(t)).ravel(), (r * np.sin(t)).ravel(), np.full(r.size, a.limbus_z + a.iris_cone_mm)]
+        points = eyes.centres[side] + es.rotate(np.asarray(g.rotations[side].quaternion)[None], disc)[0]
+        hit, _, _ = first_hits(vertices, bare.faces, points, camera - points)
+        out[side] = float((hit >= 0).mean())
+    return out
+
+
+def test_the_upper_lid_follows_upward_gaze_off_the_pupil(fitted):
+    """Issue 9 item 5 on the generic head at neutral: with the default coupling (AU05 follows
+    upward gaze, GazeRules docstring) the upper lid leaves >= 90 % of the pupil uncovered at 15 deg
+    up (measured 5 %, and 8 % at 20 deg, covered); the old AU63 coupling covered 47 %, none 70 %."""
+    from dataclasses import replace
+
+    _, bare, eyes = fitted
+    assert max(_pupil_covered(bare, eyes, 0.0).values()) == 0.0
+    assert max(_pupil_covered(bare, eyes, 15.0).values()) <= 0.10
+    assert max(_pupil_covered(bare, eyes, 20.0).values()) <= 0.15
+    uncoupled = _pupil_covered(bare, eyes, 15.0, replace(DEFAULT_RULES, lid_up_gain=0.0))
+    assert min(uncoupled.values()) > 0.5                      # the coupling is what clears it

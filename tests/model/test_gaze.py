@@ -247,20 +247,20 @@ def test_bad_gaze_input(call, message):
 
 def test_lid_weights_follow_vertical_gaze():
     w = lid_weights(-18.5, 10.0)
-    assert w == {"AU63_L": 0.0, "AU63_R": pytest.approx(0.6 * 10 / 17.5), "AU64_L": pytest.approx(18.5 / 37.0),
+    assert w == {"AU05_L": 0.0, "AU05_R": pytest.approx(0.8 * 10 / 17.0), "AU64_L": pytest.approx(18.5 / 37.0),
                  "AU64_R": 0.0}
-    assert lid_weights(-50.0, 35.0) == {"AU63_L": 0.0, "AU63_R": 1.0, "AU64_L": 1.0, "AU64_R": 0.0}  # clipped
+    assert lid_weights(-50.0, 35.0) == {"AU05_L": 0.0, "AU05_R": 1.0, "AU64_L": 1.0, "AU64_R": 0.0}  # clipped
     rules = GazeRules(lid_down_gain=0.5, lid_down_token="AU45", lid_up_token="AU05", lid_down_full_deg=46.0)
     w = lid_weights(-20.0, -20.0, rules)
     assert list(w) == ["AU05_L", "AU05_R", "AU45_L", "AU45_R"] and w["AU45_R"] == pytest.approx(0.5 * 20 / 46)
     arr = lid_weights(np.array([-10.0, 0.0, 10.0]), np.zeros(3))
-    assert np.allclose(arr["AU64_L"], [10 / 37, 0, 0]) and np.allclose(arr["AU63_L"], [0, 0, 0.6 * 10 / 17.5])
+    assert np.allclose(arr["AU64_L"], [10 / 37, 0, 0]) and np.allclose(arr["AU05_L"], [0, 0, 0.8 * 10 / 17.0])
 
 
 def test_gaze_gives_lid_weights_from_each_eyes_elevation():
     g = gaze(CENTRES, target_from_angles(0.0, -30.0, 600.0, CENTRES))
     assert g.lid_weights["AU64_L"] == pytest.approx(-g.rotations["L"].elevation_deg / 37.0)
-    assert g.lid_weights["AU63_L"] == 0.0 and 0.7 < g.lid_weights["AU64_R"] < 0.9
+    assert g.lid_weights["AU05_L"] == 0.0 and 0.7 < g.lid_weights["AU64_R"] < 0.9
 
 
 def test_combine_lids_blink_on_top():
@@ -355,7 +355,7 @@ def test_gaze_lids_combine_with_an_expression_timeline():
     s = fixation_sequence(fix, 30, None, CENTRES, duration=1.0)
     blink = Timeline.from_expression("AU45 + AU12:0.5", Envelope(0.2, 0.3, 0.35, 0.5)).sample(30, 1.5, ["AU45", "AU12"])
     both = s.with_expression(blink)
-    assert both.tokens == ("AU12", "AU45", "AU63_L", "AU63_R", "AU64_L", "AU64_R")
+    assert both.tokens == ("AU05_L", "AU05_R", "AU12", "AU45", "AU64_L", "AU64_R")
     assert len(both.weights) == len(blink.weights) == 46  # the gaze holds its last frame
     col = {t: both.weights[:, i] for i, t in enumerate(both.tokens)}
     gaze_lid = s.lid_weights[0, s.tokens.index("AU64_L")]

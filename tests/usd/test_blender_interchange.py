@@ -324,7 +324,7 @@ def test_blender_shape_keys_are_the_stage_rigs_blend_shapes(blender_gaze_rig, ga
 def test_blender_plays_the_au_clip_and_the_gaze_lids_on_one_timeline(blender_gaze_rig, gaze_rig):
     """(b) The animated shape-key values at each sampled frame equal the SkelAnimation's weights at
     that time code -- the AU clip with the lids author_gaze combined into it (they do move:
-    AU64 while looking down, AU63 while looking up, the blink on top). Time code k is Blender
+    AU64 while looking down, AU05 while looking up, the blink on top). Time code k is Blender
     frame k for the shape keys as for the eyes' Transform Cache (test below), so lids and eyes stay
     in step; Blender keeps its scene rate (24 fps), it does not take timeCodesPerSecond (30)."""
     from pipeline.usd.rig_layer import read_rig_layer
@@ -336,7 +336,7 @@ def test_blender_plays_the_au_clip_and_the_gaze_lids_on_one_timeline(blender_gaz
     for f in EYE_FRAMES:
         np.testing.assert_allclose(info["values"][str(f)], animation[float(f)], rtol=0, atol=1e-6, err_msg=str(f))
     column = {t: j for j, t in enumerate(head.tokens)}
-    assert animation[15.0][column["AU64_L"]] > 0.2 and animation[26.0][column["AU63_L"]] > 0.1
+    assert animation[15.0][column["AU64_L"]] > 0.2 and animation[26.0][column["AU05_L"]] > 0.1
     assert animation[0.0][column["AU64_L"]] == 0.0 and max(animation[t][column["AU45"]] for t in animation) == 1.0
 
 

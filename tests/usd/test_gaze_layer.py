@@ -199,7 +199,7 @@ def test_sequence_lids_and_blinks_share_one_timeline(rig_file):
     # looking 30 deg down after the blink: the lids follow (AU64 on each side); the blink is intact
     end = max(first.times)
     assert end > 10
-    assert w[end]["AU64_L"] == pytest.approx(30.0 / 37.0, abs=0.02) and w[end]["AU63_L"] == 0.0
+    assert w[end]["AU64_L"] == pytest.approx(30.0 / 37.0, abs=0.02) and w[end]["AU05_L"] == 0.0
     assert w[3.0]["AU45"] == pytest.approx(0.5) and w[5.0]["AU45"] == pytest.approx(1.0)
     assert w[0.0]["AU64_L"] == 0.0
     lids = stage.GetPrimAtPath("/Rig/Eyes").GetAttribute(gl.LID_WEIGHTS)
@@ -220,7 +220,7 @@ def test_sequence_lids_and_blinks_share_one_timeline(rig_file):
     for t, weights in BLINK.items():
         row = dict(zip(tokens, attr.Get(t)))
         assert row["AU45"] == pytest.approx(weights.get("AU45", 0.0))
-        assert row["AU64_L"] == pytest.approx(0.0, abs=1e-6) and row["AU63_L"] == pytest.approx(0.0, abs=1e-6)
+        assert row["AU64_L"] == pytest.approx(0.0, abs=1e-6) and row["AU05_L"] == pytest.approx(0.0, abs=1e-6)
 
 
 def test_bad_requests_name_the_problem_and_write_nothing(rig_file, tmp_path):
