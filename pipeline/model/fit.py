@@ -116,7 +116,9 @@ class FitRules:
         eyeball surface and the lid margins over it) grow by this much (in the x-y plane of the
         sample's frame) before they are left out of the data term: the openings of the other faces
         the correspondence serves lie a little apart from the sample's, and a lid vertex paired
-        with the sample's eyeball surface just outside them would be laid onto theirs.
+        with the sample's eyeball surface just outside them would be laid onto theirs. On the
+        demo (average female / male rigs) 0 mm left AU-offset corrections of 1.84 / 1.71 mm,
+        1 mm 1.89 / 1.41 mm, 3 mm 2.62 / 2.82 mm (the lids then lose too much of the scan).
     """
 
     registration: RegistrationRules = field(default_factory=RegistrationRules)
@@ -150,7 +152,8 @@ class FitResidual:
     the eyes and mouth interior when it has none, that paired with the surface): mean, p95 and
     max distance (mm) of the registered vertex to the resampled surface (the magnitude of its
     normal offset); count : how many; coverage : their share of the face region (the rest lies
-    beyond the resampled area and follows smoothly). iterations : ICP iterations run.
+    beyond the resampled area or in the eye openings left out of the fit, and follows smoothly).
+    iterations : ICP iterations run.
     """
 
     mean_mm: float
