@@ -440,9 +440,10 @@ class Engine:
             else:
                 level = Gaze("request", **dict(request.gaze))
             try:
-                solution = sl.gaze_of(design, level, rigs, face.name)
+                aimed = sl.gaze_of(design, level, rigs, face.name)
             except InputError as exc:
                 raise RequestError(exc.problem.replace("gaze.request: ", "")) from None
+            solution = aimed.solution
             lids = {k: v for k, v in solution.lid_weights.items() if k in rigs.tokens}
             if any(lids.values()):
                 weights = {k: float(v) for k, v in combine_lids(lids, weights).items() if k in rigs.tokens}
@@ -453,7 +454,7 @@ class Engine:
                                        "elevation_deg": round(float(q.elevation_deg), 4),
                                        "clamped": bool(q.clamped)}
             info["vergence_deg"] = round(float(solution.vergence_deg), 4)
-            info["gaze_target"] = [round(float(v), 3) for v in solution.target]
+            info["gaze_target"] = [round(float(v), 3) for v in aimed.target]   # stage space
         info["aus"] = {t: round(float(w), 6) for t, w in weights.items() if w}
         vector = np.array([weights.get(t, 0.0) for t in rigs.tokens], np.float32)
         author_request(stage, vector, {side: rotation.quaternion for side, rotation in eyes.items()}, camera,
