@@ -22,5 +22,6 @@ if [ "${FACESTIM_BROWSER_TESTS:-0}" = 1 ]; then
     (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) >/dev/null 2>&1 \
       || echo "setup: could not install chromium; the explorer's browser test will skip" >&2
   fi
-  .venv/bin/python -m pip install -q --disable-pip-version-check -e '.[test,browser]'
+  .venv/bin/python -m pip install -q --disable-pip-version-check -e '.[test,browser]' \
+    || echo "setup: could not install playwright; the explorer's browser test will skip" >&2
 fi
