@@ -7,7 +7,7 @@ texture and an AU animation -- as a UsdSkel rig that usdview, Blender and the re
 
     /Rig                         SkelRoot, the defaultPrim
     /Rig/Skeleton                Skeleton, one joint "root" (identity bind and rest transforms; the
-                                 eye joints of a later issue go below it, "root/eye_L" ...);
+                                 eyes are Xforms under /Rig/Eyes, not joints);
                                  SkelBindingAPI skel:animationSource -> Animation
     /Rig/Skeleton/Animation      SkelAnimation: blendShapes = the AU tokens, blendShapeWeights time
                                  sampled (0-1; default 0 = neutral; with no animation given, one
