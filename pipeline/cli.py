@@ -616,6 +616,15 @@ def cmd_serve(args) -> int:
     from pipeline.serve.server import make_server, warm_up
 
     server = make_server(args.project, args.host, args.port, allow_remote=args.allow_remote)
+    if args.basis:
+        from pipeline.stages.basis import build_basis
+
+        def progress(done, total, seconds):
+            print(f"facestim serve: rig basis {done}/{total} rigs ({seconds:.0f} s)", file=sys.stderr, flush=True)
+
+        server.engine.basis = build_basis(server.engine.project, args.basis, central=args.basis_central,
+                                          progress=progress)
+        log.info("rig basis of %d shape components ready (identity sliders)", args.basis)
     faces = server.engine.faces()
     if not faces:
         log.warning("%s has no faces/<name>/rig.usdc yet: every render request will fail until one is made "
@@ -648,6 +657,11 @@ def _add_serve_parser(sub) -> None:
     s.add_argument("--allow-remote", action="store_true",
                    help="allow a non-loopback --host (anyone who reaches it can render on this machine)")
     s.add_argument("--warm", action="store_true", help="build every face's 256x256 preview scene before serving")
+    s.add_argument("--basis", type=int, default=0, metavar="K",
+                   help="build (or read from faces/_basis/) the rig basis of the first K shape components before "
+                        "serving: identity sliders in the explorer (K + 1 rig runs, ~15-30 s each; 0: none)")
+    s.add_argument("--basis-central", action="store_true",
+                   help="central differences for the rig basis (2K + 1 rig runs)")
     s.set_defaults(func=cmd_serve)
 
 

@@ -20,6 +20,14 @@ A request (:class:`RenderRequest`, from JSON or query parameters by :func:`parse
   vertex (every rig of a project has the generic head's topology); the AU blend shapes and the
   albedo texture stay ``face``'s (a live approximation: a real new identity needs its own rig,
   ``facestim face`` + ``facestim rig``, ~15 s with eyes);
+* ``identity``: a new identity from the project's rig basis (:mod:`pipeline.model.rig_basis`,
+  built by :func:`pipeline.stages.basis.build_basis`, ``facestim serve --basis K``),
+  ``{"shape": [c1, ..., ck], "sex": x, "age": y}`` (SD units for the first k shape components,
+  each in :data:`SHAPE_RANGE`; ``sex`` a change from female 0 toward male 1, ``age`` a change in
+  years, along the attribute regression's directions): the head's neutral shape and the eye
+  centres become the basis's ``mean + sum_i c_i delta_i`` (applied like ``blend``, in the session
+  layer; the AU offsets and the albedo stay ``face``'s -- the explorer's sliders); not with
+  ``blend``;
 * ``quality`` ``preview`` (default) or ``photoreal``; ``width`` x ``height`` (default 256 x
   256, at most :data:`MAX_SIZE`); ``spp`` (default :data:`PREVIEW_SPP` for preview,
   :data:`PHOTOREAL_SPP` for photoreal); ``seed`` (default 0).
@@ -73,7 +81,7 @@ MAX_SPP = 4096
 #: Scenes (face x size x quality) kept warm; the least recently used is dropped beyond this.
 MAX_SCENES = 4
 QUALITIES = ("preview", "photoreal")
-REQUEST_KEYS = ("face", "expression", "gaze", "view", "blend", "quality", "width", "height", "size", "spp", "seed", "format")
+REQUEST_KEYS = ("face", "expression", "gaze", "view", "blend", "identity", "quality", "width", "height", "size", "spp", "seed", "format")
 FORMATS = ("png", "path")
 
 
@@ -106,6 +114,7 @@ class RenderRequest:
     seed: int = 0
     format: str = "png"
     blend: tuple = ()
+    identity: tuple = ()
 
     def recipe(self) -> dict:
         """The request as plain JSON data (echoed in responses; the key of a saved image)."""
@@ -116,6 +125,9 @@ class RenderRequest:
         out["blend"] = dict(self.blend)
         if not self.blend:
             del out["blend"]
+        out["identity"] = identity_recipe(self.identity)
+        if not self.identity:
+            del out["identity"]
         del out["format"]
         return out
 
@@ -210,6 +222,36 @@ def _blend(value, face: str) -> tuple:
     return tuple(sorted(out))
 
 
+#: Range of an identity's shape coefficients (SD units), sex change and age change (years).
+SHAPE_RANGE = (-4.0, 4.0)
+SEX_RANGE = (-2.0, 2.0)
+AGE_RANGE = (-80.0, 80.0)
+
+
+def _identity(value) -> tuple:
+    """((shape tuple), sex, age) or () for no identity (all zero counts as one: the basis mean)."""
+    if value is None:
+        return ()
+    v = _table(value, "identity", ("shape", "sex", "age"))
+    shape = v.get("shape", [])
+    if not isinstance(shape, (list, tuple)):
+        raise RequestError(f"identity.shape must be a list of SD-unit coefficients, got {shape!r}")
+    shape = tuple(_number(c, f"identity.shape[{i}]", low=SHAPE_RANGE[0], high=SHAPE_RANGE[1])
+                  for i, c in enumerate(shape))
+    while shape and shape[-1] == 0:
+        shape = shape[:-1]
+    return (shape, _number(v.get("sex", 0.0), "identity.sex", low=SEX_RANGE[0], high=SEX_RANGE[1]),
+            _number(v.get("age", 0.0), "identity.age", low=AGE_RANGE[0], high=AGE_RANGE[1]))
+
+
+def identity_recipe(identity: tuple) -> dict:
+    """The JSON form of a parsed identity ({} for none)."""
+    if not identity:
+        return {}
+    shape, sex, age = identity
+    return {"shape": list(shape), "sex": sex, "age": age}
+
+
 def parse_request(data: Mapping) -> RenderRequest:
     """A :class:`RenderRequest` from JSON data (module docstring); RequestError (one line naming
     the field) for a missing face, an unknown key, a bad number. Whether the face, the preset
@@ -240,8 +282,11 @@ def parse_request(data: Mapping) -> RenderRequest:
     fmt = data.get("format", "png")
     if fmt not in FORMATS:
         raise RequestError(f"format {fmt!r} is not one of {', '.join(FORMATS)}")
+    blend, identity = _blend(data.get("blend"), face), _identity(data.get("identity"))
+    if blend and identity:
+        raise RequestError("give blend (a mix of rigs) or identity (the rig basis), not both")
     return RenderRequest(face, _expression(data.get("expression")), _gaze(data.get("gaze")), _view(data.get("view")),
-                         quality, width, height, spp, seed, fmt, _blend(data.get("blend"), face))
+                         quality, width, height, spp, seed, fmt, blend, identity)
 
 
 @dataclass
@@ -274,10 +319,13 @@ class Engine:
     """Render requests against a project's rigs, keeping scenes warm (module docstring).
 
     project : the project folder; variant : Mitsuba variant (None: :func:`choose_variant`);
-    max_scenes : scenes kept warm."""
+    max_scenes : scenes kept warm; basis : the project's :class:`~pipeline.model.rig_basis.RigBasis`
+    (None: ``identity`` requests are refused)."""
 
-    def __init__(self, project: Project | str, variant: str | None = None, max_scenes: int = MAX_SCENES):
+    def __init__(self, project: Project | str, variant: str | None = None, max_scenes: int = MAX_SCENES,
+                 basis=None):
         self.project = project if isinstance(project, Project) else Project(project)
+        self.basis = basis
         self.variant = variant
         self.max_scenes = max_scenes
         self.lock = threading.RLock()  # one render (and one stage edit) at a time
@@ -403,6 +451,35 @@ class Engine:
                     centres[side] += weight * (np.asarray(other_centres[side], np.float64) - base_centres[side])
         return points, centres
 
+    def basis_info(self) -> dict:
+        """What the explorer needs for identity sliders: {"k", "sex", "age" (whether each has a
+        direction), ranges} or {"k": 0} without a basis."""
+        b = self.basis
+        if b is None:
+            return {"k": 0}
+        return {"k": b.k, "sex": b.sex_direction is not None, "age": b.age_direction is not None,
+                "central": b.central, "key": b.key, "shape_range": list(SHAPE_RANGE), "sex_range": list(SEX_RANGE),
+                "age_range": list(AGE_RANGE)}
+
+    def _identity(self, face: _Face, identity: tuple):
+        """The basis's head points and eye centres of a parsed identity (module docstring)."""
+        if self.basis is None:
+            raise RequestError("identity needs the project's rig basis: start the server with --basis K "
+                               "(facestim serve --basis 10)")
+        shape, sex, age = identity
+        try:
+            c = self.basis.coefficients(shape, sex, age)
+        except ValueError as exc:
+            raise RequestError(f"identity: {exc}") from None
+        points, centres = self.basis.evaluate(c)
+        if not face.rigs.eyes:
+            centres = None
+        base, _ = self._shape(face.name)
+        if points.shape != base.shape:
+            raise RequestError(f"identity: the rig basis has {len(points)} head vertices, face {face.name!r} "
+                               f"{len(base)} (rebuild the basis, or show it on a rig of the same generic head)")
+        return points, centres
+
     def _author(self, face: _Face, request: RenderRequest) -> dict:
         """Author the request into the face stage's session layer (cleared first); returns info."""
         from pipeline.model.facs import resolve
@@ -414,8 +491,8 @@ class Engine:
         rigs, design, stage = face.rigs, face.design, face.stage
         info: dict = {}
         mixed = None
-        if request.blend:
-            mixed = self._mix(face, request.blend)
+        if request.blend or request.identity:
+            mixed = self._mix(face, request.blend) if request.blend else self._identity(face, request.identity)
             if mixed[1] is not None:
                 rigs = replace(rigs, eye_centres={face.name: mixed[1]})
         spec = request.expression if isinstance(request.expression, str) else dict(request.expression)

@@ -8,7 +8,10 @@
   with one level per factor -- the face, the expression (its exact weights), the gaze (angles or
   target; ``"camera"`` becomes the camera's position as a target), the view and the render
   settings -- that ``facestim render designs/<name>.toml --project DIR`` renders. It is read back
-  with :func:`pipeline.render.design.load_design` before the answer (the round trip).
+  with :func:`pipeline.render.design.load_design` before the answer (the round trip). A recipe
+  with an identity mix (``blend``) or a rig-basis identity (``identity``) is refused: a design row
+  names a rigged face; the refusal gives the ``facestim face --coefficients`` line that makes the
+  basis identity a real face.
 
 Both are written atomically; the answer names the file and what was saved.
 """
@@ -42,6 +45,20 @@ def expression_weights(engine: Engine, request) -> dict[str, float]:
         raise RequestError(f"expression: {exc.problem}") from None
 
 
+def identity_refusal(engine: Engine, request) -> str:
+    """Why a design cannot hold an identity from the rig basis, and the commands that make it a
+    real face: its coefficients (sex / age folded in) for ``facestim face --coefficients``."""
+    shape, sex, age = request.identity
+    try:
+        c = engine.basis.coefficients(shape, sex, age) if engine.basis is not None else list(shape)
+    except ValueError as exc:
+        raise RequestError(f"identity: {exc}") from None
+    values = ",".join(f"{v:.4g}" for v in c)
+    return ("a design row names a face with a rig, and an identity from the rig basis has none: make it one with "
+            f"facestim face --name NAME --coefficients \"shape={values}\" and facestim rig --face NAME, "
+            "or save the expression as a preset")
+
+
 def design_toml(engine: Engine, name: str, request) -> str:
     """The text of a one-row design holding ``request`` (module docstring)."""
     from pipeline.model.facs import preset_from_weights
@@ -51,6 +68,8 @@ def design_toml(engine: Engine, name: str, request) -> str:
     if request.blend:
         raise RequestError("a design row names a face with a rig, and an identity mix has none: make the mix a "
                            "face (facestim face) and rig it (facestim rig), or save the expression as a preset")
+    if request.identity:
+        raise RequestError(identity_refusal(engine, request))
     weights = expression_weights(engine, request)
     spec = preset_from_weights("saved", weights).spec if weights else "neutral"
     lines = [f"# saved by facestim serve from the explorer: {json.dumps(request.recipe())}",

@@ -21,7 +21,9 @@ Endpoints (JSON bodies and answers are UTF-8; every error is ``{"error": "<one l
                                 width, height, spp, seed, format; gaze=camera|none or
                                 gaze_azimuth, gaze_elevation, gaze_distance, or gaze_target=x,y,z;
                                 view_azimuth, view_elevation, view_distance;
-                                blend=face:weight,face:weight
+                                blend=face:weight,face:weight;
+                                identity_shape=c1,c2,..., identity_sex, identity_age
+    GET  /api/basis             the rig basis the server has: {"k", "sex", "age", ranges} ({"k": 0}: none)
     POST /api/save              save a recipe: {"kind": "preset" | "design", "name", "recipe"}
 
 ``/api/render`` answers ``image/png`` (8-bit sRGB) by default, or with ``format = "path"`` JSON
@@ -97,6 +99,11 @@ def query_request(query: str) -> dict:
             if not colon:
                 raise RequestError(f"blend {part!r} must be face:weight")
             out["blend"][name] = weight
+    identity = {k[9:]: params.pop(k) for k in list(params) if k in ("identity_shape", "identity_sex", "identity_age")}
+    if identity:
+        if "shape" in identity:
+            identity["shape"] = [v for v in identity["shape"].split(",") if v.strip()]
+        out["identity"] = identity
     view = {k[5:]: params.pop(k) for k in list(params) if k in ("view_azimuth", "view_elevation", "view_distance")}
     if view:
         out["view"] = view
@@ -165,6 +172,8 @@ class Handler(BaseHTTPRequestHandler):
                 return self._render(data, start)
             if method == "GET" and path == "/api/health":
                 return self._json(200, {"ok": True, "faces": self.server.engine.faces(), "version": __version__})
+            if method == "GET" and path == "/api/basis":
+                return self._json(200, self.server.engine.basis_info())
             if method == "GET" and path == "/api/faces":
                 return self._json(200, {"faces": self.server.engine.faces()})
             if method == "GET" and path.startswith("/api/faces/"):

@@ -48,3 +48,20 @@ def server(project):
 @pytest.fixture(scope="module")
 def client(server):
     return FaceStimClient(server.url, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def basis(project):
+    """A made-up rig basis (k = 2) on face_a's head: component 1 widens the head 5 % per SD (and the
+    eyes 1.6 mm each), component 2 lengthens it 4 % per SD; sex = +0.5 SD of component 1 per unit."""
+    import numpy as np
+
+    from pipeline.model.rig_basis import from_rigs
+    from pipeline.usd.serve_layer import neutral_head_points
+    from tests.stimulus_rigs import EYE_CENTRES
+
+    points = neutral_head_points(project / "faces" / "face_a" / "rig.usdc")
+    eyes = {s: np.asarray(c, np.float64) for s, c in EYE_CENTRES.items()}
+    wide = {s: c * np.array([1.05, 1, 1]) for s, c in eyes.items()}
+    plus = [(points * np.array([1.05, 1, 1]), wide), (points * np.array([1, 1.04, 1]), eyes)]
+    return from_rigs((points, eyes), plus, sex_direction=np.array([0.5, 0.0]), age_direction=None, key="test")

@@ -1,7 +1,8 @@
 """The browser explorer (pipeline/serve/static), driven in headless Chromium with Playwright: the
 page loads and shows a render, moving an AU slider, a gaze slider and a preset button changes
 the image, and the saved recipe (design row and preset) round-trips through
-pipeline.render.design and pipeline.model.facs.
+pipeline.render.design and pipeline.model.facs; the identity sliders over a (made-up) rig basis
+change the image and reset the mix, and their recipe is refused as a design row.
 
 Needs Debian's ``chromium`` (``apt-get install chromium``; or $FACESTIM_CHROMIUM naming a
 Chromium binary) and the ``playwright`` wheel (``pip install 'facestim[browser]'``; its own
@@ -25,7 +26,8 @@ TIMEOUT_MS = 240_000
 
 
 @pytest.fixture(scope="module")
-def page(server):
+def page(server, basis):
+    server.engine.basis = basis  # the identity sliders (made-up k = 2 basis of conftest)
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True,
                                     args=["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"])
@@ -119,4 +121,17 @@ def test_sliders_change_the_image_and_the_recipe_round_trips(page, project):
     assert _pixels(page) != shown
     page.click("#save-design")  # a mix has no rig: refused with the reason, nothing saved
     page.wait_for_function("document.getElementById('error').textContent.includes('identity mix')")
+    assert not page.errors
+
+    mixed = _pixels(page)
+    assert page.locator("#identity-sex").count() == 1 and page.locator("#identity-age").count() == 0
+    _change(page, lambda: page.fill("#identity-shape-0", "2"))  # the rig basis: resets the mix
+    sent = json.loads(page.evaluate("JSON.stringify(recipe())"))
+    assert "blend" not in sent and sent["identity"] == {"shape": [2], "sex": 0, "age": 0}
+    wide = _pixels(page)
+    assert wide not in (mixed, shown)
+    _change(page, lambda: page.fill("#identity-sex", "1"))
+    assert _pixels(page) != wide
+    page.click("#save-design")  # a basis identity has no rig: refused with the command that makes one
+    page.wait_for_function("document.getElementById('error').textContent.includes('--coefficients')")
     assert not page.errors

@@ -94,12 +94,51 @@ function recipe() {
     if (+input.value !== 0) blend[input.dataset.face] = +input.value;
   }
   if (Object.keys(blend).length) body.blend = blend;
+  const identity = identityOf();
+  if (identity) body.identity = identity;
   if (mode === "camera") body.gaze = "camera";
   if (mode === "angles") {
     body.gaze = { azimuth: +$("gaze-azimuth").value, elevation: +$("gaze-elevation").value,
                   distance: +$("gaze-distance").value };
   }
   return body;
+}
+
+// Identity sliders over the server's rig basis (GET /api/basis): shape components in SD units and
+// sex / age changes along the attribute directions. Sent only when one is not zero; a mix (blend)
+// and an identity exclude each other on the server, so moving one kind resets the other.
+function identityOf() {
+  if (!state.basis || !state.basis.k) return null;
+  const shape = [];
+  for (let i = 0; i < state.basis.k; i++) shape.push(+$(`identity-shape-${i}`).value);
+  while (shape.length && shape[shape.length - 1] === 0) shape.pop();
+  const sex = $("identity-sex") ? +$("identity-sex").value : 0;
+  const age = $("identity-age") ? +$("identity-age").value : 0;
+  if (!shape.length && !sex && !age) return null;
+  return { shape, sex, age };
+}
+
+function resetAll(selector) {
+  for (const input of document.querySelectorAll(selector)) input.value = 0;
+}
+
+function buildIdentity() {
+  const box = $("identity");
+  box.textContent = "";
+  const basis = state.basis;
+  $("identity-note").hidden = !basis.k;
+  if (!basis.k) return;
+  const add = (id, text, min, max, step) => {
+    const label = document.createElement("label");
+    const input = document.createElement("input");
+    Object.assign(input, { type: "range", id, min, max, step, value: 0 });
+    input.addEventListener("input", () => { resetAll("#blend input"); changed(); });
+    label.append(text, input, document.createElement("output"));
+    box.append(label);
+  };
+  for (let i = 0; i < basis.k; i++) add(`identity-shape-${i}`, `component ${i + 1} (SD) `, -3, 3, 0.1);
+  if (basis.sex) add("identity-sex", "sex (female → male) ", -1, 1, 0.05);
+  if (basis.age) add("identity-age", "age (years) ", -30, 30, 1);
 }
 
 async function render() {
@@ -168,7 +207,7 @@ function buildBlend() {
     const input = document.createElement("input");
     Object.assign(input, { type: "range", id: `blend-${other}`, min: -1, max: 2, step: 0.05, value: 0 });
     input.dataset.face = other;
-    input.addEventListener("input", changed);
+    input.addEventListener("input", () => { resetAll("#identity input"); changed(); });
     label.append(`toward ${other} `, input, document.createElement("output"));
     box.append(label);
   }
@@ -212,6 +251,8 @@ async function main() {
   state.faces = faces;
   for (const face of faces) $("face").append(new Option(face, face));
   await loadPresets();
+  state.basis = await getJSON("/api/basis");
+  buildIdentity();
   $("face").addEventListener("change", loadFace);
   for (const id of ["gaze-mode", "gaze-azimuth", "gaze-elevation", "gaze-distance", "view-azimuth", "view-elevation", "view-distance",
                     "size", "quality", "spp", "seed"]) {
