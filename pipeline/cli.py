@@ -622,8 +622,12 @@ def cmd_serve(args) -> int:
         def progress(done, total, seconds):
             print(f"facestim serve: rig basis {done}/{total} rigs ({seconds:.0f} s)", file=sys.stderr, flush=True)
 
-        server.engine.basis = build_basis(server.engine.project, args.basis, central=args.basis_central,
-                                          progress=progress)
+        try:
+            server.engine.basis = build_basis(server.engine.project, args.basis, central=args.basis_central,
+                                              progress=progress)
+        except BaseException:
+            server.server_close()
+            raise
         log.info("rig basis of %d shape components ready (identity sliders)", args.basis)
     faces = server.engine.faces()
     if not faces:

@@ -16,9 +16,11 @@ a face name (:meth:`pipeline.project.Project.face_names` and the server skip it)
 offsets) of the rig it is applied to.
 
 **Linearisation error** (:func:`linearisation_error`, against a real rig of the same coefficients;
-/tmp/eyefit_after2 demo project, 4 subjects, metric model, K = 10 forward differences, 3 random
-identities at Mahalanobis radius 2 in the first 10 components): see the README's "Rig basis"
-section for the figures measured.
+the demo project (a copy of /tmp/eyefit_after2), K = 10 forward differences, 3 random identities at
+Mahalanobis radius 2 in the first 10 components): head RMS 0.004-0.017 mm, max 0.09-0.28 mm, eye
+centres <= 0.006 mm, for identities 1.3-3.4 mm RMS from the mean. Keeping the base rig's AU
+offsets costs more: up to 2.85 mm at weight 1 for the jaw AUs (AU26/27), 0.64 mm for AU12. Build:
+160 s for the 11 rigs on 2 shared cores. README, "Rig basis".
 """
 
 from __future__ import annotations

@@ -78,3 +78,10 @@ def test_identity_requests_are_refused_clearly(project, basis):
 def test_identity_query_parameters():
     q = query_request("face=face_a&identity_shape=0.5,-1&identity_sex=0.2")
     assert parse_request(q).identity == ((0.5, -1.0), 0.2, 0.0)
+
+
+def test_serve_basis_without_a_fit_is_one_line(project, capsys):
+    from pipeline.cli import main
+
+    assert main(["serve", "--project", str(project), "--port", "0", "--basis", "2"]) == 2
+    assert "rig basis needs model.usdc" in capsys.readouterr().err
