@@ -20,7 +20,8 @@ the demo project (a copy of /tmp/eyefit_after2), K = 10 forward differences, 3 r
 Mahalanobis radius 2 in the first 10 components): head RMS 0.004-0.017 mm, max 0.09-0.28 mm, eye
 centres <= 0.006 mm, for identities 1.3-3.4 mm RMS from the mean. Keeping the base rig's AU
 offsets costs more: up to 2.85 mm at weight 1 for the jaw AUs (AU26/27), 0.64 mm for AU12. Build:
-160 s for the 11 rigs on 2 shared cores. README, "Rig basis".
+160 s for the 11 rigs on 2 shared cores. Central differences (21 rigs, 258 s): head RMS
+0.004-0.046 mm, max 0.05-0.48 mm -- not uniformly better, so not the default. README, "Rig basis".
 """
 
 from __future__ import annotations
