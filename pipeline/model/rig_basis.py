@@ -87,9 +87,9 @@ class RigBasis:
         return out
 
     @classmethod
-    def from_arrays(cls, data) -> "RigBasis":
+    def from_arrays(cls, data) -> RigBasis:
         eyes = dict(zip(SIDES, np.asarray(data["mean_eyes"], np.float64))) if "mean_eyes" in data else None
-        get = lambda name: np.asarray(data[name], np.float64) if name in data else None  # noqa: E731
+        get = lambda name: np.asarray(data[name], np.float64) if name in data else None
         return cls(np.asarray(data["mean_points"], np.float64), eyes, np.asarray(data["deltas"], np.float64),
                    np.asarray(data["eye_deltas"], np.float64), get("sex_direction"), get("age_direction"),
                    str(data["key"]), bool(data["central"]))
@@ -113,7 +113,7 @@ def from_rigs(mean: tuple, plus: list, minus: list | None = None, sex_direction=
                            for (p, _), (m, _) in zip(plus, minus)])
         eye_deltas = np.stack([(eye_array(e) - eye_array(f)) / 2 for (_, e), (_, f) in zip(plus, minus)])
     k = len(plus)
-    cut = lambda d: None if d is None else np.asarray(d, np.float64)[:k]  # noqa: E731
+    cut = lambda d: None if d is None else np.asarray(d, np.float64)[:k]
     return RigBasis(np.asarray(points, np.float64), None if eyes is None else {s: np.asarray(eyes[s], np.float64)
                                                                                 for s in SIDES},
                     deltas, eye_deltas, cut(sex_direction), cut(age_direction), key, minus is not None)

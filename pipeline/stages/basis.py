@@ -26,7 +26,6 @@ offsets costs more: up to 2.85 mm at weight 1 for the jaw AUs (AU26/27), 0.64 mm
 
 from __future__ import annotations
 
-import hashlib
 import io
 import logging
 import os
