@@ -436,19 +436,24 @@ class Engine:
         return points, centres
 
     def _mix(self, face: _Face, blend: tuple):
-        """The mixed neutral head points and eye centres (module docstring, ``blend``)."""
+        """The mixed neutral head points and eye centres (module docstring, ``blend``): the shown
+        face plus ``w * (other - shown)`` per other face (:func:`pipeline.model.morph.mix_arrays`
+        with the shown face weighted ``1 - sum(w)``)."""
+        from pipeline.model.morph import mix_arrays
+
         base, base_centres = self._shape(face.name)
-        points = base.copy()
-        centres = None if base_centres is None else {k: np.array(v, np.float64) for k, v in base_centres.items()}
-        for other, weight in blend:
-            other_points, other_centres = self._shape(other)
+        shapes = [self._shape(other) for other, _ in blend]
+        for (other, _), (other_points, _) in zip(blend, shapes):
             if other_points.shape != base.shape:
                 raise RequestError(f"blend: face {other!r} has {len(other_points)} head vertices, {face.name!r} "
                                    f"{len(base)} (a mix needs rigs of one generic head)")
-            points += weight * (other_points - base)
-            if centres is not None and other_centres is not None:
-                for side in centres:
-                    centres[side] += weight * (np.asarray(other_centres[side], np.float64) - base_centres[side])
+        weights = np.array([1.0 - sum(w for _, w in blend)] + [w for _, w in blend])
+        points = mix_arrays(weights, [base] + [p for p, _ in shapes])
+        if base_centres is None:
+            return points, None
+        centres = {side: mix_arrays(weights, [base_centres[side]] + [c[side] if c is not None else base_centres[side]
+                                                                     for _, c in shapes])
+                   for side in base_centres}
         return points, centres
 
     def basis_info(self) -> dict:
