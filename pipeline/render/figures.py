@@ -86,7 +86,7 @@ def _font(size: int):
         return ImageFont.load_default()
 
 
-def _text(draw: ImageDraw.ImageDraw, xy, text: str, size: int = 14, anchor: str = "la", fill=INK) -> None:
+def draw_text(draw: ImageDraw.ImageDraw, xy, text: str, size: int = 14, anchor: str = "la", fill=INK) -> None:
     draw.text(xy, text, font=_font(size), fill=fill, anchor=anchor)
 
 
@@ -187,11 +187,11 @@ def panel_grid(panels: list[list[np.ndarray]], row_labels: list[str], col_labels
     rows, cols = len(panels), len(panels[0])
     image = Image.new("RGB", (label_width + cols * w, header + rows * h), (255, 255, 255))
     draw = ImageDraw.Draw(image)
-    _text(draw, (label_width + cols * w // 2, 6), title, 16, "ma")
+    draw_text(draw, (label_width + cols * w // 2, 6), title, 16, "ma")
     for j, label in enumerate(col_labels):
-        _text(draw, (label_width + j * w + w // 2, header - 6), label, 14, "md")
+        draw_text(draw, (label_width + j * w + w // 2, header - 6), label, 14, "md")
     for i, row in enumerate(panels):
-        _text(draw, (label_width // 2, header + i * h + h // 2), row_labels[i], 14, "mm")
+        draw_text(draw, (label_width // 2, header + i * h + h // 2), row_labels[i], 14, "mm")
         for j, panel in enumerate(row):
             image.paste(Image.fromarray(panel), (label_width + j * w, header + i * h))
     return image
@@ -240,14 +240,14 @@ def _axes_box(draw, box, ymax: float, k: int, xlabel: str) -> None:
         y = y1 - (y1 - y0) * pct / ymax
         draw.line([(x0 - 4, y), (x0, y)], fill=INK)
         draw.line([(x0 + 1, y), (x1, y)], fill=(228, 228, 228))
-        _text(draw, (x0 - 7, y), f"{pct}%", 11, "rm")
+        draw_text(draw, (x0 - 7, y), f"{pct}%", 11, "rm")
     step = max(1, int(np.ceil(k / 10)))
     width = (x1 - x0) / k
     for i in range(0, k, step):
         x = x0 + width * (i + 0.5)
         draw.line([(x, y1), (x, y1 + 4)], fill=INK)
-        _text(draw, (x, y1 + 6), str(i + 1), 11, "ma")
-    _text(draw, ((x0 + x1) / 2, y1 + 22), xlabel, 12, "ma")
+        draw_text(draw, (x, y1 + 6), str(i + 1), 11, "ma")
+    draw_text(draw, ((x0 + x1) / 2, y1 + 22), xlabel, 12, "ma")
 
 
 def _dashed(draw, start, end, fill, dash: int = 6) -> None:
@@ -268,7 +268,7 @@ def scree_plot(model: MorphableModel, width: int = 520, height: int = 340) -> Im
         k = len(share)
         box = (p * width + 62, 44, p * width + width - 20, height - 50)
         x0, y0, x1, y1 = box
-        _text(draw, ((x0 + x1) / 2, 10), f"{kind.capitalize()}: {k} components, {cumulative[-1]:.1f}% of the "
+        draw_text(draw, ((x0 + x1) / 2, 10), f"{kind.capitalize()}: {k} components, {cumulative[-1]:.1f}% of the "
               f"variance of {model.n_subjects} faces", 14, "ma")
         _axes_box(draw, box, 100.0, k, "component")
         bar = (x1 - x0) / k
@@ -284,13 +284,13 @@ def scree_plot(model: MorphableModel, width: int = 520, height: int = 340) -> Im
         if model.variance_kept > 0:
             y = y1 - 100 * model.variance_kept * scale
             _dashed(draw, (x0, y), (x1, y), (150, 150, 150))
-            _text(draw, (x1 - 2, y + 3), f"{100 * model.variance_kept:g}% kept", 11, "ra", (120, 120, 120))
+            draw_text(draw, (x1 - 2, y + 3), f"{100 * model.variance_kept:g}% kept", 11, "ra", (120, 120, 120))
         legend_x = x0 + 0.45 * (x1 - x0)
         draw.rectangle([legend_x, y0 + 0.45 * (y1 - y0), legend_x + 10, y0 + 0.45 * (y1 - y0) + 10], fill=ink)
-        _text(draw, (legend_x + 16, y0 + 0.45 * (y1 - y0) - 1), "per component", 12)
+        draw_text(draw, (legend_x + 16, y0 + 0.45 * (y1 - y0) - 1), "per component", 12)
         draw.line([(legend_x, y0 + 0.45 * (y1 - y0) + 24), (legend_x + 10, y0 + 0.45 * (y1 - y0) + 24)],
                   fill=INK, width=2)
-        _text(draw, (legend_x + 16, y0 + 0.45 * (y1 - y0) + 17), "cumulative", 12)
+        draw_text(draw, (legend_x + 16, y0 + 0.45 * (y1 - y0) + 17), "cumulative", 12)
     return image
 
 

@@ -934,7 +934,7 @@ def continuum_faces(project, face: str, values, reference: str = "all", rig: boo
     of = face if face in model.subjects else project.face_layer(face)
     if not (face in model.subjects or Path(of).is_file()):
         raise mm.MorphError(f"unknown face {face!r}: neither a training subject nor {of}")
-    coefficients, label, sex, age = face_stage._source(project.root, model, of)
+    coefficients, label, sex, age = face_stage.face_coefficients(project.root, model, of)
     try:
         ref = synthesis.group_mean(model, reference)
     except ValueError as exc:

@@ -18,7 +18,7 @@ from PIL import Image, ImageDraw
 from pipeline.atomic import atomic_write
 from pipeline.model import regions as R
 from pipeline.model.pca import MorphableModel
-from pipeline.render.figures import _text, panel_grid
+from pipeline.render.figures import draw_text, panel_grid
 from pipeline.render.raster import TEXTURE_AMBIENT, fit_view, render_srgb
 
 #: Linear RGB tint of each base region (sides share a colour).
@@ -56,7 +56,7 @@ def region_figure(model: MorphableModel, size: int = 320, soft: str = "eyes,mout
     for name, colour in COLOURS.items():
         srgb = tuple(int(round(255 * (1.055 * c ** (1 / 2.4) - 0.055))) for c in colour)
         draw.rectangle([x, grid.height + 8, x + 12, grid.height + 20], fill=srgb)
-        _text(draw, (x + 16, grid.height + 7), name, 13)
+        draw_text(draw, (x + 16, grid.height + 7), name, 13)
         x += 16 + 8 * len(name) + 14
     return image
 

@@ -58,12 +58,14 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from pipeline.atomic import Staging
+from pipeline.errors import InputError
 from pipeline.geometry.mesh import vertex_normals
+from pipeline.model import facs
 from pipeline.model import revcorr as rc
 from pipeline.model import synthesis
 from pipeline.model.synthesis import Coefficients
 from pipeline.project import Project, check_name
-from pipeline.render.figures import _text, panel_grid
+from pipeline.render.figures import draw_text, panel_grid
 from pipeline.render.raster import DEFAULT_AMBIENT, TEXTURE_AMBIENT, fit_view, render_srgb
 
 log = logging.getLogger(__name__)
@@ -117,8 +119,7 @@ def _floats(text: str) -> np.ndarray:
 
 def _model_base(project, base: str):
     """(model, Coefficients, description) of a shape/texture base."""
-    from pipeline.errors import InputError
-    from pipeline.stages.face import _source, load_model
+    from pipeline.stages.face import face_coefficients, load_model
 
     model = load_model(project)
     if base in ("average", "mean"):
@@ -128,7 +129,7 @@ def _model_base(project, base: str):
     if layer is not None and not layer.is_file():
         raise InputError(f"base {base!r} is neither average, a training subject nor a face "
                          f"(faces/{base}/face.usdc)", layer)
-    coefficients, label, _, _ = _source(project, model, base if layer is None else layer)
+    coefficients, label, _, _ = face_coefficients(project, model, base if layer is None else layer)
     return model, synthesis.check(model, coefficients), f"{label}"
 
 
@@ -150,7 +151,6 @@ def _rig_colours(head, texture: Path | None) -> np.ndarray:
 
 
 def _rig_file(project, base: str):
-    from pipeline.errors import InputError
     from pipeline.usd.rig_layer import read_rig_layer
 
     project = project if isinstance(project, Project) else Project(project)
@@ -163,7 +163,6 @@ def _rig_file(project, base: str):
 
 def face_source(project, stimuli: rc.StimulusSet) -> FaceSource:
     """The meshes of ``stimuli``, from the project's model or the base rig (module docstring)."""
-    from pipeline.model import facs
     from pipeline.model.rig import evaluate_rig
 
     if stimuli.space == "au":
@@ -226,8 +225,6 @@ def make_study(project, space: str, base: str = "average", n_trials: int = 100, 
     """The stimulus set of a study (nothing written). n_components : shape/texture dimensions with
     noise (default: all the model has); aus : AU tokens with noise (default the rig's bilateral
     ones); expression : the AU study's base expression (default neutral)."""
-    from pipeline.errors import InputError
-    from pipeline.model import facs
 
     if space not in rc.SPACES:
         raise InputError(f"--space must be one of {', '.join(rc.SPACES)}, got {space!r}")
@@ -267,7 +264,6 @@ def write_study(project, name: str, stimuli: rc.StimulusSet, size: int = 256, re
     the first ``limit`` trials only when given. Files appear together or not at all. An existing
     study is an InputError unless ``force``; then its images that the new study does not have are
     removed after the new files are in place."""
-    from pipeline.errors import InputError
 
     if size < 16:
         raise InputError(f"--size must be at least 16 pixels, got {size}")
@@ -301,7 +297,6 @@ def write_study(project, name: str, stimuli: rc.StimulusSet, size: int = 256, re
 def au_spec(stimuli: rc.StimulusSet, trial: int, side: int) -> str:
     """The expression spec (pipeline.model.facs syntax) of an AU study's stimulus: the base
     expression with the noise tokens at the stimulus's weights (exact repr), zeros left out."""
-    from pipeline.model import facs
 
     weights = dict(facs.parse_expression(stimuli.meta.get("expression") or "neutral"))
     weights.update(zip(stimuli.labels.tolist(), stimuli.vectors(side)[trial - 1].tolist()))
@@ -367,9 +362,9 @@ def colour_bar(height: int, limit: float, label: str, width: int = 130) -> Image
     for frac, value in ((0.0, limit), (0.5, 0.0), (1.0, -limit)):
         y = top + frac * (bottom - top - 1)
         draw.line([(x1, y), (x1 + 5, y)], fill=(30, 30, 30))
-        _text(draw, (x1 + 8, y), f"{value:+.3g}" if value else "0", 12, "lm")
+        draw_text(draw, (x1 + 8, y), f"{value:+.3g}" if value else "0", 12, "lm")
     for i, line in enumerate(_wrap(label, 18)):
-        _text(draw, (4, 4 + 14 * i), line, 11)
+        draw_text(draw, (4, 4 + 14 * i), line, 11)
     return image
 
 
@@ -395,7 +390,7 @@ def heat_map(source: FaceSource, vector: np.ndarray, size: int, title: str) -> t
     image = Image.new("RGB", (size + bar.width, max(size, bar.height) + 28), (255, 255, 255))
     image.paste(Image.fromarray(face), (0, 28))
     image.paste(bar, (size, 28))
-    _text(ImageDraw.Draw(image), ((size + bar.width) // 2, 6), title, 13, "ma")
+    draw_text(ImageDraw.Draw(image), ((size + bar.width) // 2, 6), title, 13, "ma")
     return image, limit
 
 
@@ -455,7 +450,6 @@ def _save_ci(tmp: Path, ci: rc.ClassificationImage, k: float) -> None:
 def write_ci_face_layer(project, name: str, stimuli: rc.StimulusSet, vector: np.ndarray, description: str) -> Path:
     """``faces/<name>/face.usdc`` of a shape/texture study's vector (e.g. base + k CI), for the
     photoreal path (``facestim rig --face NAME`` then a design render)."""
-    from pipeline.errors import InputError
     from pipeline.stages.face import load_model, write_face
 
     if stimuli.space == "au":

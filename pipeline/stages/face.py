@@ -197,7 +197,7 @@ def average(project, name: str, sex: str | None = None, subjects=None) -> FaceRe
     return FaceResult(path, c, description)
 
 
-def _source(project, model: MorphableModel, source: str | os.PathLike):
+def face_coefficients(project, model: MorphableModel, source: str | os.PathLike):
     """A face given as a training subject id or a resample.usdc / face.usdc path: (coefficients,
     label, sex, age_years)."""
     if str(source) in model.subjects:
@@ -222,7 +222,7 @@ def caricature(project, name: str, factor: float, of: str | os.PathLike, relativ
     model = load_model(project)
     if of is None:
         raise InputError("a caricature needs the face to exaggerate (--of SUBJECT or a face layer path)")
-    face, label, sex, age = _source(project, model, of)
+    face, label, sex, age = face_coefficients(project, model, of)
     try:
         reference = synthesis.group_mean(model, relative_to)
         c = synthesis.caricature(face, reference, factor)
@@ -304,7 +304,7 @@ def attribute(project, name: str, attribute_name: str, value: float, relative: b
     model = load_model(project)
     if source is None:
         raise InputError("an attribute edit needs the face to start from (--from SUBJECT or a face layer path)")
-    face, label, sex, age = _source(project, model, source)
+    face, label, sex, age = face_coefficients(project, model, source)
     current = {"sex": synthesis.SEX_CODE.get(sex), "age": age if age >= 0 else None}[attribute_name]
     if relative:
         amount = value
