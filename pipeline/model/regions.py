@@ -67,7 +67,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.errors import InputError
 from pipeline.geometry.layout import GridLayout
-from pipeline.model.facs import _smoothstep
+from pipeline.model.facs import EASINGS
 
 __all__ = ["BASE_REGIONS", "GROUPS", "REGION_NAMES", "PRIORITY", "DEFAULT_BLEND_MM", "MAX_SLOPE",
            "RegionError", "RegionSet", "face_regions", "model_regions", "grid_lattice", "parse_regions", "region_weights", "blend_faces",
@@ -332,7 +332,7 @@ def region_weights(regions: RegionSet, names, blend_mm: float = DEFAULT_BLEND_MM
     d = np.min([regions.distance(r) for r in names], axis=0)
     if blend_mm == 0:
         return (d == 0).astype(np.float64)
-    return 1.0 - _smoothstep(np.clip(d / blend_mm, 0.0, 1.0))
+    return 1.0 - EASINGS["smoothstep"](np.clip(d / blend_mm, 0.0, 1.0))
 
 
 def mesh_edges(layout: GridLayout) -> np.ndarray:

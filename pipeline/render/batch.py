@@ -111,7 +111,7 @@ def software_versions() -> dict[str, str]:
     return out
 
 
-def _hash(data) -> str:
+def json_sha256(data) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -261,7 +261,7 @@ def plan(design: Design, project: Project | str | os.PathLike, force: bool = Fal
             recipe["gaze"]["target"] = np.round(at.target, 9).tolist()
             recipe["gaze"]["head_target"] = np.round(solution.target, 9).tolist()
             recipe["eyes"] = {side: np.round(rigs.eye_centres[row.identity][side], 9).tolist() for side in "LR"}
-        digest = _hash(recipe)
+        digest = json_sha256(recipe)
         files = {fmt: folder / f"{row.stem}{SUFFIXES[fmt]}" for fmt in r.formats}
         if r.labels:
             files["labels"] = folder / f"{row.stem}_labels.png"

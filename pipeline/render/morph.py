@@ -489,7 +489,7 @@ def load_sources(project, names) -> dict[str, Source]:
     from pipeline.render.bridge import load_texture
     from pipeline.usd.layers import open_stage
     from pipeline.usd.rig_layer import read_rig_layer
-    from pipeline.usd.stimulus_layer import RIG_EYES, _eye_centre
+    from pipeline.usd.stimulus_layer import RIG_EYES, eye_centre
 
     out = {}
     first = None
@@ -500,7 +500,7 @@ def load_sources(project, names) -> dict[str, Source]:
         rig = read_rig_layer(path)
         stage = open_stage(path)
         eyes = all(stage.GetPrimAtPath(p).IsValid() for p in RIG_EYES)
-        centres = {s: _eye_centre(stage, path, p) for s, p in zip("LR", RIG_EYES)} if eyes else None
+        centres = {s: eye_centre(stage, path, p) for s, p in zip("LR", RIG_EYES)} if eyes else None
         eye_points = {}
         if eyes:
             for prim in Usd.PrimRange(stage.GetPrimAtPath("/Rig/Eyes")):
@@ -612,7 +612,7 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
     from pipeline.project import Project
     from pipeline.render.bridge import RenderOptions, StageRenderer
     from pipeline.usd import stimulus_layer as sl
-    from pipeline.usd.stimulus_layer import _matrix as _matrix4d
+    from pipeline.usd.stimulus_layer import gf_matrix
 
     project = project if isinstance(project, Project) else Project(project)
     loading = time.perf_counter()
@@ -695,9 +695,9 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
                     w, x, y, z = (float(v) for v in rotations[s].quaternion)
                     stage.GetPrimAtPath(sl.EYES.AppendChild(f"Eye_{s}")).GetAttribute("xformOp:orient").Set(
                         Gf.Quatf(w, x, y, z), zeros)
-            face.GetAttribute("xformOp:transform").Set(_matrix4d(pose_about(centre, *r.pose)), zeros)
+            face.GetAttribute("xformOp:transform").Set(gf_matrix(pose_about(centre, *r.pose)), zeros)
             position = orbit_position(centre, r.view[0], r.view[1], r.view[2])
-            camera.GetAttribute("xformOp:transform").Set(_matrix4d(look_at(position, centre)), zeros)
+            camera.GetAttribute("xformOp:transform").Set(gf_matrix(look_at(position, centre)), zeros)
         composed = time.perf_counter()
         if renderer is None:
             renderer = StageRenderer(stage, options, zeros)
@@ -823,7 +823,7 @@ def recipe_hash(spec: MorphSpec, project) -> str:
     """SHA-256 of what the frames depend on: the spec (its tables and the design's camera, render
     and lighting), every source's rig.usdc and texture files, and the software versions."""
     from pipeline.provenance import file_sha256
-    from pipeline.render.batch import _hash, software_versions
+    from pipeline.render.batch import json_sha256, software_versions
 
     files = {}
     for name in spec.sources:
@@ -834,7 +834,7 @@ def recipe_hash(spec: MorphSpec, project) -> str:
         if textures.is_dir():
             for texture in sorted(textures.iterdir()):
                 files[str(texture.relative_to(project.root))] = file_sha256(texture)
-    return _hash({"spec": spec.recipe, "frames": spec.frames, "fps": str(spec.fps), "outputs": spec.outputs,
+    return json_sha256({"spec": spec.recipe, "frames": spec.frames, "fps": str(spec.fps), "outputs": spec.outputs,
                   "files": files, "software": software_versions()})
 
 

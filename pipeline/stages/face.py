@@ -121,12 +121,12 @@ class FaceResult:
 # ----------------------------------------------------------------------------- I/O
 
 
-def _project(project) -> Project:
+def as_project(project) -> Project:
     return project if isinstance(project, Project) else Project(project)
 
 
 def model_path(project) -> Path:
-    return _project(project).model_layer
+    return as_project(project).model_layer
 
 
 def load_model(project: str | os.PathLike) -> MorphableModel:
@@ -139,7 +139,7 @@ def load_model(project: str | os.PathLike) -> MorphableModel:
 
 def face_path(project, name: str) -> Path:
     """``<project>/faces/<name>/face.usdc``; InputError for a name that is not a plain folder name."""
-    return _project(project).face_layer(name)
+    return as_project(project).face_layer(name)
 
 
 def _describe_model(model: MorphableModel) -> str:
@@ -205,7 +205,7 @@ def face_coefficients(project, model: MorphableModel, source: str | os.PathLike)
         return synthesis.training_coefficients(model, row), str(source), model.sex[row], float(model.age_years[row])
     path = Path(source)
     if path.suffix.lower() in (".usdc", ".usda", ".usd") and path.is_file():
-        face, projection = _projection(model, path)
+        face, projection = projected_face(model, path)
         subject = face.subject or Subject()
         return projection.coefficients, str(path), subject.sex, subject.age_years
     shown = ", ".join(model.subjects[:5]) + (", ..." if model.n_subjects > 5 else "")
@@ -330,7 +330,7 @@ def attribute(project, name: str, attribute_name: str, value: float, relative: b
     return FaceResult(write_face(project, name, model, c, description, new_sex, new_age), c, description)
 
 
-def _projection(model: MorphableModel, path: Path) -> tuple[ResampledFace, synthesis.Projection]:
+def projected_face(model: MorphableModel, path: Path) -> tuple[ResampledFace, synthesis.Projection]:
     """A face layer and its projection into the model; InputError for a layout that differs."""
     face = read_face_layer(path)
     if face.layout != model.layout:
@@ -364,7 +364,7 @@ def project_scan(project, name: str, scan: str | os.PathLike) -> FaceResult:
     its reconstruction; the result carries the RMS reconstruction errors."""
     model = load_model(project)
     scan = Path(scan)
-    face, projection = _projection(model, scan)
+    face, projection = projected_face(model, scan)
     subject = face.subject or Subject()
     description = (f"projection of {scan} into the model (reconstruction error {projection.shape_rms_mm:.3f} mm "
                    f"RMS shape, {projection.texture_rms:.4f} RMS texture)")

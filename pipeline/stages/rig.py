@@ -159,7 +159,7 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
     from pipeline.model.pca import eye_region_mask
     from pipeline.model.rig import RigHead, deformation_gradients, transfer_offsets
     from pipeline.render.bake import bake_albedo, seam_step, to_png
-    from pipeline.stages.face import _projection
+    from pipeline.stages.face import projected_face
     from pipeline.stages.fit import model_digest
     from pipeline.usd.fit_layer import model_sha256, read_fit_info, read_fit_layer
     from pipeline.usd.model_layer import read_model_layer
@@ -214,7 +214,7 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
         shape = texture = np.zeros(0, np.float32)
         if model is not None and model.layout == face.layout:
             try:
-                _, projection = _projection(model, layer)
+                _, projection = projected_face(model, layer)
                 shape, texture = projection.coefficients.shape, projection.coefficients.texture
             except InputError as exc:
                 log.info("%s: no identity coefficients (%s)", name, exc)

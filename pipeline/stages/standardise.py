@@ -43,7 +43,7 @@ from pipeline.model.pca import MorphableModel
 from pipeline.project import MODEL_LAYER
 from pipeline.provenance import Provenance, file_sha256
 from pipeline.records import Subject
-from pipeline.stages.face import _project, face_path, load_model
+from pipeline.stages.face import as_project, face_path, load_model
 from pipeline.usd.resample_layer import read_face_layer, write_face_layer
 
 log = logging.getLogger(__name__)
@@ -101,7 +101,7 @@ def load_face(project, model: MorphableModel, name: str) -> FaceData:
         points, colors = synthesis.synthesize(model, synthesis.training_coefficients(model, row))
         return FaceData(name, points, np.clip(colors, 0, 1), Subject(sex=model.sex[row], age_years=float(model.age_years[row])),
                         f"training subject {name} (model reconstruction)")
-    known = _project(project).face_names()
+    known = as_project(project).face_names()
     shown = ", ".join(known[:6]) + (", ..." if len(known) > 6 else "") if known else "none yet"
     raise InputError(f"no face {name!r}: not {AVERAGE!r}, not a face under faces/ ({shown}) and not a training "
                      "subject of the model", path)
@@ -176,7 +176,7 @@ def _names(faces) -> list[str]:
 
 def _write(project, jobs, regions, part: str, blend_mm: float, verb: str, hint: str) -> list[StandardisedFace]:
     """jobs : (face, standard, output name) triples. Checks everything, then stages every output."""
-    project = _project(project)
+    project = as_project(project)
     chosen = R.parse_regions(regions)
     use_shape, use_texture = _part(part)
     out_names = [out for _, _, out in jobs]

@@ -161,13 +161,13 @@ def inspect_rigs(paths: dict[str, Path], design_path: Path | None = None) -> Rig
         has_eyes = all(stage.GetPrimAtPath(p).IsValid() for p in RIG_EYES)
         eyes = eyes and has_eyes
         if has_eyes:
-            eye_centres[identity] = {side: _eye_centre(stage, path, p) for side, p in zip("LR", RIG_EYES)}
+            eye_centres[identity] = {side: eye_centre(stage, path, p) for side, p in zip("LR", RIG_EYES)}
         centres.append(head_centre_of(points, eye_centres.get(identity)))
     return Rigs({k: Path(v) for k, v in paths.items()}, tokens or (), np.mean(centres, axis=0), eyes, fps,
                 eye_centres)
 
 
-def _eye_centre(stage: Usd.Stage, path: Path, eye: str) -> np.ndarray:
+def eye_centre(stage: Usd.Stage, path: Path, eye: str) -> np.ndarray:
     """(3,) float64 mm: an eye's rotation centre, its xformOp:translate (the rig contract)."""
     attr = stage.GetPrimAtPath(eye).GetAttribute("xformOp:translate")
     value = attr.Get(Usd.TimeCode.EarliestTime()) if attr else None
@@ -269,14 +269,14 @@ def expression_weights(design, level, rigs: Rigs) -> np.ndarray:
     return np.array([resolved.get(t, 0.0) for t in rigs.tokens], np.float32)
 
 
-def _matrix(m: np.ndarray) -> Gf.Matrix4d:
+def gf_matrix(m: np.ndarray) -> Gf.Matrix4d:
     return Gf.Matrix4d(*(float(v) for v in np.asarray(m, np.float64).ravel()))
 
 
 def _set_transform(prim: Usd.Prim, m: np.ndarray) -> None:
     """Author ``xformOp:transform`` and the op order as plain attributes (the Face prim is typeless
     in this layer: its type, SkelRoot, comes from the referenced rig)."""
-    prim.CreateAttribute("xformOp:transform", Sdf.ValueTypeNames.Matrix4d).Set(_matrix(m))
+    prim.CreateAttribute("xformOp:transform", Sdf.ValueTypeNames.Matrix4d).Set(gf_matrix(m))
     prim.CreateAttribute("xformOpOrder", Sdf.ValueTypeNames.TokenArray, variability=Sdf.VariabilityUniform).Set(
         Vt.TokenArray(["xformOp:transform"]))
 
