@@ -65,7 +65,7 @@ from pipeline.atomic import atomic_write_bytes
 from pipeline.errors import InputError
 from pipeline.project import Project
 from pipeline.provenance import file_sha256, plain
-from pipeline.render.design import Design, DesignError, Row, level_table
+from pipeline.render.design import Design, DesignError, Row, level_table, sphere_lights_around
 
 log = logging.getLogger(__name__)
 
@@ -235,6 +235,13 @@ def plan(design: Design, project: Project | str | os.PathLike, force: bool = Fal
         view, lighting = design.views[row.view], design.lighting[row.lighting]
         distance = view.distance if view.distance is not None else design.camera.distance
         camera = sl.camera_matrix(design, view, rigs)
+        inside = sphere_lights_around(lighting.lights, camera[3, :3])
+        if inside:
+            light = next(x for x in lighting.lights if x.name == inside[0])
+            raise DesignError(f"views.{row.view} with lighting.{row.lighting}: the camera at "
+                              f"({', '.join(f'{v:.0f}' for v in camera[3, :3])}) mm is inside the sphere light "
+                              f"{light.name!r} (radius {light.radius:g} mm), which renders black; change the "
+                              "view's azimuth or distance, or move the light", design.path)
         seed = image_seed(r.seed, row.key)
         lights = [{**plain(light), "texture_sha256": file_sha256(light.texture) if light.texture else ""}
                   for light in lighting.lights]

@@ -186,6 +186,14 @@ class Lighting:
     lights: tuple[Light, ...]
 
 
+def sphere_lights_around(lights, position) -> list[str]:
+    """Names of the SphereLights among ``lights`` (Light objects, stage space, mm) whose sphere holds
+    ``position`` (3,) mm: a camera there sees only the light's back-facing inside and renders black."""
+    p = [float(v) for v in position]
+    return [light.name for light in lights if light.type == "SphereLight" and light.position is not None
+            and math.dist(p, light.position) <= light.radius]
+
+
 @dataclass(frozen=True)
 class Expression:
     """An expression level: its spec (pipeline.model.facs syntax) and the parsed AU weights

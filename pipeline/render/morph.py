@@ -611,6 +611,7 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
     from pipeline.model.gaze import GazeError, combine_lids, gaze, target_from_angles
     from pipeline.project import Project
     from pipeline.render.bridge import RenderOptions, StageRenderer
+    from pipeline.render.design import sphere_lights_around
     from pipeline.usd import stimulus_layer as sl
     from pipeline.usd.stimulus_layer import gf_matrix
 
@@ -634,6 +635,12 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
                                  spec.path) from None
     rigs = sl.inspect_rigs({n: project.rig_layer(n) for n in spec.sources}, spec.path)
     centre = sl.head_centre(spec.design, rigs)
+    lights = next(iter(spec.design.lighting.values())).lights
+    for r in frame_recipes:
+        inside = sphere_lights_around(lights, orbit_position(centre, *r.view))
+        if inside:
+            raise MorphSpecError(f"view at frame {r.frame}: the camera is inside the sphere light {inside[0]!r}, "
+                                 "which renders black; change the view's azimuth or distance", spec.path)
     stimulus_path = project.renders_dir / spec.folder / "stimulus.usda"
     stage = sl.build_stimulus_stage(spec.design, rigs, stimulus_path)
     texture_varies = sources[0].albedo is not None and any(

@@ -489,7 +489,7 @@ class Engine:
         """Author the request into the face stage's session layer (cleared first); returns info."""
         from pipeline.model.facs import resolve
         from pipeline.model.gaze import combine_lids
-        from pipeline.render.design import Gaze, View
+        from pipeline.render.design import Gaze, View, sphere_lights_around
         from pipeline.usd import stimulus_layer as sl
         from pipeline.usd.serve_layer import author_request
 
@@ -506,9 +506,8 @@ class Engine:
         except ExpressionError as exc:
             raise RequestError(f"expression {_short(spec)}: {exc.problem}") from None
         camera = sl.camera_matrix(design, View("request", *request.view), rigs)
-        inside = [light.name for lights in design.lighting.values() for light in lights.lights
-                  if light.type == "SphereLight"
-                  and np.linalg.norm(camera[3, :3] - np.asarray(light.position)) <= light.radius]
+        inside = sphere_lights_around([light for level in design.lighting.values() for light in level.lights],
+                                      camera[3, :3])
         if inside:  # the default studio fill sits on the 700 mm orbit near azimuth 35-40 degrees
             info["warning"] = (f"the camera is inside the {inside[0]!r} sphere light: the image is black; "
                                "change the view azimuth or distance")

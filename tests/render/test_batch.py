@@ -125,7 +125,10 @@ def test_bad_input_writes_nothing_in_renders(project):
     for text, message in (
             (DESIGN.replace('"face_b"', '"face_z"'), r"unknown identity 'face_z'"),
             (DESIGN.replace('smile = "6D+12E"', 'smile = "anger"'), r"AU23 \(lip tightener\) is not among"),
-            (DESIGN + '[gaze]\nleft15 = {azimuth = 15}\n', r"this rig has no eyes")):
+            (DESIGN + '[gaze]\nleft15 = {azimuth = 15}\n', r"this rig has no eyes"),
+            (DESIGN + '[lighting.bulb]\nglobe = {type = "SphereLight", position = [0, 0, 0], radius = 5000}\n',
+             r"tiny.toml: views.frontal with lighting.bulb: the camera at \(.*\) mm is inside the sphere light "
+             r"'globe' \(radius 5000 mm\), which renders black")):
         with pytest.raises(InputError, match=message):
             batch.render_design(_design(text), project)
         assert not (project / "renders").exists()

@@ -123,10 +123,13 @@ def test_bad_morph_files_are_one_line_errors(edit, message, tmp_path):
     assert "\n" not in str(info.value)
 
 
-def test_unknown_face_and_gaze_without_eyes_write_nothing(project):
+def test_unknown_face_camera_in_a_light_and_gaze_without_eyes_write_nothing(project):
     spec = rm.parse_morph(SPEC.replace('face = "face_b"', 'face = "nobody"'), project / "tiny.toml")
     with pytest.raises(MorphError, match="unknown face 'nobody': no .*faces/nobody/rig.usdc"):
         rm.render_morph(spec, project)
+    lit = SPEC + '[lighting.bulb]\nglobe = {type = "SphereLight", position = [0, 0, 0], radius = 5000}\n'
+    with pytest.raises(MorphError, match=r"tiny.toml: view at frame 0: the camera is inside the sphere light 'globe'"):
+        rm.render_morph(rm.parse_morph(lit, project / "tiny.toml"), project)
     shutil.rmtree(project / "faces" / "face_b" / "rig.usdc", ignore_errors=True)
     make_rigs(project)   # rigs without eyes again
     with pytest.raises(MorphError, match="a gaze track needs rigs with eyes"):
