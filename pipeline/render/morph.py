@@ -578,12 +578,6 @@ class MorphReport:
                 f"{self.frames / max(total, 1e-9):.2f} frames/s, Mitsuba {self.variant})")
 
 
-def _vec3f(points):
-    from pxr import Vt
-
-    return Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points, np.float32))
-
-
 def _texture_keys(renderer, source_key: str, shape) -> list[str]:
     keys = []
     for key in renderer.params.keys():  # noqa: SIM118  (mi.SceneParameters iterates items, not keys)
@@ -603,7 +597,7 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
     texture mix in numpy), render (StageRenderer.update + render). MorphError before anything
     renders for a missing rig, rigs that cannot be mixed, a gaze track on rigs without eyes or an
     expression the rigs cannot show."""
-    from pxr import Gf, Usd, UsdGeom, Vt
+    from pxr import Usd
 
     import pipeline.usd  # noqa: F401  (registers the schema plugin first)
     from pipeline.geometry.viewpoint import look_at, orbit_position, pose_about
@@ -613,7 +607,6 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
     from pipeline.render.bridge import RenderOptions, StageRenderer
     from pipeline.render.design import sphere_lights_around
     from pipeline.usd import stimulus_layer as sl
-    from pipeline.usd.stimulus_layer import gf_matrix
 
     project = project if isinstance(project, Project) else Project(project)
     loading = time.perf_counter()
@@ -648,11 +641,6 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
     eye_varies = has_eyes and len(sources) > 1
     seconds = {"rig": rigging, "load": time.perf_counter() - loading - rigging, "build": 0.0, "compose": 0.0,
                "evaluate": 0.0, "render": 0.0}
-    session = stage.GetSessionLayer()
-    head = stage.GetPrimAtPath(sl.HEAD)
-    anim = stage.GetPrimAtPath(sl.ANIMATION)
-    face = stage.GetPrimAtPath(sl.FACE)
-    camera = stage.GetPrimAtPath(sl.CAMERA)
     zeros = Usd.TimeCode.Default()
     options = RenderOptions(width=spec.design.render.width, height=spec.design.render.height,
                             spp=spec.design.render.spp, seed=spec.design.render.seed,
@@ -688,23 +676,11 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
         if texture_varies and (previous is None or not np.array_equal(r.texture, previous)):
             albedo, previous = _mix_float32(r.texture, [s.albedo for s in sources]), r.texture
         evaluated = time.perf_counter()
-        with Usd.EditContext(stage, session):
-            UsdGeom.Mesh(head).GetPointsAttr().Set(_vec3f(points), zeros)
-            anim.GetAttribute("blendShapeWeights").Set(Vt.FloatArray(len(tokens), 0.0), zeros)
-            if eye_centres is not None:
-                for s in "LR":
-                    stage.GetPrimAtPath(sl.EYES.AppendChild(f"Eye_{s}")).GetAttribute("xformOp:translate").Set(
-                        Gf.Vec3d(*eye_centres[s]), zeros)
-                for rel, value in eye_points.items():
-                    UsdGeom.Mesh(stage.GetPrimAtPath(sl.FACE.AppendPath(rel))).GetPointsAttr().Set(_vec3f(value), zeros)
-            if rotations is not None:
-                for s in "LR":
-                    w, x, y, z = (float(v) for v in rotations[s].quaternion)
-                    stage.GetPrimAtPath(sl.EYES.AppendChild(f"Eye_{s}")).GetAttribute("xformOp:orient").Set(
-                        Gf.Quatf(w, x, y, z), zeros)
-            face.GetAttribute("xformOp:transform").Set(gf_matrix(pose_about(centre, *r.pose)), zeros)
-            position = orbit_position(centre, r.view[0], r.view[1], r.view[2])
-            camera.GetAttribute("xformOp:transform").Set(gf_matrix(look_at(position, centre)), zeros)
+        position = orbit_position(centre, r.view[0], r.view[1], r.view[2])
+        sl.author_overrides(stage, points=points, weights=np.zeros(len(tokens), np.float32),
+                            eye_centres=eye_centres, eye_points=eye_points,
+                            eye_orients=None if rotations is None else {s: rotations[s].quaternion for s in "LR"},
+                            face_transform=pose_about(centre, *r.pose), camera=look_at(position, centre))
         composed = time.perf_counter()
         if renderer is None:
             renderer = StageRenderer(stage, options, zeros)

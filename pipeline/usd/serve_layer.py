@@ -12,7 +12,7 @@ are the strongest opinions, so they win over the rig's time samples at every tim
 from __future__ import annotations
 
 import numpy as np
-from pxr import Gf, Usd, UsdGeom, Vt
+from pxr import Usd, UsdGeom
 
 from pipeline.usd import stimulus_layer as sl
 
@@ -38,21 +38,6 @@ def author_request(stage: Usd.Stage, weights: np.ndarray, eyes: dict, camera: np
     quaternion (w, x, y, z) of each eye (empty: the rig's eyes); camera : (4, 4) row-vector
     camera transform (mm); horizontal_aperture : mm (the vertical one times the image aspect);
     points : (n, 3) mm head points of an identity mix, eye_centres {'L', 'R'} -> (3,) mm with it."""
-    session = stage.GetSessionLayer()
-    session.Clear()
-    with Usd.EditContext(stage, session):
-        if points is not None:
-            stage.GetPrimAtPath(sl.HEAD).GetAttribute("points").Set(
-                Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(points, np.float32)))
-        for side, centre in (eye_centres or {}).items():
-            stage.GetPrimAtPath(sl.EYES.AppendChild(f"Eye_{side}")).GetAttribute("xformOp:translate").Set(
-                Gf.Vec3d(*(float(v) for v in centre)))
-        stage.GetPrimAtPath(sl.ANIMATION).GetAttribute("blendShapeWeights").Set(
-            Vt.FloatArray([float(w) for w in np.asarray(weights, np.float32)]))
-        for side, quaternion in eyes.items():
-            w, x, y, z = (float(v) for v in quaternion)
-            stage.GetPrimAtPath(sl.EYES.AppendChild(f"Eye_{side}")).GetAttribute("xformOp:orient").Set(
-                Gf.Quatf(w, x, y, z))
-        cam = stage.GetPrimAtPath(sl.CAMERA)
-        cam.GetAttribute("xformOp:transform").Set(Gf.Matrix4d(*(float(v) for v in np.asarray(camera).ravel())))
-        cam.GetAttribute("horizontalAperture").Set(float(horizontal_aperture))
+    stage.GetSessionLayer().Clear()
+    sl.author_overrides(stage, weights=weights, points=points, eye_centres=eye_centres, eye_orients=eyes,
+                        camera=camera, horizontal_aperture=horizontal_aperture)

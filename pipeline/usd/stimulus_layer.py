@@ -487,6 +487,44 @@ def select(stage: Usd.Stage, row) -> None:
             sets.GetVariantSet(set_name).SetVariantSelection(level)
 
 
+def author_overrides(stage: Usd.Stage, *, weights=None, points=None, eye_centres=None, eye_points=None,
+                     eye_orients=None, face_transform=None, camera=None, horizontal_aperture=None) -> None:
+    """Author one frame's overrides as defaults in the stage's session layer (the strongest
+    opinions: they win over the rig's time samples at every time code; the stimulus file is never
+    changed). Only what is given is authored; the caller clears the session layer when a frame must
+    not inherit an earlier one. Used by ``facestim morph`` and ``facestim serve``.
+
+    weights : (n_tokens,) AU weights in the rig's token order; points : (n, 3) mm head points;
+    eye_centres : {'L', 'R'} -> (3,) mm rotation centres; eye_points : {path below /Stimulus/Face
+    -> (n, 3) mm} eye-part points; eye_orients : {'L', 'R'} -> (4,) quaternion (w, x, y, z);
+    face_transform, camera : (4, 4) row-vector transforms (mm); horizontal_aperture : mm."""
+    def vec3f(array):
+        return Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(array, np.float32))
+
+    def eye(side):
+        return stage.GetPrimAtPath(EYES.AppendChild(f"Eye_{side}"))
+
+    with Usd.EditContext(stage, stage.GetSessionLayer()):
+        if points is not None:
+            stage.GetPrimAtPath(HEAD).GetAttribute("points").Set(vec3f(points))
+        if weights is not None:
+            stage.GetPrimAtPath(ANIMATION).GetAttribute("blendShapeWeights").Set(
+                Vt.FloatArray.FromNumpy(np.ascontiguousarray(weights, np.float32)))
+        for side, centre in (eye_centres or {}).items():
+            eye(side).GetAttribute("xformOp:translate").Set(Gf.Vec3d(*(float(v) for v in centre)))
+        for rel, value in (eye_points or {}).items():
+            stage.GetPrimAtPath(FACE.AppendPath(rel)).GetAttribute("points").Set(vec3f(value))
+        for side, quaternion in (eye_orients or {}).items():
+            w, x, y, z = (float(v) for v in quaternion)
+            eye(side).GetAttribute("xformOp:orient").Set(Gf.Quatf(w, x, y, z))
+        if face_transform is not None:
+            stage.GetPrimAtPath(FACE).GetAttribute("xformOp:transform").Set(gf_matrix(face_transform))
+        if camera is not None:
+            stage.GetPrimAtPath(CAMERA).GetAttribute("xformOp:transform").Set(gf_matrix(camera))
+        if horizontal_aperture is not None:
+            stage.GetPrimAtPath(CAMERA).GetAttribute("horizontalAperture").Set(float(horizontal_aperture))
+
+
 def render_settings(stage: Usd.Stage) -> dict:
     """resolution (width, height), camera path, spp, seed and quality of /Render/Settings."""
     prim = stage.GetPrimAtPath(SETTINGS)
