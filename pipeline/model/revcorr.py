@@ -48,7 +48,23 @@ Conventions (stated once, used by every public function here):
   :class:`pipeline.model.facs.Timeline` sample) and clipped to [0, 1]. The applied noise of a bin
   is the mean over its frames of ``clip(base + noise) - base``; the CI is computed as above on the
   flattened ``(n_bins * n_tokens)`` vector and reshaped to one row per time bin
-  (:meth:`DynamicStimulusSet.per_bin`).
+  (:meth:`DynamicStimulusSet.per_bin`). That is the ``bins`` kind of noise.
+* **Pulses** (:func:`make_pulse_stimuli`, the ``pulses`` kind; in the manner of Jack et al. 2012's
+  4D generative face grammar): each image of a trial gets its own random AU curves, drawn in this
+  order from ``default_rng(seed)`` per trial and side: the number of active AUs ``k`` uniform in
+  1 ... ``max_aus``, the ``k`` tokens without replacement, then per active token (in token order)
+  its peak weight ``U(min_peak, 1)``, apex time ``U(0, D)`` (``D`` the clip's last frame time, s),
+  rise ``U(0.1, 0.5) D``, hold ``U(0, 0.25) D`` and fall ``U(0.1, 0.5) D``: the
+  :class:`pipeline.model.facs.Envelope` ``(apex - rise, apex, apex + hold, apex + hold + fall,
+  peak)`` (smoothstep), sampled at the frame times and added to the base curves, clipped to [0, 1].
+  A pair's two images are independent draws (not ``+/-`` of one draw: a pulse has no negative).
+  ``pulses`` keeps each (trial, side, token)'s envelope times and peak (peak 0: inactive);
+  applied noise and the CI per time bin as for the bins kind. ``sigma`` is then not a drawing
+  parameter but the SD of the applied per-bin values (recorded), and the simulated observer's
+  internal noise is scaled by the SD of its template response over the trials
+  (:meth:`DynamicStimulusSet.response_sd`), since pulse values correlate across bins. The
+  difference CI of correlated noise is the template seen through that correlation (``cov @
+  template``); the ``regression`` method undoes it (benchmarks/bench_revcorr.py measures both).
 
 Files (:func:`write_stimulus_table`, :func:`read_stimulus_table`, :func:`read_responses`):
 ``stimuli.npz`` holds the study (the authority for analysis); ``stimuli.csv`` lists one row per
@@ -56,7 +72,10 @@ image, ``trial,side,image,<label>...`` with the applied noise (side ``plus`` / `
 ``single``). A responses CSV has a ``trial`` column and ``chosen`` (pairs: the chosen image's file
 name, with or without a folder, or a file name that holds its stem between ``_`` / ``.``, as a
 design render's ``<identity>_trial0001_plus_...png`` does, or its side ``plus`` / ``minus`` / ``+`` /
-``-``) or ``response`` (single images: a number).
+``-``) or ``response`` (single images: a number). A dynamic study's ``stimuli.npz`` holds the
+:class:`DynamicStimulusSet`; its ``stimuli.csv`` lists one row per video with the AU curves' recipe
+(:func:`dynamic_csv`) and ``curves.csv`` every frame's weights (:func:`curves_csv`); responses name
+the chosen video (``trial0001_plus.mp4``) or its side as for images.
 """
 
 from __future__ import annotations
@@ -65,7 +84,7 @@ import csv
 import io
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -162,6 +181,11 @@ class StimulusSet:
         """(n, k) float64 applied noise of side ``side``: ``vectors(side) - base``."""
         return self.vectors(side) - self.base
 
+    def response_sd(self, template: np.ndarray) -> float:
+        """SD of the template response to the drawn noise, ``sigma * ||template||`` (the unit of the
+        simulated observer's internal noise)."""
+        return self.sigma * float(np.linalg.norm(template))
+
 
 def make_stimuli(space: str, base, labels, n_trials: int, sigma: float = 1.0, seed: int = 0,
                  pairs: bool = False, meta: dict | None = None) -> StimulusSet:
@@ -193,19 +217,28 @@ def make_stimuli(space: str, base, labels, n_trials: int, sigma: float = 1.0, se
 
 def frame_bins(n_frames: int, n_bins: int) -> np.ndarray:
     """(n_frames,) int64 bin of each frame: ``floor(k * n_bins / n_frames)`` (equal time bins)."""
-    if n_bins < 1 or n_bins > n_frames:
+    if isinstance(n_bins, bool) or not isinstance(n_bins, (int, np.integer)) or n_bins < 1 or n_bins > n_frames:
         raise RevcorrError(f"{n_bins} time bins for {n_frames} frames (need 1 <= bins <= frames)")
     return (np.arange(n_frames, dtype=np.int64) * n_bins) // n_frames
 
 
+#: Kinds of dynamic noise (module conventions): per-bin white noise, or random AU pulses.
+DYNAMIC_KINDS = ("pulses", "bins")
+#: Pulse timing ranges, in units of the clip's duration D (module conventions, Pulses).
+PULSE_RISE, PULSE_HOLD, PULSE_FALL = (0.1, 0.5), (0.0, 0.25), (0.1, 0.5)
+
+
 @dataclass(frozen=True, eq=False)
 class DynamicStimulusSet:
-    """A study on AU time curves (module conventions, "Dynamic variant").
+    """A study on AU time curves (module conventions, "Dynamic variant" and "Pulses").
 
     tokens : (m,) str AU tokens; base_curves : (f, m) float64 base weights per frame in [0, 1];
-    bins : (f,) int64 time bin of each frame; noise : (n, n_bins, m) float64 drawn noise per trial,
-    bin and token; fps : frame rate (str, exact, e.g. "30" or "30000/1001"); sigma, seed, pairs,
-    images as in :class:`StimulusSet`.
+    bins : (f,) int64 time bin of each frame; noise : bins kind: (n, n_bins, m) float64 drawn noise
+    per trial, bin and token; pulses kind: (n, sides, f, m) float64 the drawn pulse weights per
+    frame; fps : frame rate (str, exact, e.g. "30" or "30000/1001"); sigma, seed, pairs, images as
+    in :class:`StimulusSet`; pulses : pulses kind only, (n, sides, m, 5) float64 each envelope's
+    onset start, apex start, apex end, offset end (s) and peak (0: the token is not active);
+    meta : free text recorded with the study (base rig, expression), str -> str.
     """
 
     tokens: np.ndarray
@@ -217,28 +250,47 @@ class DynamicStimulusSet:
     pairs: bool
     images: np.ndarray
     fps: str = "30"
+    pulses: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def kind(self) -> str:
+        return "bins" if self.pulses is None else "pulses"
 
     @property
     def n_trials(self) -> int:
         return len(self.noise)
 
     @property
+    def n_frames(self) -> int:
+        return len(self.base_curves)
+
+    @property
     def n_bins(self) -> int:
-        return int(self.noise.shape[1])
+        return int(self.bins[-1]) + 1
 
     @property
     def trials(self) -> np.ndarray:
         return np.arange(1, self.n_trials + 1, dtype=np.int64)
 
     @property
+    def sides(self) -> tuple[str, ...]:
+        return SIDES if self.pairs else (SINGLE,)
+
+    @property
     def labels(self) -> np.ndarray:
         """(n_bins * m,) str ``AU12@bin0`` ... in flattened (bin, token) order."""
         return np.array([f"{t}@bin{b}" for b in range(self.n_bins) for t in self.tokens])
 
+    def _frame_noise(self, side: int) -> np.ndarray:
+        """(n, f, m) float64 what is added to the base curves per frame, before the clip."""
+        if self.pulses is not None:
+            return self.noise[:, side]
+        return (-1.0 if side else 1.0) * self.noise[:, self.bins]
+
     def curves(self, trial: int, side: int = 0) -> np.ndarray:
-        """(f, m) float64 weights per frame of ``trial`` (1-based), side 0 (base + noise) or 1."""
-        sign = -1.0 if side else 1.0
-        return np.clip(self.base_curves + sign * self.noise[trial - 1][self.bins], 0.0, 1.0)
+        """(f, m) float64 weights per frame of ``trial`` (1-based), side 0 (plus / single) or 1."""
+        return np.clip(self.base_curves + self._frame_noise(side)[trial - 1], 0.0, 1.0)
 
     def samples(self, trial: int, side: int = 0):
         """:meth:`curves` as :class:`pipeline.model.facs.Samples` (exact fps, the tokens as columns), so
@@ -247,35 +299,105 @@ class DynamicStimulusSet:
 
         return Samples(parse_fps(self.fps), tuple(self.tokens.tolist()), self.curves(trial, side))
 
+    def bin_means(self, per_frame: np.ndarray) -> np.ndarray:
+        """(..., f, m) per-frame values -> (..., n_bins, m) their mean over each time bin's frames."""
+        per_frame = np.asarray(per_frame, np.float64)
+        counts = np.bincount(self.bins, minlength=self.n_bins).astype(np.float64)
+        sums = np.zeros(per_frame.shape[:-2] + (self.n_bins, per_frame.shape[-1]))
+        np.add.at(sums, (..., self.bins, slice(None)), per_frame)
+        return sums / counts[:, None]
+
     def applied(self, side: int = 0) -> np.ndarray:
         """(n, n_bins * m) float64 per-bin mean of the applied noise (flattened bin-major)."""
-        sign = -1.0 if side else 1.0
-        per_frame = np.clip(self.base_curves + sign * self.noise[:, self.bins], 0.0, 1.0) - self.base_curves
-        counts = np.bincount(self.bins, minlength=self.n_bins).astype(np.float64)
-        sums = np.zeros((self.n_trials, self.n_bins, len(self.tokens)))
-        np.add.at(sums, (slice(None), self.bins), per_frame)
-        return (sums / counts[None, :, None]).reshape(self.n_trials, -1)
+        per_frame = np.clip(self.base_curves + self._frame_noise(side), 0.0, 1.0) - self.base_curves
+        return self.bin_means(per_frame).reshape(self.n_trials, -1)
 
     def per_bin(self, flat: np.ndarray) -> np.ndarray:
         """A flattened (n_bins * m,) vector (a CI) as (n_bins, m)."""
         return np.asarray(flat).reshape(self.n_bins, len(self.tokens))
 
+    def frame_curves(self, per_bin: np.ndarray) -> np.ndarray:
+        """(n_bins, m) values per time bin -> (f, m) per frame (constant within a bin)."""
+        return np.asarray(per_bin, np.float64).reshape(self.n_bins, len(self.tokens))[self.bins]
 
-def make_dynamic_stimuli(tokens, base_curves, n_bins: int, n_trials: int, sigma: float = 0.2, seed: int = 0,
-                         pairs: bool = True, fps="30") -> DynamicStimulusSet:
-    """Noise on AU time curves: ``base_curves`` (f, m) weights in [0, 1] per frame for ``tokens``
-    (e.g. ``facs.Timeline(...).sample(fps, duration, tokens).weights``), ``n_bins`` time bins."""
+    def bin_edges(self) -> np.ndarray:
+        """(n_bins, 2) float64 seconds: the first and last frame time of each bin."""
+        from pipeline.model.facs import parse_fps
+
+        times = np.arange(self.n_frames) / float(parse_fps(self.fps))
+        return np.array([[times[self.bins == b][0], times[self.bins == b][-1]] for b in range(self.n_bins)])
+
+    def response_sd(self, template: np.ndarray) -> float:
+        """SD of the template response to the external noise (the unit of the simulated
+        observer's internal noise): bins kind ``sigma * ||template||``; pulses: its SD over the
+        trials' (first-side) applied noise."""
+        if self.pulses is None:
+            return self.sigma * float(np.linalg.norm(template))
+        return float(np.std(self.applied(0) @ template))
+
+
+def _check_curves(tokens, base_curves) -> tuple[np.ndarray, np.ndarray]:
     tokens = np.asarray([str(t) for t in tokens])
     base_curves = np.asarray(base_curves, np.float64)
-    if base_curves.ndim != 2 or base_curves.shape[1] != len(tokens):
+    if len(tokens) == 0 or len(set(tokens.tolist())) != len(tokens):
+        raise RevcorrError(f"the AU tokens must be unique and at least one, got {', '.join(tokens) or 'none'}")
+    if base_curves.ndim != 2 or base_curves.shape[1] != len(tokens) or len(base_curves) == 0:
         raise RevcorrError(f"base curves {base_curves.shape} must be (frames, {len(tokens)} tokens)")
     if not (np.isfinite(base_curves).all() and (base_curves >= 0).all() and (base_curves <= 1).all()):
         raise RevcorrError("base curve weights must lie in [0, 1]")
+    return tokens, base_curves
+
+
+def make_dynamic_stimuli(tokens, base_curves, n_bins: int, n_trials: int, sigma: float = 0.2, seed: int = 0,
+                         pairs: bool = True, fps="30", meta: dict | None = None) -> DynamicStimulusSet:
+    """Noise on AU time curves: ``base_curves`` (f, m) weights in [0, 1] per frame for ``tokens``
+    (e.g. ``facs.Timeline(...).sample(fps, duration, tokens).weights``), ``n_bins`` time bins."""
+    tokens, base_curves = _check_curves(tokens, base_curves)
     n_trials = _check_trials(n_trials)
     bins = frame_bins(len(base_curves), int(n_bins))
     noise = draw_noise(n_trials, int(n_bins) * len(tokens), sigma, seed).reshape(n_trials, int(n_bins), len(tokens))
     return DynamicStimulusSet(tokens, base_curves, bins, noise, float(sigma), int(seed), bool(pairs),
-                              image_names(n_trials, pairs, suffix=".mp4"), str(fps))
+                              image_names(n_trials, pairs, suffix=".mp4"), str(fps), None, dict(meta or {}))
+
+
+def make_pulse_stimuli(tokens, base_curves, n_bins: int, n_trials: int, seed: int = 0, pairs: bool = True,
+                       fps="30", max_aus: int | None = None, min_peak: float = 0.25,
+                       meta: dict | None = None) -> DynamicStimulusSet:
+    """Random AU pulses on ``base_curves`` (f, m) for ``tokens`` (module conventions, Pulses):
+    1 ... ``max_aus`` (default min(3, m)) active AUs per image, peaks ``U(min_peak, 1)``."""
+    from pipeline.model.facs import Envelope, parse_fps
+
+    tokens, base_curves = _check_curves(tokens, base_curves)
+    n_trials = _check_trials(n_trials)
+    bins = frame_bins(len(base_curves), int(n_bins))
+    m = len(tokens)
+    max_aus = min(3, m) if max_aus is None else max_aus
+    if isinstance(max_aus, bool) or not isinstance(max_aus, (int, np.integer)) or not 1 <= max_aus <= m:
+        raise RevcorrError(f"active AUs per image must be an integer 1-{m} (the study's AUs), got {max_aus!r}")
+    if not 0 <= min_peak <= 1:
+        raise RevcorrError(f"smallest pulse peak must lie in [0, 1], got {min_peak!r}")
+    rate = parse_fps(fps)
+    times = np.arange(len(base_curves)) / float(rate)
+    duration = float(times[-1]) if len(times) > 1 else 1.0 / float(rate)
+    sides = 2 if pairs else 1
+    rng = np.random.default_rng(seed)
+    pulses = np.zeros((n_trials, sides, m, 5))
+    noise = np.zeros((n_trials, sides, len(times), m))
+    for t in range(n_trials):
+        for side in range(sides):
+            k = int(rng.integers(1, max_aus + 1))
+            for j in np.sort(rng.choice(m, size=k, replace=False)):
+                peak = rng.uniform(min_peak, 1.0)
+                apex = rng.uniform(0.0, duration)
+                rise, hold, fall = (rng.uniform(*r) * duration for r in (PULSE_RISE, PULSE_HOLD, PULSE_FALL))
+                envelope = Envelope(apex - rise, apex, apex + hold, apex + hold + fall, peak)
+                pulses[t, side, j] = (envelope.onset_start, envelope.apex_start, envelope.apex_end,
+                                      envelope.offset_end, peak)
+                noise[t, side, :, j] = envelope(times)
+    stimuli = DynamicStimulusSet(tokens, base_curves, bins, noise, 0.0, int(seed), bool(pairs),
+                                 image_names(n_trials, pairs, suffix=".mp4"), str(fps), pulses, dict(meta or {}))
+    sigma = float(np.std(np.concatenate([stimuli.applied(s) for s in range(sides)])))
+    return replace(stimuli, sigma=sigma)
 
 
 # ----------------------------------------------------------------------------- observer and CI
@@ -301,7 +423,7 @@ def simulate_observer(stimuli, template, internal_noise: float = 1.0, seed: int 
     if internal_noise < 0 or not math.isfinite(internal_noise):
         raise RevcorrError(f"internal noise must be a finite number >= 0, got {internal_noise!r}")
     rng = np.random.default_rng(seed)
-    sd = float(internal_noise) * stimuli.sigma * float(np.linalg.norm(template))
+    sd = float(internal_noise) * stimuli.response_sd(template)
     n = stimuli.n_trials
     if stimuli.pairs:
         d = np.stack([stimuli.applied(s) @ template for s in (0, 1)], 1) + sd * rng.standard_normal((n, 2))
@@ -404,9 +526,61 @@ def stimulus_csv(stimuli: StimulusSet) -> str:
     return buffer.getvalue()
 
 
-def save_stimulus_npz(path: str | os.PathLike, stimuli: StimulusSet) -> None:
+def _meta_arrays(meta: dict) -> dict:
+    return {"meta_keys": np.array(list(meta), dtype=str), "meta_values": np.array([str(v) for v in meta.values()],
+                                                                                  dtype=str)}
+
+
+def dynamic_csv(stimuli: DynamicStimulusSet) -> str:
+    """One row per video: ``trial,side,video,frames,fps,aus``; ``aus`` is JSON {token: [onset
+    start, apex start, apex end, offset end (s), peak]} of the active pulses (pulses kind) or
+    {token: [noise per bin]} (bins kind; the minus side's is the negated noise). The per-frame
+    weights are in ``curves.csv`` (:func:`curves_csv`)."""
+    import json
+
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["trial", "side", "video", "frames", "fps", "aus"])
+    for t in stimuli.trials:
+        for s, side in enumerate(stimuli.sides):
+            if stimuli.pulses is not None:
+                aus = {tok: [float(v) for v in p] for tok, p in zip(stimuli.tokens.tolist(), stimuli.pulses[t - 1, s])
+                       if p[4] > 0}
+            else:
+                sign = -1.0 if s else 1.0
+                aus = {tok: [sign * float(v) for v in stimuli.noise[t - 1, :, j]]
+                       for j, tok in enumerate(stimuli.tokens.tolist())}
+            writer.writerow([int(t), side, stimuli.images[t - 1, s], stimuli.n_frames, stimuli.fps, json.dumps(aus)])
+    return buffer.getvalue()
+
+
+def curves_csv(stimuli: DynamicStimulusSet) -> str:
+    """The weights every video shows: ``trial,side,frame,time_s,bin,<tokens>`` (exact repr)."""
+    from pipeline.model.facs import parse_fps
+
+    rate = float(parse_fps(stimuli.fps))
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["trial", "side", "frame", "time_s", "bin", *stimuli.tokens.tolist()])
+    for t in stimuli.trials:
+        for s, side in enumerate(stimuli.sides):
+            for k, row in enumerate(stimuli.curves(int(t), s)):
+                writer.writerow([int(t), side, k, repr(k / rate), int(stimuli.bins[k]), *(repr(float(v)) for v in row)])
+    return buffer.getvalue()
+
+
+def save_stimulus_npz(path: str | os.PathLike, stimuli) -> None:
     """Write the study's ``.npz`` to ``path`` (not atomic: callers stage it, as
     :func:`write_stimulus_table` does)."""
+    if isinstance(stimuli, DynamicStimulusSet):
+        with open(path, "wb") as handle:
+            np.savez(handle, format=np.int64(FORMAT), dynamic=np.array(stimuli.kind), tokens=stimuli.tokens,
+                     base_curves=stimuli.base_curves, bins=stimuli.bins, noise=stimuli.noise,
+                     sigma=np.float64(stimuli.sigma), seed=np.int64(stimuli.seed), pairs=np.bool_(stimuli.pairs),
+                     images=stimuli.images, fps=np.array(stimuli.fps),
+                     pulses=stimuli.pulses if stimuli.pulses is not None else np.zeros(0),
+                     **_meta_arrays(stimuli.meta))
+        return
     with open(path, "wb") as handle:
         np.savez(handle, format=np.int64(FORMAT), space=np.array(stimuli.space), labels=stimuli.labels,
                  base=stimuli.base, noise=stimuli.noise, sigma=np.float64(stimuli.sigma),
@@ -415,24 +589,30 @@ def save_stimulus_npz(path: str | os.PathLike, stimuli: StimulusSet) -> None:
                  meta_values=np.array([str(v) for v in stimuli.meta.values()], dtype=str))
 
 
-def write_stimulus_table(folder: str | os.PathLike, stimuli: StimulusSet, staging=None) -> tuple[Path, Path]:
+def write_stimulus_table(folder: str | os.PathLike, stimuli, staging=None) -> tuple[Path, Path]:
     """Write ``folder/stimuli.npz`` (the study) and ``folder/stimuli.csv`` together, atomically
     (into ``staging``, a :class:`pipeline.atomic.Staging`, when given: they then appear with the
-    rest of that batch); returns both paths."""
+    rest of that batch); returns both paths. A dynamic study's table is :func:`dynamic_csv`, and
+    ``folder/curves.csv`` (:func:`curves_csv`) is written with it."""
     from pipeline.atomic import Staging
 
     if staging is None:
         with Staging() as batch:
             return write_stimulus_table(folder, stimuli, batch)
     folder = Path(folder)
-    text = stimulus_csv(stimuli).encode("utf-8")
+    dynamic = isinstance(stimuli, DynamicStimulusSet)
+    text = (dynamic_csv(stimuli) if dynamic else stimulus_csv(stimuli)).encode("utf-8")
+    if dynamic:
+        curves = curves_csv(stimuli).encode("utf-8")
+        staging.write(folder / "curves.csv", lambda tmp: tmp.write_bytes(curves))
     npz = staging.write(folder / "stimuli.npz", lambda tmp: save_stimulus_npz(tmp, stimuli))
     table = staging.write(folder / "stimuli.csv", lambda tmp: tmp.write_bytes(text))
     return npz, table
 
 
-def read_stimulus_table(path: str | os.PathLike) -> StimulusSet:
-    """A study written by :func:`write_stimulus_table` (``stimuli.npz`` or its folder)."""
+def read_stimulus_table(path: str | os.PathLike):
+    """A study written by :func:`write_stimulus_table` (``stimuli.npz`` or its folder): a
+    :class:`StimulusSet` or a :class:`DynamicStimulusSet`."""
     path = Path(path)
     if path.is_dir():
         path = path / "stimuli.npz"
@@ -443,6 +623,11 @@ def read_stimulus_table(path: str | os.PathLike) -> StimulusSet:
             if int(data["format"]) != FORMAT:
                 raise RevcorrError(f"stimulus table format {int(data['format'])} (this facestim reads {FORMAT})", path)
             meta = dict(zip(data["meta_keys"].tolist(), data["meta_values"].tolist()))
+            if "dynamic" in data:
+                pulses = data["pulses"] if str(data["dynamic"]) == "pulses" else None
+                return DynamicStimulusSet(data["tokens"], data["base_curves"], data["bins"], data["noise"],
+                                          float(data["sigma"]), int(data["seed"]), bool(data["pairs"]),
+                                          data["images"], str(data["fps"]), pulses, meta)
             return StimulusSet(str(data["space"]), data["labels"], data["base"], data["noise"], float(data["sigma"]),
                                int(data["seed"]), bool(data["pairs"]), data["images"],
                                tuple(float(b) for b in data["bounds"]), meta)

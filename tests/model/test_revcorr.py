@@ -115,6 +115,107 @@ def test_dynamic_variant_recovers_a_template_in_one_time_bin():
     np.testing.assert_array_equal(samples.weights, curves)
 
 
+PULSE_TOKENS = ("AU01", "AU04", "AU12", "AU15", "AU26", "AU45")
+
+
+def pulse_study(n=2000, seed=0, n_bins=4, pairs=True, max_aus=None, base=None):
+    base = np.zeros((13, len(PULSE_TOKENS))) if base is None else base      # 1 s at 12 fps
+    return rc.make_pulse_stimuli(PULSE_TOKENS, base, n_bins, n, seed, pairs, "12", max_aus)
+
+
+def test_pulse_stimuli_are_seeded_envelopes_on_the_base_curves():
+    s, again = pulse_study(40, seed=3), pulse_study(40, seed=3)
+    assert s.kind == "pulses" and s.noise.shape == (40, 2, 13, 6) and s.pulses.shape == (40, 2, 6, 5)
+    assert s.noise.tobytes() == again.noise.tobytes() and s.pulses.tobytes() == again.pulses.tobytes()
+    assert not np.array_equal(s.noise, pulse_study(40, seed=4).noise)
+    active = (s.pulses[..., 4] > 0).sum(-1)
+    assert active.min() == 1 and active.max() == 3                           # 1 ... min(3, m) AUs per clip
+    assert s.pulses[..., 4][s.pulses[..., 4] > 0].min() >= 0.25              # peaks U(0.25, 1)
+    times = np.arange(13) / 12
+    cells = [(1, 0, 0), (7, 1, 2), (40, 0, 5)]
+    cells += [(i + 1, side, j) for i, side, j in np.argwhere(s.pulses[..., 4] > 0)[:5]]
+    for t, side, j in cells:
+        onset, apex, apex_end, offset, peak = s.pulses[t - 1, side, j]
+        expected = facs.Envelope(onset, apex, apex_end, offset, peak)(times) if peak > 0 else np.zeros(13)
+        np.testing.assert_array_equal(s.noise[t - 1, side, :, j], expected)
+    assert not np.array_equal(s.curves(1, 0), s.curves(1, 1))                # a pair's clips: independent draws
+    base = np.full((13, 6), 0.6)
+    held = pulse_study(40, seed=3, base=base)
+    np.testing.assert_array_equal(held.curves(2, 1), np.clip(0.6 + held.noise[1, 1], 0, 1))
+    assert held.curves(2, 1).max() <= 1.0
+    # applied noise: the per-bin mean of clip(base + pulse) - base, bins of 4, 3, 3, 3 frames
+    assert s.bins.tolist() == [0, 0, 0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3]
+    applied = held.applied(1).reshape(40, 4, 6)
+    np.testing.assert_allclose(applied[5, 0], (held.curves(6, 1) - 0.6)[:4].mean(0))
+    np.testing.assert_allclose(applied[5, 3], (held.curves(6, 1) - 0.6)[10:].mean(0))
+    single = pulse_study(5, pairs=False)
+    assert single.images[:, 0].tolist()[:2] == ["trial0001.mp4", "trial0002.mp4"] and single.noise.shape[1] == 1
+
+
+def test_pulse_study_recovers_a_planted_au_by_time_template():
+    """Issue 11 validity for the dynamic variant: 2,000 pairs, 6 AUs x 4 bins, seed 0 (the benchmark
+    reports more seeds)."""
+    s = pulse_study(2000, seed=0)
+    template = np.zeros((4, 6))
+    template[2:, 2] = 1.0                     # AU12 in the second half
+    template[:2, 1] = -0.6                    # less AU04 in the first half
+    answers = rc.simulate_observer(s, template.ravel(), internal_noise=1.0, seed=1)
+    for method in rc.METHODS:
+        ci = rc.classification_image(s, answers, method=method)
+        assert rc.correlation(ci.ci, template.ravel()) >= 0.8, method
+    per_bin = s.per_bin(rc.classification_image(s, answers).ci)
+    assert per_bin[2:, 2].min() > 0 and per_bin[:2, 1].max() < 0
+    # the internal noise is in units of the template response's SD over the trials
+    assert np.isclose(s.response_sd(template.ravel()), np.std(s.applied(0) @ template.ravel()))
+    sharp = rc.recovery_curve(s, template.ravel(), (500,), internal_noise=0.0, seed=1)[500]
+    noisy = rc.recovery_curve(s, template.ravel(), (500,), internal_noise=8.0, seed=1)[500]
+    assert sharp > noisy
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"n_bins": 0}, r"0 time bins for 13 frames \(need 1 <= bins <= frames\)"),
+    ({"n_bins": 14}, r"14 time bins for 13 frames"),
+    ({"max_aus": 7}, r"active AUs per image must be an integer 1-6 \(the study's AUs\), got 7"),
+    ({"max_aus": 0}, r"active AUs per image must be an integer 1-6"),
+    ({"base": np.full((13, 6), 1.5)}, r"base curve weights must lie in \[0, 1\]"),
+    ({"base": np.zeros((13, 5))}, r"base curves \(13, 5\) must be \(frames, 6 tokens\)"),
+])
+def test_bad_pulse_studies_are_one_line(kwargs, message):
+    with pytest.raises(RevcorrError, match=message):
+        pulse_study(5, **kwargs)
+
+
+def test_dynamic_table_round_trip(tmp_path):
+    import csv
+    import io
+    import json
+
+    s = pulse_study(3, seed=2)
+    s = rc.DynamicStimulusSet(s.tokens, s.base_curves, s.bins, s.noise, s.sigma, s.seed, s.pairs, s.images, s.fps,
+                              s.pulses, {"base": "face_a"})
+    rc.write_stimulus_table(tmp_path, s)
+    back = rc.read_stimulus_table(tmp_path)
+    assert isinstance(back, rc.DynamicStimulusSet) and back.kind == "pulses" and back.meta == {"base": "face_a"}
+    assert back.noise.tobytes() == s.noise.tobytes() and back.pulses.tobytes() == s.pulses.tobytes()
+    assert back.fps == "12" and back.pairs and back.tokens.tolist() == list(PULSE_TOKENS)
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "stimuli.csv").read_text())))
+    assert [(r["trial"], r["side"], r["video"]) for r in rows[:2]] == [("1", "plus", "trial0001_plus.mp4"),
+                                                                       ("1", "minus", "trial0001_minus.mp4")]
+    recipe = json.loads(rows[3]["aus"])                              # trial 2, minus
+    active = [t for t, p in zip(PULSE_TOKENS, s.pulses[1, 1]) if p[4] > 0]
+    assert list(recipe) == active and recipe[active[0]] == s.pulses[1, 1, PULSE_TOKENS.index(active[0])].tolist()
+    curves = list(csv.DictReader(io.StringIO((tmp_path / "curves.csv").read_text())))
+    assert len(curves) == 3 * 2 * 13
+    row = curves[13 + 5]                                             # trial 1, minus, frame 5
+    assert (row["trial"], row["side"], row["frame"], row["bin"]) == ("1", "minus", "5", "1")
+    np.testing.assert_array_equal([float(row[t]) for t in PULSE_TOKENS], s.curves(1, 1)[5])
+    bins = rc.make_dynamic_stimuli(PULSE_TOKENS[:2], np.zeros((5, 2)), 2, 4, 0.3, 1, True, "30000/1001")
+    rc.write_stimulus_table(tmp_path / "b", bins)
+    back = rc.read_stimulus_table(tmp_path / "b")
+    assert back.kind == "bins" and back.pulses is None and back.fps == "30000/1001"
+    np.testing.assert_array_equal(back.applied(1), bins.applied(1))
+
+
 def test_table_round_trip(tmp_path):
     s = rc.make_stimuli("au", [0.2, 0.0], ["AU01", "AU12"], 7, 0.3, 4, pairs=True, meta={"base": "face_a"})
     _, table = rc.write_stimulus_table(tmp_path, s)
