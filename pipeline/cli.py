@@ -520,7 +520,20 @@ def cmd_revcorr(args) -> int:
     from pipeline.model import revcorr as rc
     from pipeline.render import revcorr as study
 
+    if args.action == "stimuli" and args.dynamic:
+        return _dynamic_stimuli(args)
+    dynamic_only = [f"--{k.replace('_', '-')}" for k in _DYNAMIC_OPTIONS if getattr(args, k, None) is not None]
+    if args.action == "stimuli" and dynamic_only:
+        raise InputError(f"{dynamic_only[0]} applies to dynamic studies (give --dynamic)")
+    if args.action != "stimuli":
+        stimuli = rc.read_stimulus_table(study.study_dir(args.project, args.stimuli) / "stimuli.npz")
+        if isinstance(stimuli, rc.DynamicStimulusSet):
+            return _dynamic_simulate(args, stimuli) if args.action == "simulate" else _dynamic_analyse(args)
+        if getattr(args, "dynamic", False):
+            raise InputError(f"study {args.stimuli!r} is a static study (leave out --dynamic)")
     if args.action == "stimuli":
+        if args.space is None:
+            raise InputError(f"--space is required ({', '.join(rc.SPACES)}), or --dynamic for AU time curves")
         aus = [a.strip() for a in args.aus.split(",") if a.strip()] if args.aus else None
         stimuli = study.make_study(args.project, args.space, args.base, args.trials, args.seed, args.pairs,
                                    args.sigma, args.components, aus, args.expression)
@@ -533,7 +546,6 @@ def cmd_revcorr(args) -> int:
               f"{report.images} images{cost}")
         return 0
     if args.action == "simulate":
-        stimuli = rc.read_stimulus_table(study.study_dir(args.project, args.stimuli) / "stimuli.npz")
         answers = rc.simulate_observer(stimuli, _template(args.template, stimuli.labels.tolist()),
                                        args.internal_noise, args.seed)
         atomic_write_bytes(args.out, rc.responses_csv(stimuli, answers).encode("utf-8"))
@@ -556,8 +568,77 @@ def cmd_revcorr(args) -> int:
     return 0
 
 
+#: ``revcorr stimuli`` options of dynamic studies only (None unless given).
+_DYNAMIC_OPTIONS = ("curves", "duration", "fps", "bins", "max_aus", "min_peak", "spp", "video")
+#: Trial counts of the simulated recovery curve (as benchmarks/bench_revcorr.py).
+_CURVE_COUNTS = (100, 200, 500, 1000, 2000)
+
+
+def _dynamic_stimuli(args) -> int:
+    """``revcorr stimuli --dynamic``: AU time-curve clips (:func:`pipeline.render.revcorr.make_dynamic_study`)."""
+    from pipeline.render import revcorr as study
+
+    if args.space not in (None, "au"):
+        raise InputError(f"--dynamic studies put noise on AU time curves (--space au or none), not {args.space}")
+    if args.components is not None:
+        raise InputError("--components applies to shape and texture studies (dynamic studies take --aus)")
+    value = {k: getattr(args, k) for k in _DYNAMIC_OPTIONS}
+    aus = [a.strip() for a in args.aus.split(",") if a.strip()] if args.aus else None
+    stimuli = study.make_dynamic_study(
+        args.project, args.base, args.trials, args.seed, args.pairs, value["curves"] or "pulses", aus, args.expression,
+        study.DYNAMIC_DURATION if value["duration"] is None else value["duration"], value["fps"] or study.DYNAMIC_FPS,
+        study.DYNAMIC_BINS if value["bins"] is None else value["bins"], args.sigma, value["max_aus"],
+        0.25 if value["min_peak"] is None else value["min_peak"])
+    report = study.write_dynamic_study(args.project, args.out, stimuli, study.DYNAMIC_SIZE if args.size is None
+                                       else args.size, value["spp"] or study.DYNAMIC_SPP,
+                                       study.VIDEO_OUTPUTS[value["video"] or "mp4"], not args.no_render, args.limit,
+                                       args.force)
+    kind = "pairs" if stimuli.pairs else "single clips"
+    cost = (f" (scene build {report.build_seconds:.2f} s, then {report.seconds_per_trial:.2f} s per trial)"
+            if report.videos else "")
+    print(f"{report.folder}: {stimuli.n_trials} trials ({kind}) of {stimuli.kind} AU curves, {len(stimuli.tokens)} AUs "
+          f"x {stimuli.n_bins} time bins, {stimuli.n_frames} frames at {stimuli.fps} fps, seed {stimuli.seed}; "
+          f"{report.videos} clips{cost}")
+    return 0
+
+
+def _dynamic_simulate(args, stimuli) -> int:
+    """``revcorr simulate`` of a dynamic study: responses and the recovery curve."""
+    from pipeline.atomic import atomic_write_bytes
+    from pipeline.model import revcorr as rc
+    from pipeline.render import revcorr as study
+
+    template = study.dynamic_template(args.template, stimuli)
+    answers = rc.simulate_observer(stimuli, template, args.internal_noise, args.seed)
+    atomic_write_bytes(args.out, rc.responses_csv(stimuli, answers).encode("utf-8"))
+    counts = sorted({n for n in _CURVE_COUNTS if n <= stimuli.n_trials} | {stimuli.n_trials})
+    counts = [n for n in counts if args.method != "regression" or n > len(template) + 1]
+    curve = rc.recovery_curve(stimuli, template, counts, args.internal_noise, args.seed, args.method)  # same answers
+    print(f"{args.out}: {stimuli.n_trials} simulated answers (internal noise {args.internal_noise:g}); "
+          f"r(CI, template) by trials ({args.method}): " + "  ".join(f"{n}: {r:.3f}" for n, r in curve.items()))
+    return 0
+
+
+def _dynamic_analyse(args) -> int:
+    """``revcorr analyse`` of a dynamic study: the CI per AU and time bin, heat map, CI clip."""
+    from pipeline.render import revcorr as study
+
+    if args.face_layer:
+        raise InputError("--face-layer applies to shape and texture studies (a dynamic CI is AU curves)")
+    report = study.analyse_dynamic(args.project, args.stimuli, args.responses, args.method,
+                                   study.DYNAMIC_SIZE if args.size is None else args.size,
+                                   args.spp or study.DYNAMIC_SPP, args.scale, args.allow_missing, not args.no_video)
+    ci = report.ci
+    top = sorted(range(len(ci.ci)), key=lambda i: -abs(ci.z[i]))[:3]
+    print(f"{report.folder}: classification image of {ci.n_trials} trials ({ci.method}) over AU x time bin; "
+          "strongest: " + ", ".join(f"{ci.labels[i]} {ci.ci[i]:+.3g} (z {ci.z[i]:+.1f})" for i in top) +
+          f"; heat map limit {report.heat_limit:.3g}" +
+          (f", CI expression base + {report.scale:.3g} CI" if not args.no_video else ""))
+    return 0
+
+
 def _add_revcorr_parser(sub) -> None:
-    from pipeline.model.revcorr import METHODS, SPACES
+    from pipeline.model.revcorr import DYNAMIC_KINDS, METHODS, SPACES
 
     x = sub.add_parser("revcorr", help="reverse correlation: noise stimuli in model space, classification images",
                        description="Reverse correlation in model space (README, Reverse correlation): `stimuli` "
@@ -570,7 +651,7 @@ def _add_revcorr_parser(sub) -> None:
     st.add_argument("--project", required=True, help="project directory")
     st.add_argument("--base", default="average",
                     help="base face: average (model mean), a subject id or a face name; AU studies: a rig name")
-    st.add_argument("--space", choices=SPACES, required=True, help="where the noise goes")
+    st.add_argument("--space", choices=SPACES, help="where the noise goes (required unless --dynamic)")
     st.add_argument("--trials", type=_positive_int, required=True, metavar="N")
     st.add_argument("--seed", type=int, default=0, metavar="S")
     st.add_argument("--out", required=True, metavar="NAME", help="study name (revcorr/NAME/)")
@@ -584,6 +665,19 @@ def _add_revcorr_parser(sub) -> None:
     st.add_argument("--limit", type=_positive_int, metavar="N", help="render only the first N trials' images")
     st.add_argument("--no-render", action="store_true", help="write the stimulus table only")
     st.add_argument("--force", action="store_true", help="replace an existing study of that name")
+    dy = st.add_argument_group("dynamic studies (AU time curves on a rig, rendered as clips)")
+    dy.add_argument("--dynamic", action="store_true", help="random AU time curves around --base (a rig) per trial")
+    dy.add_argument("--curves", choices=DYNAMIC_KINDS,
+                    help="pulses (default: random AUs, peaks and onset / apex / offset times per clip) or bins "
+                         "(white noise per time bin, --sigma)")
+    dy.add_argument("--duration", type=float, metavar="S", help="clip length in seconds (default 1)")
+    dy.add_argument("--fps", metavar="RATE", help="frame rate, exact (12, 30000/1001; default 12)")
+    dy.add_argument("--bins", type=int, metavar="N", help="time bins of the classification image (default 4)")
+    dy.add_argument("--max-aus", type=int, metavar="K", help="pulses: at most K active AUs per clip (default 3)")
+    dy.add_argument("--min-peak", type=float, metavar="W", help="pulses: smallest peak weight (default 0.25)")
+    dy.add_argument("--spp", type=_positive_int, help="samples per pixel of the preview render (default 8)")
+    dy.add_argument("--video", choices=("mp4", "png", "both"),
+                    help="mp4 (default: H.264 per clip), png (a frame folder per clip) or both")
     si = actions.add_parser("simulate", help="answer a study with a simulated template observer (responses CSV)")
     si.add_argument("--project", required=True, help="project directory")
     si.add_argument("--stimuli", required=True, metavar="NAME", help="the study")
@@ -592,6 +686,8 @@ def _add_revcorr_parser(sub) -> None:
                     help="internal noise SD in units of the template response's SD (default 1)")
     si.add_argument("--seed", type=int, default=0, metavar="S")
     si.add_argument("--out", required=True, metavar="FILE.csv")
+    si.add_argument("--method", choices=METHODS, default="difference",
+                    help="dynamic studies: CI method of the printed recovery curve")
     an = actions.add_parser("analyse", aliases=["analyze"], help="classification image of a responses CSV")
     an.add_argument("--project", required=True, help="project directory")
     an.add_argument("--stimuli", required=True, metavar="NAME", help="the study")
@@ -602,6 +698,9 @@ def _add_revcorr_parser(sub) -> None:
     an.add_argument("--scale", type=float, help="k of the CI face base +/- k CI (default: a typical noise length)")
     an.add_argument("--allow-missing", action="store_true", help="accept trials without a response")
     an.add_argument("--face-layer", metavar="NAME", help="also write faces/NAME/face.usdc of base + k CI")
+    an.add_argument("--dynamic", action="store_true", help="insist on a dynamic study (found from the study anyway)")
+    an.add_argument("--spp", type=_positive_int, help="dynamic: samples per pixel of the CI clip (default 8)")
+    an.add_argument("--no-video", action="store_true", help="dynamic: no CI expression clip (tables and heat map)")
     x.set_defaults(func=cmd_revcorr)
 
 

@@ -161,6 +161,17 @@ def _rig_file(project, base: str):
     return path, read_rig_layer(path)
 
 
+def _rig_aus(project, base: str, aus) -> tuple[Path, list[str], list[str]]:
+    """(rig path, the rig's tokens, the study's AU tokens: ``aus`` or the rig's bilateral ones)."""
+    path, rig = _rig_file(project, base)
+    tokens = list(rig.head.tokens)
+    chosen = [facs.parse_au(a) for a in aus] if aus else [t for t in tokens if not t.endswith(("_L", "_R"))]
+    missing = [t for t in chosen if t not in tokens]
+    if missing:
+        raise InputError(f"{missing[0]} is not among the rig's {len(tokens)} blend shapes", path)
+    return path, tokens, chosen
+
+
 def face_source(project, stimuli: rc.StimulusSet) -> FaceSource:
     """The meshes of ``stimuli``, from the project's model or the base rig (module docstring)."""
     from pipeline.model.rig import evaluate_rig
@@ -232,12 +243,7 @@ def make_study(project, space: str, base: str = "average", n_trials: int = 100, 
     if space == "au":
         if n_components is not None:
             raise InputError("--components applies to shape and texture studies (AU studies take --aus)")
-        path, rig = _rig_file(project, base)
-        tokens = rig.head.tokens
-        chosen = [facs.parse_au(a) for a in aus] if aus else [t for t in tokens if not t.endswith(("_L", "_R"))]
-        missing = [t for t in chosen if t not in tokens]
-        if missing:
-            raise InputError(f"{missing[0]} is not among the rig's {len(tokens)} blend shapes", path)
+        path, tokens, chosen = _rig_aus(project, base, aus)
         full = facs.weight_vector(expression or "neutral", tokens)
         base_vector = full[[tokens.index(t) for t in chosen]]
         meta = {"base": base, "rig": str(path), "expression": expression or "neutral"}
@@ -459,3 +465,318 @@ def write_ci_face_layer(project, name: str, stimuli: rc.StimulusSet, vector: np.
     target = shape if stimuli.space == "shape" else texture
     target[:len(vector)] = vector
     return write_face(project, name, model, Coefficients(shape, texture), description)
+
+
+# ----------------------------------------------------------------------------- dynamic studies
+
+
+#: Defaults of a dynamic study (``facestim revcorr stimuli --dynamic``): small enough to run here.
+DYNAMIC_SIZE, DYNAMIC_SPP, DYNAMIC_FPS, DYNAMIC_DURATION, DYNAMIC_BINS = 256, 8, "12", 1.0, 4
+#: Video outputs of a dynamic study: MP4 (H.264), PNG frame folders, or both.
+VIDEO_OUTPUTS = {"mp4": ("mp4",), "png": ("png",), "both": ("mp4", "png")}
+#: Cell size (pixels) of the dynamic CI heat map.
+HEAT_CELL = 40
+
+
+def make_dynamic_study(project, base: str, n_trials: int, seed: int = 0, pairs: bool = True, kind: str = "pulses",
+                       aus=None, expression: str | None = None, duration=DYNAMIC_DURATION, fps=DYNAMIC_FPS,
+                       n_bins: int = DYNAMIC_BINS, sigma: float | None = None, max_aus: int | None = None,
+                       min_peak: float = 0.25) -> rc.DynamicStimulusSet:
+    """A dynamic AU study on the rig ``faces/<base>/rig.usdc`` (nothing written; module
+    :mod:`pipeline.model.revcorr`, "Dynamic variant" and "Pulses"): ``duration`` s at ``fps``, the
+    base expression held constant, ``n_bins`` time bins. kind ``pulses`` (random AU curves per
+    image, ``max_aus``, ``min_peak``) or ``bins`` (white noise per bin, ``sigma``, default 0.25)."""
+    if kind not in rc.DYNAMIC_KINDS:
+        raise InputError(f"--curves must be one of {', '.join(rc.DYNAMIC_KINDS)}, got {kind!r}")
+    if kind == "pulses" and sigma is not None:
+        raise InputError("--sigma applies to --curves bins (pulses take --max-aus and --min-peak)")
+    if kind == "bins" and max_aus is not None:
+        raise InputError("--max-aus applies to --curves pulses")
+    path, tokens, chosen = _rig_aus(project, base, aus)
+    frames = facs.frame_count(fps, duration)
+    if frames < 2:
+        raise InputError(f"a clip of {duration!r} s at {fps} fps has {frames} frame (need at least 2)")
+    full = facs.weight_vector(expression or "neutral", tokens)
+    base_curves = np.tile(full[[tokens.index(t) for t in chosen]], (frames, 1))
+    meta = {"base": base, "rig": str(path), "expression": expression or "neutral", "duration": repr(float(duration))}
+    if kind == "bins":
+        return rc.make_dynamic_stimuli(chosen, base_curves, n_bins, n_trials, DEFAULT_SIGMA["au"] if sigma is None
+                                       else sigma, seed, pairs, str(fps), meta)
+    return rc.make_pulse_stimuli(chosen, base_curves, n_bins, n_trials, seed, pairs, str(fps), max_aus, min_peak, meta)
+
+
+class ClipRenderer:
+    """Renders AU curves on a study's base rig through the stimulus stage and Mitsuba (preview):
+    the stage is built once (the rig referenced, default camera and studio lights, no gaze);
+    per clip the study's tokens' weights (the other tokens at the base expression's weights) are
+    authored as ``blendShapeWeights`` time samples (time code = frame) in the session layer (at the
+    stage's time-code rate, so USD does not rescale them), and
+    each frame is ``StageRenderer.update`` at its time code and a render (one scene build per
+    study). Frames: (h, w, 3) uint8 sRGB, exposure 0 EV, clipped."""
+
+    def __init__(self, project, stimuli: rc.DynamicStimulusSet, folder: Path, size: int, spp: int):
+        from pipeline.render.design import (DEFAULT_LIGHTS, Camera, Design, Expression, Gaze, Lighting, Pose,
+                                            RenderSettings, View)
+        from pipeline.usd import stimulus_layer as sl
+
+        if size < 16 or size % 2:
+            raise InputError(f"--size must be an even number of pixels >= 16 (H.264 needs even sizes), got {size}")
+        if spp < 1:
+            raise InputError(f"--spp must be >= 1, got {spp}")
+        base = stimuli.meta["base"]
+        path, rig = _rig_file(project, base)
+        self.head = rig.head
+        self.stimuli = stimuli
+        tokens = list(self.head.tokens)
+        missing = [t for t in stimuli.tokens.tolist() if t not in tokens]
+        if missing:
+            raise InputError(f"{missing[0]} of the study is not among the rig's blend shapes", path)
+        self.full = facs.weight_vector(stimuli.meta.get("expression") or "neutral", tokens)
+        self.columns = [tokens.index(t) for t in stimuli.tokens.tolist()]
+        design = Design(f"revcorr_{base}", None, (base,), {"neutral": Expression("neutral", "neutral", ())},
+                        {"none": Gaze("none")}, {"upright": Pose("upright")}, {"frontal": View("frontal")},
+                        {"studio": Lighting("studio", DEFAULT_LIGHTS)}, Camera(),
+                        RenderSettings(size, size, spp, 0, "preview"))
+        self.animation = sl.ANIMATION
+        self.stage = sl.build_stimulus_stage(design, sl.inspect_rigs({base: path}), folder / "stimulus.usda")
+        self.options = (size, spp)
+        self.renderer = None
+        self.build_seconds = 0.0
+
+    def weights(self, curves: np.ndarray) -> np.ndarray:
+        """(f, m) study-token curves -> (f, n_tokens) rig weights (other tokens: the base expression)."""
+        out = np.tile(self.full, (len(curves), 1))
+        out[:, self.columns] = curves
+        return out
+
+    def frames(self, curves: np.ndarray) -> list[np.ndarray]:
+        """The clip of ``curves`` (f, m) weights of the study's tokens per frame."""
+        from pxr import Usd, Vt
+
+        from pipeline.model.rig import animation_weights
+        from pipeline.render.bridge import RenderOptions, StageRenderer
+        from pipeline.render.colour import expose, srgb_encode
+
+        samples = facs.Samples(facs.parse_fps(self.stimuli.fps), tuple(self.head.tokens), self.weights(curves))
+        session = self.stage.GetSessionLayer()
+        session.Clear()
+        # the session layer's own rate must be the stage's, or USD rescales its time codes (24 -> the rigs' rate)
+        session.timeCodesPerSecond = self.stage.GetTimeCodesPerSecond()
+        with Usd.EditContext(self.stage, session):
+            attr = self.stage.GetPrimAtPath(self.animation).GetAttribute("blendShapeWeights")
+            for code, w in animation_weights(self.head, samples).items():
+                attr.Set(Vt.FloatArray.FromNumpy(np.ascontiguousarray(w, np.float32)), Usd.TimeCode(code))
+        out = []
+        for k in range(len(curves)):
+            time_code = Usd.TimeCode(float(k))
+            if self.renderer is None:
+                start = time.perf_counter()
+                size, spp = self.options
+                self.renderer = StageRenderer(self.stage, RenderOptions(width=size, height=size, spp=spp,
+                                                                        quality="preview"), time_code)
+                self.build_seconds = time.perf_counter() - start
+            else:
+                self.renderer.update(self.stage, time_code)
+            image = expose(self.renderer.render()).image
+            out.append(np.round(srgb_encode(image) * 255).astype(np.uint8))
+        return out
+
+
+def _write_clip(staging: Staging, folder: Path, name: str, frames: list[np.ndarray], fps, outputs) -> list[Path]:
+    """``folder/<name>`` (MP4) and / or ``folder/frames/<stem>/frame_NNNN.png``."""
+    from pipeline.render.morph import encode_mp4
+
+    files = []
+    if "mp4" in outputs:
+        rate = facs.parse_fps(fps)
+        files.append(staging.write(folder / name, lambda tmp: encode_mp4(tmp, frames, rate)))
+    if "png" in outputs:
+        stem = Path(name).stem
+        for k, frame in enumerate(frames):
+            files.append(staging.write(folder / "frames" / stem / f"frame_{k:04d}.png", _png(frame)))
+    return files
+
+
+@dataclass(frozen=True)
+class DynamicStimuliReport:
+    """folder; stimuli; videos : clips rendered; frames : frames rendered; build_seconds : the
+    Mitsuba scene build (once); seconds_per_trial : mean render + encode time per trial (both
+    clips of a pair), the build excluded (0 when nothing rendered)."""
+
+    folder: Path
+    stimuli: rc.DynamicStimulusSet
+    videos: int
+    frames: int
+    build_seconds: float
+    seconds_per_trial: float
+
+
+def write_dynamic_study(project, name: str, stimuli: rc.DynamicStimulusSet, size: int = DYNAMIC_SIZE,
+                        spp: int = DYNAMIC_SPP, outputs=("mp4",), render: bool = True, limit: int | None = None,
+                        force: bool = False) -> DynamicStimuliReport:
+    """Write the dynamic study ``name``: stimuli.npz, stimuli.csv (one row per clip with its AU
+    curves' recipe), curves.csv (every frame's weights) and, with ``render``, one clip per image
+    (``videos/trial0001_plus.mp4`` and / or ``videos/frames/trial0001_plus/frame_0000.png``), the
+    first ``limit`` trials only when given. Files appear together or not at all; an existing study
+    is an InputError unless ``force`` (then its old videos and frame folders are replaced)."""
+    bad = [o for o in outputs if o not in ("mp4", "png")]
+    if bad or not outputs:
+        raise InputError(f"video outputs must be mp4 and / or png, got {', '.join(outputs) or 'none'}")
+    folder = study_dir(project, name)
+    if (folder / "stimuli.npz").exists() and not force:
+        raise InputError(f"study {name!r} exists (give --force to replace it)", folder / "stimuli.npz")
+    clips = ClipRenderer(project, stimuli, folder, size, spp) if render else None
+    trials = (stimuli.trials if limit is None else stimuli.trials[:limit]) if render else []
+    videos = frames = 0
+    start = time.perf_counter()
+    with Staging() as staging:
+        for t in trials:
+            for side in range(len(stimuli.sides)):
+                clip = clips.frames(stimuli.curves(int(t), side))
+                _write_clip(staging, folder / "videos", stimuli.images[t - 1, side], clip, stimuli.fps, outputs)
+                videos += 1
+                frames += len(clip)
+        build = clips.build_seconds if clips is not None else 0.0
+        seconds = (time.perf_counter() - start - build) / len(trials) if len(trials) else 0.0
+        rc.write_stimulus_table(folder, stimuli, staging)
+        keep = set(staging.targets)
+    if force and (folder / "videos").is_dir():
+        for path in sorted((folder / "videos").rglob("*"), reverse=True):   # files before their folders
+            if path.is_file() and path not in keep:
+                path.unlink()
+            elif path.is_dir() and not any(path.iterdir()):
+                path.rmdir()
+    return DynamicStimuliReport(folder, stimuli, videos, frames, build, seconds)
+
+
+def dynamic_template(text: str, stimuli: rc.DynamicStimulusSet) -> np.ndarray:
+    """A planted template over (bin, token), flattened: ``"AU12@bin2=1,AU04@bin0-1=-0.5,AU01=0.3"``
+    (``TOKEN@binK``, ``TOKEN@binA-B`` a range of bins, ``TOKEN`` every bin; others 0)."""
+    tokens = stimuli.tokens.tolist()
+    template = np.zeros((stimuli.n_bins, len(tokens)))
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        label, sep, weight = part.partition("=")
+        token, at, bins = label.strip().partition("@")
+        try:
+            value = float(weight)
+            token = facs.parse_au(token) if token else token
+        except (ValueError, InputError):
+            value = None
+        if not sep or value is None or token not in tokens:
+            raise InputError(f"--template: {part!r} is not TOKEN[@binK or @binA-B]=WEIGHT with an AU of the study "
+                             f"({', '.join(tokens)})")
+        if at:
+            first, dash, last = bins.removeprefix("bin").partition("-")
+            try:
+                lo, hi = int(first), int(last) if dash else int(first)
+            except ValueError:
+                lo, hi = -1, -1
+            if not 0 <= lo <= hi < stimuli.n_bins:
+                raise InputError(f"--template: {part!r}: the study has bins 0-{stimuli.n_bins - 1}")
+            template[lo:hi + 1, tokens.index(token)] = value
+        else:
+            template[:, tokens.index(token)] = value
+    return template.ravel()
+
+
+def ci_curves(stimuli: rc.DynamicStimulusSet, ci: np.ndarray, scale: float | None = None) -> tuple[np.ndarray, float]:
+    """((f, m) weights, k): the CI expression ``clip(base + k CI)`` per frame, CI constant within
+    each bin; k (default) puts the CI's largest absolute value at weight 1 (the strongest AU x
+    time cell is a full action)."""
+    peak = float(np.abs(ci).max())
+    k = (1.0 / peak if peak > 0 else 0.0) if scale is None else float(scale)
+    return np.clip(stimuli.base_curves + k * stimuli.frame_curves(ci), 0.0, 1.0), k
+
+
+def dynamic_heat_map(stimuli: rc.DynamicStimulusSet, values: np.ndarray, title: str,
+                     label: str = "CI (AU weight)") -> tuple[Image.Image, float]:
+    """(n_bins, m) values as a heat map: AU rows x time-bin columns (labelled with their frame
+    times), diverging blue-white-red symmetric about 0, with a colour bar; returns (image, limit)."""
+    from pipeline.render.raster import linear_to_srgb
+
+    values = np.asarray(values, np.float64).reshape(stimuli.n_bins, len(stimuli.tokens))
+    limit = float(np.abs(values).max())
+    rows, cols = len(stimuli.tokens), stimuli.n_bins
+    cells = linear_to_srgb(diverging(values.T.ravel(), limit)).reshape(rows, cols, 3)
+    grid = np.repeat(np.repeat(cells, HEAT_CELL, 0), HEAT_CELL, 1)
+    left, top, bottom = 64, 34, 44
+    bar = colour_bar(max(MIN_BAR, rows * HEAT_CELL), limit, label)
+    width = left + cols * HEAT_CELL + 10 + bar.width
+    image = Image.new("RGB", (max(width, 260), top + max(rows * HEAT_CELL + bottom, bar.height)), (255, 255, 255))
+    image.paste(Image.fromarray(grid.astype(np.uint8)), (left, top))
+    image.paste(bar, (left + cols * HEAT_CELL + 10, top))
+    draw = ImageDraw.Draw(image)
+    draw.rectangle([left - 1, top - 1, left + cols * HEAT_CELL, top + rows * HEAT_CELL], outline=(30, 30, 30))
+    for i, token in enumerate(stimuli.tokens.tolist()):
+        draw_text(draw, (left - 6, top + i * HEAT_CELL + HEAT_CELL // 2), token, 12, "rm")
+    for j, (a, b) in enumerate(stimuli.bin_edges()):
+        draw_text(draw, (left + j * HEAT_CELL + HEAT_CELL // 2, top + rows * HEAT_CELL + 4), f"{a:.2f}", 10, "ma")
+    draw_text(draw, (left + cols * HEAT_CELL // 2, top + rows * HEAT_CELL + 20), "time bin start (s)", 11, "ma")
+    draw_text(draw, (image.width // 2, 6), title, 13, "ma")
+    return image, limit
+
+
+def dynamic_ci_table(stimuli: rc.DynamicStimulusSet, ci: rc.ClassificationImage) -> str:
+    """``label,token,bin,start_s,end_s,ci,z``, one row per (bin, token) in flattened order."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["label", "token", "bin", "start_s", "end_s", "ci", "z"])
+    edges = stimuli.bin_edges()
+    m = len(stimuli.tokens)
+    for i, (label, value, z) in enumerate(zip(ci.labels, ci.ci, ci.z)):
+        b, token = divmod(i, m)
+        writer.writerow([label, stimuli.tokens[token], b, repr(float(edges[b, 0])), repr(float(edges[b, 1])),
+                         repr(float(value)), repr(float(z))])
+    return buffer.getvalue()
+
+
+def analyse_dynamic(project, name: str, responses: str | os.PathLike, method: str = "difference",
+                    size: int = DYNAMIC_SIZE, spp: int = DYNAMIC_SPP, scale: float | None = None,
+                    allow_missing: bool = False, video: bool = True) -> AnalysisReport:
+    """The per-bin classification image of ``responses`` to the dynamic study ``name``, written to
+    ``<study>/analysis/`` together: ci.csv (label, token, bin, start_s, end_s, ci, z), ci.npy
+    ((n_bins, m) CI), ci.npz (ci, z per bin, tokens, bin edges, method, trials, k),
+    ci_heatmap.png (AU rows x time bins, colour bar), ci_curves.csv (the CI expression's weights per
+    frame) and, with ``video``, ci_expression.mp4 and ci_frames.png (the CI expression on the base
+    rig, :func:`ci_curves`; the panels: the middle frame of every bin). report.scale is k,
+    report.heat_limit the heat map's limit."""
+    folder = study_dir(project, name)
+    stimuli = rc.read_stimulus_table(folder / "stimuli.npz")
+    if not isinstance(stimuli, rc.DynamicStimulusSet):
+        raise InputError(f"study {name!r} is a static study (analyse it without --dynamic)", folder / "stimuli.npz")
+    trials, answers = rc.read_responses(responses, stimuli, allow_missing)
+    ci = rc.classification_image(stimuli, answers, trials, method)
+    per_bin = stimuli.per_bin(ci.ci)
+    curves, k = ci_curves(stimuli, ci.ci, scale)
+    heat, limit = dynamic_heat_map(stimuli, per_bin, f"Classification image ({stimuli.kind}, {ci.n_trials} trials, "
+                                                     f"{method})")
+    out = folder / "analysis"
+    frames = ClipRenderer(project, stimuli, out, size, spp).frames(curves) if video else []
+    with Staging() as staging:
+        staging.write(out / "ci.csv", lambda tmp: tmp.write_text(dynamic_ci_table(stimuli, ci), encoding="utf-8"))
+        staging.write(out / "ci.npy", lambda tmp: _save_npy(tmp, per_bin))
+        staging.write(out / "ci.npz", lambda tmp: _save_dynamic_ci(tmp, stimuli, ci, k))
+        staging.write(out / "ci_heatmap.png", _png(heat))
+        table = facs.Samples(facs.parse_fps(stimuli.fps), tuple(stimuli.tokens.tolist()), curves).to_csv()
+        staging.write(out / "ci_curves.csv", lambda tmp: tmp.write_text(table, encoding="utf-8"))
+        if frames:
+            _write_clip(staging, out, "ci_expression.mp4", frames, stimuli.fps, ("mp4",))
+            middle = [frames[int(np.flatnonzero(stimuli.bins == b)[len(np.flatnonzero(stimuli.bins == b)) // 2])]
+                      for b in range(stimuli.n_bins)]
+            strip = panel_grid([middle], [""], [f"{a:.2f}-{b:.2f} s" for a, b in stimuli.bin_edges()],
+                               f"CI expression: base + {k:.3g} CI", label_width=0)
+            staging.write(out / "ci_frames.png", _png(strip))
+        files = staging.targets
+    return AnalysisReport(out, ci, k, limit, files)
+
+
+def _save_npy(tmp: Path, array: np.ndarray) -> None:
+    with open(tmp, "wb") as handle:
+        np.save(handle, array)
+
+
+def _save_dynamic_ci(tmp: Path, stimuli: rc.DynamicStimulusSet, ci: rc.ClassificationImage, k: float) -> None:
+    with open(tmp, "wb") as handle:
+        np.savez(handle, ci=stimuli.per_bin(ci.ci), z=stimuli.per_bin(ci.z), tokens=stimuli.tokens,
+                 bin_edges=stimuli.bin_edges(), method=np.array(ci.method), n_trials=np.int64(ci.n_trials),
+                 scale=np.float64(k))
