@@ -3,6 +3,8 @@ trial count and internal noise, and the cost of a stimulus; prints a table (not 
 
     python benchmarks/bench_revcorr.py [--dims 16 50] [--noise 0.5 1 2 4] [--seeds 10] [--size 256]
                                        [--renders 6] [--project DIR] [--mitsuba]
+                                       [--dynamic-aus 6 12] [--dynamic-noise 1 2] [--dynamic-clips 2]
+                                       [--no-static]
 
 Recovery (issue 11 validity): for each number of noise dimensions (``--dims``; 16 = the demo
 model's shape components) and internal-noise level (``--noise``, the SD of the observer's
@@ -20,6 +22,17 @@ model of ``--project`` (a copy is used; nothing in it is changed), and an AU sti
 project's first rig when it has one. With ``--project`` and
 ``--mitsuba``, the existing photoreal path for one stimulus too: the face layer, ``facestim rig
 --no-eyes`` and a 256^2, 16 spp preview Mitsuba render (needs the project's fit.usdc).
+
+Dynamic (AU time curves, :func:`pipeline.model.revcorr.make_pulse_stimuli` and the ``bins`` kind):
+2,000 two-alternative trials of 1 s clips at 12 fps (13 frames), 4 time bins, ``--dynamic-aus``
+AUs around a neutral base (bins kind: around weight 0.5, sigma 0.25, so the noise is not clipped
+away); templates: ``random`` (N(0, 1) per AU x bin, seeded) and ``smile`` (the first AU x 2 in
+bins 1-3, the second x 0.7 in bins 2-3, the third x -0.5 in bins 0-1, as AU12 / AU06 / AU04);
+internal noise ``--dynamic-noise`` in units of the template response's SD over the trials; both
+CI methods; mean over ``--seeds`` and the minimum at 2,000 trials. Cost: the scene build and the
+seconds per trial (a pair of 13-frame clips, render + MP4) at ``--size``, 8 spp preview, through
+the stimulus stage and Mitsuba (:class:`pipeline.render.revcorr.ClipRenderer`), on the project's
+first rig or the generic test rig, ``--dynamic-clips`` trials.
 """
 
 from __future__ import annotations
@@ -51,6 +64,78 @@ def recovery(dims: int, internal_noise: float, seeds: int) -> dict[int, list[flo
         for n, r in rc.recovery_curve(stimuli, template, COUNTS, internal_noise, seed=2000 + seed).items():
             out[n].append(r)
     return out
+
+
+DYNAMIC_FRAMES, DYNAMIC_BINS, DYNAMIC_FPS = 13, 4, "12"
+
+
+def dynamic_template(kind: str, m: int, seed: int) -> np.ndarray:
+    """(DYNAMIC_BINS * m,) a planted AU x time template (module docstring)."""
+    if kind == "random":
+        return np.random.default_rng(1000 + seed).standard_normal(DYNAMIC_BINS * m)
+    t = np.zeros((DYNAMIC_BINS, m))
+    t[1:, 0], t[2:, 1], t[:2, 2] = 1.0, 0.7, -0.5
+    return t.ravel()
+
+
+def dynamic_recovery(kind: str, m: int, template: str, internal_noise: float, seeds: int,
+                     method: str) -> dict[int, list[float]]:
+    out: dict[int, list[float]] = {n: [] for n in COUNTS}
+    tokens = [f"AU{i + 1:02d}" for i in range(m)]
+    for seed in range(seeds):
+        if kind == "pulses":
+            stimuli = rc.make_pulse_stimuli(tokens, np.zeros((DYNAMIC_FRAMES, m)), DYNAMIC_BINS, max(COUNTS), seed,
+                                            True, DYNAMIC_FPS)
+        else:
+            stimuli = rc.make_dynamic_stimuli(tokens, np.full((DYNAMIC_FRAMES, m), 0.5), DYNAMIC_BINS, max(COUNTS),
+                                              0.25, seed, True, DYNAMIC_FPS)
+        counts = [n for n in COUNTS if method != "regression" or n > DYNAMIC_BINS * m + 1]
+        curve = rc.recovery_curve(stimuli, dynamic_template(template, m, seed), counts, internal_noise,
+                                  seed=2000 + seed, method=method)
+        for n, r in curve.items():
+            out[n].append(r)
+    return {n: v for n, v in out.items() if v}
+
+
+def dynamic_rows(args) -> list[Row]:
+    out = []
+    for m in args.dynamic_aus:
+        for kind in ("pulses", "bins"):
+            for template in ("smile", "random"):
+                for noise in args.dynamic_noise:
+                    for method in rc.METHODS:
+                        curve = dynamic_recovery(kind, m, template, noise, args.seeds, method)
+                        text = "  ".join(f"{n}: {statistics.mean(v):.2f}" for n, v in curve.items())
+                        out.append(Row("revcorr dynamic", f"{kind}, {m} AUs x {DYNAMIC_BINS} bins, {template}, "
+                                       f"internal noise {noise:g}, {method}", text))
+                        out.append(Row("revcorr dynamic", f"  min over {args.seeds} seeds at 2000 trials",
+                                       f"{min(curve[2000]):.3f}  (seeds: "
+                                       + " ".join(f"{r:.2f}" for r in curve[2000]) + ")", f">= {TARGET}"))
+    return out
+
+
+def dynamic_cost(project: Path, size: int, clips: int) -> list[Row]:
+    """Scene build and seconds per trial of a dynamic study on the project's first rig."""
+    from pipeline.render import revcorr as study
+    from pipeline.usd.rig_layer import read_rig_layer
+
+    rigs = sorted((project / "faces").glob("*/rig.usdc")) if (project / "faces").is_dir() else []
+    if not rigs:
+        from tests.stimulus_rigs import make_rigs
+
+        make_rigs(project)
+        rigs = sorted((project / "faces").glob("*/rig.usdc"))
+    base = rigs[0].parent.name
+    stimuli = study.make_dynamic_study(project, base, clips, seed=0, pairs=True,
+                                       aus=["AU01", "AU02", "AU04", "AU06", "AU12", "AU26"])
+    report = study.write_dynamic_study(project, "bench_dynamic", stimuli, size, study.DYNAMIC_SPP, ("mp4",),
+                                       force=True)
+    vertices = read_rig_layer(rigs[0]).head.n_vertices
+    return [Row("revcorr dynamic", f"clips on {base} ({vertices} vertices): Mitsuba scene build",
+                f"{report.build_seconds:.2f} s"),
+            Row("revcorr dynamic", f"per trial: 2 clips x {stimuli.n_frames} frames {size}^2 {study.DYNAMIC_SPP} spp "
+                f"preview + MP4 (mean of {clips})", f"{report.seconds_per_trial:.2f} s"),
+            Row("revcorr dynamic", "per frame", f"{report.seconds_per_trial / (2 * stimuli.n_frames):.3f} s")]
 
 
 def _project(folder: Path, source: Path | None) -> Path:
@@ -114,8 +199,18 @@ def rows(argv=None) -> list[Row]:
     parser.add_argument("--renders", type=int, default=6)
     parser.add_argument("--project", type=Path, help="a project with model.usdc (copied; default: synthetic)")
     parser.add_argument("--mitsuba", action="store_true", help="also time the face -> rig -> Mitsuba path")
+    parser.add_argument("--dynamic-aus", type=int, nargs="+", default=[6, 12], help="AUs of the dynamic studies")
+    parser.add_argument("--dynamic-noise", type=float, nargs="+", default=[1.0, 2.0])
+    parser.add_argument("--dynamic-clips", type=int, default=2, help="trials rendered for the dynamic cost")
+    parser.add_argument("--no-static", action="store_true", help="only the dynamic section")
     args = parser.parse_args(argv)
-    out: list[Row] = []
+    out: list[Row] = dynamic_rows(args)
+    if args.no_static:
+        with tempfile.TemporaryDirectory() as tmp:
+            project = Path(tmp) / "project"
+            if args.project is not None:
+                shutil.copytree(args.project / "faces", project / "faces")
+            return out + (dynamic_cost(project, args.size, args.dynamic_clips) if args.dynamic_clips else [])
     for dims in args.dims:
         for noise in args.noise:
             curve = recovery(dims, noise, args.seeds)
@@ -153,6 +248,8 @@ def rows(argv=None) -> list[Row]:
                            f"{_median_render(au_source, au, args.size, args.renders, Path(tmp)):.3f} s"))
         if args.mitsuba and args.project is not None:
             out += _mitsuba_path(project, stimuli, args.size)
+        if args.dynamic_clips:
+            out += dynamic_cost(project, args.size, args.dynamic_clips)
     return out
 
 
