@@ -531,6 +531,8 @@ def cmd_revcorr(args) -> int:
             return _dynamic_simulate(args, stimuli) if args.action == "simulate" else _dynamic_analyse(args)
         if getattr(args, "dynamic", False):
             raise InputError(f"study {args.stimuli!r} is a static study (leave out --dynamic)")
+        if args.action != "simulate" and (args.spp or args.no_video):
+            raise InputError(f"--spp and --no-video apply to dynamic studies ({args.stimuli!r} is static)")
     if args.action == "stimuli":
         if args.space is None:
             raise InputError(f"--space is required ({', '.join(rc.SPACES)}), or --dynamic for AU time curves")

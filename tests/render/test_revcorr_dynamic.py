@@ -192,3 +192,6 @@ def test_bad_dynamic_responses_and_options_are_one_line(project, capsys, tmp_pat
     code, _, err = run(capsys, "analyse", "--project", p, "--stimuli", "static_au", "--responses", str(responses),
                        "--dynamic")
     assert code == 2 and "study 'static_au' is a static study (leave out --dynamic)" in err
+    code, _, err = run(capsys, "analyze", "--project", p, "--stimuli", "static_au", "--responses", str(responses),
+                       "--no-video")
+    assert code == 2 and "--spp and --no-video apply to dynamic studies ('static_au' is static)" in err
