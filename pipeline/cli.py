@@ -553,8 +553,8 @@ def cmd_revcorr(args) -> int:
         atomic_write_bytes(args.out, rc.responses_csv(stimuli, answers).encode("utf-8"))
         print(f"{args.out}: {stimuli.n_trials} simulated answers (internal noise {args.internal_noise:g})")
         return 0
-    report = study.analyse(args.project, args.stimuli, args.responses, args.method, args.size, args.scale,
-                           args.allow_missing)
+    report = study.analyse(args.project, args.stimuli, args.responses, args.method or "difference", args.size,
+                           args.scale, args.allow_missing)
     ci = report.ci
     top = sorted(range(len(ci.ci)), key=lambda i: -abs(ci.z[i]))[:3]
     print(f"{report.folder}: classification image of {ci.n_trials} trials ({ci.method}); strongest: " +
@@ -614,10 +614,11 @@ def _dynamic_simulate(args, stimuli) -> int:
     answers = rc.simulate_observer(stimuli, template, args.internal_noise, args.seed)
     atomic_write_bytes(args.out, rc.responses_csv(stimuli, answers).encode("utf-8"))
     counts = sorted({n for n in _CURVE_COUNTS if n <= stimuli.n_trials} | {stimuli.n_trials})
-    counts = [n for n in counts if args.method != "regression" or n > len(template) + 1]
-    curve = rc.recovery_curve(stimuli, template, counts, args.internal_noise, args.seed, args.method)  # same answers
+    method = args.method or study.DYNAMIC_METHOD
+    counts = [n for n in counts if method != "regression" or n > len(template) + 1]
+    curve = rc.recovery_curve(stimuli, template, counts, args.internal_noise, args.seed, method)  # same answers
     print(f"{args.out}: {stimuli.n_trials} simulated answers (internal noise {args.internal_noise:g}); "
-          f"r(CI, template) by trials ({args.method}): " + "  ".join(f"{n}: {r:.3f}" for n, r in curve.items()))
+          f"r(CI, template) by trials ({method}): " + "  ".join(f"{n}: {r:.3f}" for n, r in curve.items()))
     return 0
 
 
@@ -627,7 +628,7 @@ def _dynamic_analyse(args) -> int:
 
     if args.face_layer:
         raise InputError("--face-layer applies to shape and texture studies (a dynamic CI is AU curves)")
-    report = study.analyse_dynamic(args.project, args.stimuli, args.responses, args.method,
+    report = study.analyse_dynamic(args.project, args.stimuli, args.responses, args.method or study.DYNAMIC_METHOD,
                                    study.DYNAMIC_SIZE if args.size is None else args.size,
                                    args.spp or study.DYNAMIC_SPP, args.scale, args.allow_missing, not args.no_video)
     ci = report.ci
@@ -688,14 +689,15 @@ def _add_revcorr_parser(sub) -> None:
                     help="internal noise SD in units of the template response's SD (default 1)")
     si.add_argument("--seed", type=int, default=0, metavar="S")
     si.add_argument("--out", required=True, metavar="FILE.csv")
-    si.add_argument("--method", choices=METHODS, default="difference",
-                    help="dynamic studies: CI method of the printed recovery curve")
+    si.add_argument("--method", choices=METHODS,
+                    help="dynamic studies: CI method of the printed recovery curve (default whitened)")
     an = actions.add_parser("analyse", aliases=["analyze"], help="classification image of a responses CSV")
     an.add_argument("--project", required=True, help="project directory")
     an.add_argument("--stimuli", required=True, metavar="NAME", help="the study")
     an.add_argument("--responses", required=True, metavar="FILE.csv",
                     help="trial,chosen (pairs: image file or plus/minus) or trial,response (single: a number)")
-    an.add_argument("--method", choices=METHODS, default="difference")
+    an.add_argument("--method", choices=METHODS,
+                    help="default difference; dynamic studies whitened (undoes the AU pulses' correlation)")
     an.add_argument("--size", type=int, default=256, help="face panel size in pixels (default 256)")
     an.add_argument("--scale", type=float, help="k of the CI face base +/- k CI (default: a typical noise length)")
     an.add_argument("--allow-missing", action="store_true", help="accept trials without a response")

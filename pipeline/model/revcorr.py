@@ -31,9 +31,14 @@ Conventions (stated once, used by every public function here):
   ``"regression"``: ordinary least squares of the answer on the noise (pairs: y = +1 when the plus
   image was chosen, -1 otherwise, regressed on the plus-minus difference; single: the response
   regressed on the noise with an intercept), which undoes chance correlations between the drawn
-  noise dimensions; it needs more trials than dimensions. Both are in the space's unit and point
-  toward the choices. ``z`` is each dimension of the difference CI divided by its standard error
-  under the null hypothesis that the answers do not depend on the noise
+  noise dimensions; it needs more trials than dimensions. Method ``"whitened"``: the difference CI
+  through the inverse of the noise's covariance, ridged: ``CI_w = s (1 + l) (C + l s I)^-1 CI``,
+  ``C`` the covariance of the applied noise over every image of the study (known by design, not
+  estimated from the answers: :func:`noise_covariance`), ``s = trace(C) / k`` its mean variance,
+  ``l =`` :data:`WHITEN_RIDGE`; for white noise (``C = s I``) it is the difference CI, for
+  correlated noise (AU pulses) it undoes the correlation with less noise than ``regression``. All
+  are in the space's unit and point toward the choices. ``z`` is each dimension of the difference
+  CI divided by its standard error under the null hypothesis that the answers do not depend on the noise
   (``sqrt(sum_t w_t^2 x_t^2)`` for ``CI = sum_t w_t x_t``), so |z| > 1.96 is p < .05 per dimension.
 * **Simulated observer** (:func:`simulate_observer`): the decision variable of an image is
   ``template . applied_noise + e`` with ``e ~ N(0, (internal_noise * sigma * ||template||)^2)``:
@@ -64,7 +69,8 @@ Conventions (stated once, used by every public function here):
   internal noise is scaled by the SD of its template response over the trials
   (:meth:`DynamicStimulusSet.response_sd`), since pulse values correlate across bins. The
   difference CI of correlated noise is the template seen through that correlation (``cov @
-  template``); the ``regression`` method undoes it (benchmarks/bench_revcorr.py measures both).
+  template``); the ``whitened`` and ``regression`` methods undo it (benchmarks/bench_revcorr.py
+  measures all three).
 
 Files (:func:`write_stimulus_table`, :func:`read_stimulus_table`, :func:`read_responses`):
 ``stimuli.npz`` holds the study (the authority for analysis); ``stimuli.csv`` lists one row per
@@ -97,7 +103,11 @@ SPACES = ("shape", "texture", "au")
 SIDES = ("plus", "minus")
 SINGLE = "single"
 #: Classification-image methods.
-METHODS = ("difference", "regression")
+METHODS = ("difference", "regression", "whitened")
+#: Ridge of the whitened CI, in units of the noise's mean variance (module conventions): of 0, 0.05,
+#: 0.1 and 0.3, 0.3 gave the highest worst-seed recovery over the dynamic pulse studies of
+#: benchmarks/bench_revcorr.py (6 and 12 AUs x 4 bins, internal noise 1 and 2, 2,000 pairs).
+WHITEN_RIDGE = 0.3
 #: What a responses CSV may say for a side.
 _SIDE_WORDS = {"plus": 0, "+": 0, "minus": 1, "-": 1}
 #: Version of the stimuli.npz layout.
@@ -487,7 +497,19 @@ def classification_image(stimuli, answers, trials=None, method: str = "differenc
             design = np.column_stack([np.ones(len(rows)), x])
             beta = np.linalg.lstsq(design, answers, rcond=None)[0][1:]
         ci = beta
+    if method == "whitened":
+        cov = noise_covariance(stimuli)
+        scale = float(np.trace(cov)) / len(cov)
+        if scale > 0:
+            ci = scale * (1.0 + WHITEN_RIDGE) * np.linalg.solve(cov + WHITEN_RIDGE * scale * np.eye(len(cov)), ci)
     return ClassificationImage(ci, z, stimuli.labels, method, len(rows))
+
+
+def noise_covariance(stimuli) -> np.ndarray:
+    """(k, k) float64 covariance of the applied noise over every image of the study (all trials,
+    every side): what the whitened CI divides out (module conventions)."""
+    x = np.concatenate([stimuli.applied(s) for s in range(len(stimuli.sides))])
+    return np.atleast_2d(np.cov(x, rowvar=False))
 
 
 def correlation(a, b) -> float:

@@ -12,6 +12,20 @@ On disk, a study ``NAME`` lives in ``<project>/revcorr/NAME/``::
     design.toml                  AU studies: every stimulus as an expression level of a design, for
                                  the photoreal path (``facestim render revcorr/NAME/design.toml``)
 
+A **dynamic** study (AU time curves, :func:`make_dynamic_study`) holds instead::
+
+    stimuli.npz, stimuli.csv     the study and one row per clip with its AU curves' recipe
+    curves.csv                   every frame's AU weights (pipeline.model.revcorr.curves_csv)
+    videos/trial0001_plus.mp4    one clip per stimulus (H.264), and / or
+    videos/frames/trial0001_plus/frame_0000.png
+    analysis/ci.csv, ci.npy, ci.npz   the CI per time bin and AU (label, token, bin, start_s, end_s, ci, z)
+    analysis/ci_heatmap.png      AU rows x time-bin columns, diverging, with a colour bar
+    analysis/ci_expression.mp4, ci_frames.png, ci_curves.csv   base + k CI on the rig (:func:`ci_curves`)
+
+Its clips are rendered by :class:`ClipRenderer` through the stimulus stage and Mitsuba (preview
+quality), not by the fast rasteriser: a clip is the rig animated by ``blendShapeWeights`` time
+samples, the path a photoreal clip would take too.
+
 **Bases.** Shape and texture studies start from a face in model space: ``average`` (or ``mean``:
 the model mean, zero coefficients), a training subject id, or a face name whose
 ``faces/NAME/face.usdc`` is projected into the model. Only the first ``n_components`` of the
@@ -472,6 +486,8 @@ def write_ci_face_layer(project, name: str, stimuli: rc.StimulusSet, vector: np.
 
 #: Defaults of a dynamic study (``facestim revcorr stimuli --dynamic``): small enough to run here.
 DYNAMIC_SIZE, DYNAMIC_SPP, DYNAMIC_FPS, DYNAMIC_DURATION, DYNAMIC_BINS = 256, 8, "12", 1.0, 4
+#: CI method of a dynamic study unless one is asked for: pulse noise correlates across bins and AUs.
+DYNAMIC_METHOD = "whitened"
 #: Video outputs of a dynamic study: MP4 (H.264), PNG frame folders, or both.
 VIDEO_OUTPUTS = {"mp4": ("mp4",), "png": ("png",), "both": ("mp4", "png")}
 #: Cell size (pixels) of the dynamic CI heat map.
@@ -730,7 +746,7 @@ def dynamic_ci_table(stimuli: rc.DynamicStimulusSet, ci: rc.ClassificationImage)
     return buffer.getvalue()
 
 
-def analyse_dynamic(project, name: str, responses: str | os.PathLike, method: str = "difference",
+def analyse_dynamic(project, name: str, responses: str | os.PathLike, method: str = DYNAMIC_METHOD,
                     size: int = DYNAMIC_SIZE, spp: int = DYNAMIC_SPP, scale: float | None = None,
                     allow_missing: bool = False, video: bool = True) -> AnalysisReport:
     """The per-bin classification image of ``responses`` to the dynamic study ``name``, written to

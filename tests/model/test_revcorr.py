@@ -163,8 +163,21 @@ def test_pulse_study_recovers_a_planted_au_by_time_template():
     for method in rc.METHODS:
         ci = rc.classification_image(s, answers, method=method)
         assert rc.correlation(ci.ci, template.ravel()) >= 0.8, method
-    per_bin = s.per_bin(rc.classification_image(s, answers).ci)
+    difference = rc.classification_image(s, answers).ci
+    per_bin = s.per_bin(difference)
     assert per_bin[2:, 2].min() > 0 and per_bin[:2, 1].max() < 0
+    # whitened: s (1 + l) (C + l s I)^-1 CI, C the covariance of every clip's applied noise
+    c = np.cov(np.concatenate([s.applied(0), s.applied(1)]).T)
+    v = np.trace(c) / 24
+    np.testing.assert_allclose(rc.classification_image(s, answers, method="whitened").ci,
+                               v * 1.3 * np.linalg.solve(c + 0.3 * v * np.eye(24), difference))
+    assert rc.correlation(rc.classification_image(s, answers, method="whitened").ci, template) > \
+        rc.correlation(difference, template)
+    # white noise: the whitened CI is (nearly) the difference CI
+    white = shape_study(2000, k=8)
+    guess = rc.simulate_observer(white, np.arange(8.0), seed=3)
+    assert rc.correlation(rc.classification_image(white, guess, method="whitened").ci,
+                          rc.classification_image(white, guess).ci) > 0.99
     # the internal noise is in units of the template response's SD over the trials
     assert np.isclose(s.response_sd(template.ravel()), np.std(s.applied(0) @ template.ravel()))
     sharp = rc.recovery_curve(s, template.ravel(), (500,), internal_noise=0.0, seed=1)[500]

@@ -90,7 +90,7 @@ def test_dynamic_analysis_writes_the_ci_heat_map_and_clip(project):
                                                     "ci_expression.mp4", "ci_frames.png", "ci_heatmap.png"]
     per_bin = np.load(report.folder / "ci.npy")
     assert per_bin.shape == (2, 3) and np.unravel_index(np.abs(per_bin).argmax(), (2, 3)) == (1, 0)
-    np.testing.assert_array_equal(per_bin, s.per_bin(rc.classification_image(s, answers).ci))
+    np.testing.assert_array_equal(per_bin, s.per_bin(rc.classification_image(s, answers, method="whitened").ci))
     lines = (report.folder / "ci.csv").read_text().splitlines()
     assert lines[0] == "label,token,bin,start_s,end_s,ci,z" and lines[4].startswith("AU12@bin1,AU12,1,")
     assert read_video_info(report.folder / "ci_expression.mp4")["frames"] == 4
@@ -131,13 +131,13 @@ def test_cli_dynamic_stimuli_simulate_analyse(project, capsys, tmp_path):
     code, out, err = run(capsys, "simulate", "--project", p, "--stimuli", "cli_sim", "--template",
                          "AU12@bin2-3=1,AU01@bin0=-0.5", "--internal-noise", "0.5", "--out", str(responses))
     assert code == 0, err
-    assert "600 simulated answers (internal noise 0.5); r(CI, template) by trials (difference): 100: " in out
+    assert "600 simulated answers (internal noise 0.5); r(CI, template) by trials (whitened): 100: " in out
     assert float(out.split("600: ")[1].split()[0]) > 0.8
     assert responses.read_text().splitlines()[1].startswith("1,trial0001_")
     code, out, err = run(capsys, "analyse", "--project", p, "--stimuli", "cli_sim", "--responses", str(responses),
                          "--no-video", "--dynamic")
     assert code == 0, err
-    assert "classification image of 600 trials (difference) over AU x time bin; strongest: AU12@bin" in out
+    assert "classification image of 600 trials (whitened) over AU x time bin; strongest: AU12@bin" in out
     assert (folder.parent / "cli_sim" / "analysis" / "ci_heatmap.png").is_file()
 
 
