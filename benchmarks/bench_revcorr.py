@@ -28,8 +28,8 @@ Dynamic (AU time curves, :func:`pipeline.model.revcorr.make_pulse_stimuli` and t
 AUs around a neutral base (bins kind: around weight 0.5, sigma 0.25, so the noise is not clipped
 away); templates: ``random`` (N(0, 1) per AU x bin, seeded) and ``smile`` (the first AU x 2 in
 bins 1-3, the second x 0.7 in bins 2-3, the third x -0.5 in bins 0-1, as AU12 / AU06 / AU04);
-internal noise ``--dynamic-noise`` in units of the template response's SD over the trials; both
-CI methods; mean over ``--seeds`` and the minimum at 2,000 trials. Cost: the scene build and the
+internal noise ``--dynamic-noise`` in units of the template response's SD over the trials; every
+CI method (difference, regression, whitened); mean over ``--seeds`` and the minimum at 2,000 trials. Cost: the scene build and the
 seconds per trial (a pair of 13-frame clips, render + MP4) at ``--size``, 8 spp preview, through
 the stimulus stage and Mitsuba (:class:`pipeline.render.revcorr.ClipRenderer`), on the project's
 first rig or the generic test rig, ``--dynamic-clips`` trials.

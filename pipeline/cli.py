@@ -648,7 +648,8 @@ def _add_revcorr_parser(sub) -> None:
                                    "draws seeded noise around a base face and renders it into "
                                    "<project>/revcorr/NAME/; `analyse` turns a responses CSV into the "
                                    "classification image, its face and heat map; `simulate` answers a study "
-                                   "with a template observer.")
+                                   "with a template observer. `stimuli --dynamic` puts random AU time curves on a "
+                                   "rig and renders one clip per stimulus; its CI is per AU and time bin.")
     actions = x.add_subparsers(dest="action", required=True, metavar="ACTION")
     st = actions.add_parser("stimuli", help="draw and render a study's noise stimuli")
     st.add_argument("--project", required=True, help="project directory")
