@@ -578,6 +578,7 @@ _CURVE_COUNTS = (100, 200, 500, 1000, 2000)
 
 def _dynamic_stimuli(args) -> int:
     """``revcorr stimuli --dynamic``: AU time-curve clips (:func:`pipeline.render.revcorr.make_dynamic_study`)."""
+    from pipeline.model import revcorr as rc
     from pipeline.render import revcorr as study
 
     if args.space not in (None, "au"):
@@ -590,7 +591,7 @@ def _dynamic_stimuli(args) -> int:
         args.project, args.base, args.trials, args.seed, args.pairs, value["curves"] or "pulses", aus, args.expression,
         study.DYNAMIC_DURATION if value["duration"] is None else value["duration"], value["fps"] or study.DYNAMIC_FPS,
         study.DYNAMIC_BINS if value["bins"] is None else value["bins"], args.sigma, value["max_aus"],
-        0.25 if value["min_peak"] is None else value["min_peak"])
+        rc.PULSE_MIN_PEAK if value["min_peak"] is None else value["min_peak"])
     report = study.write_dynamic_study(args.project, args.out, stimuli, study.DYNAMIC_SIZE if args.size is None
                                        else args.size, value["spp"] or study.DYNAMIC_SPP,
                                        study.VIDEO_OUTPUTS[value["video"] or "mp4"], not args.no_render, args.limit,

@@ -236,6 +236,8 @@ def frame_bins(n_frames: int, n_bins: int) -> np.ndarray:
 DYNAMIC_KINDS = ("pulses", "bins")
 #: Pulse timing ranges, in units of the clip's duration D (module conventions, Pulses).
 PULSE_RISE, PULSE_HOLD, PULSE_FALL = (0.1, 0.5), (0.0, 0.25), (0.1, 0.5)
+#: Smallest peak weight of a pulse (peaks are U(PULSE_MIN_PEAK, 1) unless asked otherwise).
+PULSE_MIN_PEAK = 0.25
 
 
 @dataclass(frozen=True, eq=False)
@@ -371,7 +373,7 @@ def make_dynamic_stimuli(tokens, base_curves, n_bins: int, n_trials: int, sigma:
 
 
 def make_pulse_stimuli(tokens, base_curves, n_bins: int, n_trials: int, seed: int = 0, pairs: bool = True,
-                       fps="30", max_aus: int | None = None, min_peak: float = 0.25,
+                       fps="30", max_aus: int | None = None, min_peak: float = PULSE_MIN_PEAK,
                        meta: dict | None = None) -> DynamicStimulusSet:
     """Random AU pulses on ``base_curves`` (f, m) for ``tokens`` (module conventions, Pulses):
     1 ... ``max_aus`` (default min(3, m)) active AUs per image, peaks ``U(min_peak, 1)``."""

@@ -497,7 +497,7 @@ HEAT_CELL = 40
 def make_dynamic_study(project, base: str, n_trials: int, seed: int = 0, pairs: bool = True, kind: str = "pulses",
                        aus=None, expression: str | None = None, duration=DYNAMIC_DURATION, fps=DYNAMIC_FPS,
                        n_bins: int = DYNAMIC_BINS, sigma: float | None = None, max_aus: int | None = None,
-                       min_peak: float = 0.25) -> rc.DynamicStimulusSet:
+                       min_peak: float = rc.PULSE_MIN_PEAK) -> rc.DynamicStimulusSet:
     """A dynamic AU study on the rig ``faces/<base>/rig.usdc`` (nothing written; module
     :mod:`pipeline.model.revcorr`, "Dynamic variant" and "Pulses"): ``duration`` s at ``fps``, the
     base expression held constant, ``n_bins`` time bins. kind ``pulses`` (random AU curves per
