@@ -426,9 +426,11 @@ def _template(stimuli, template) -> np.ndarray:
 
 
 def simulate_observer(stimuli, template, internal_noise: float = 1.0, seed: int = 0,
-                      criterion: float = 0.0) -> np.ndarray:
+                      criterion: float | None = None) -> np.ndarray:
     """Answers of a template observer (module conventions) to ``stimuli`` (a :class:`StimulusSet`
-    or :class:`DynamicStimulusSet`); template : (k,) in the stimuli's (flattened) space.
+    or :class:`DynamicStimulusSet`); template : (k,) in the stimuli's (flattened) space. criterion
+    (single images; None: 0 for a static study, whose noise is centred on the base, and the median
+    template response over the trials for a dynamic one, whose clipped or pulse noise is not).
 
     Returns (n,) int64: pairs: the chosen side (0 plus, 1 minus); single: the response 1 / 0."""
     template = _template(stimuli, template)
@@ -440,7 +442,10 @@ def simulate_observer(stimuli, template, internal_noise: float = 1.0, seed: int 
     if stimuli.pairs:
         d = np.stack([stimuli.applied(s) @ template for s in (0, 1)], 1) + sd * rng.standard_normal((n, 2))
         return (d[:, 1] > d[:, 0]).astype(np.int64)
-    d = stimuli.applied(0) @ template + sd * rng.standard_normal(n)
+    response = stimuli.applied(0) @ template
+    if criterion is None:
+        criterion = 0.0 if isinstance(stimuli, StimulusSet) else float(np.median(response))
+    d = response + sd * rng.standard_normal(n)
     return (d > criterion).astype(np.int64)
 
 

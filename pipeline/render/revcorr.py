@@ -783,6 +783,9 @@ def analyse_dynamic(project, name: str, responses: str | os.PathLike, method: st
                                f"CI expression: base + {k:.3g} CI", label_width=0)
             staging.write(out / "ci_frames.png", _png(strip))
         files = staging.targets
+    if not frames:   # an earlier analysis's clip would not show this CI
+        for stale in ("ci_expression.mp4", "ci_frames.png"):
+            (out / stale).unlink(missing_ok=True)
     return AnalysisReport(out, ci, k, limit, files)
 
 

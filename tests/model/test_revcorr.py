@@ -148,8 +148,14 @@ def test_pulse_stimuli_are_seeded_envelopes_on_the_base_curves():
     applied = held.applied(1).reshape(40, 4, 6)
     np.testing.assert_allclose(applied[5, 0], (held.curves(6, 1) - 0.6)[:4].mean(0))
     np.testing.assert_allclose(applied[5, 3], (held.curves(6, 1) - 0.6)[10:].mean(0))
-    single = pulse_study(5, pairs=False)
+    single = pulse_study(1000, pairs=False)
     assert single.images[:, 0].tolist()[:2] == ["trial0001.mp4", "trial0002.mp4"] and single.noise.shape[1] == 1
+    # single clips: the observer says yes above its median template response (pulses are never negative)
+    template = np.zeros((4, 6))
+    template[2:, 2] = 1.0
+    answers = rc.simulate_observer(single, template.ravel(), 0.5, seed=1)
+    assert 0.3 < answers.mean() < 0.7                                         # (many clips have no AU12: ties at 0)
+    assert rc.correlation(rc.classification_image(single, answers, method="whitened").ci, template) > 0.8
 
 
 def test_pulse_study_recovers_a_planted_au_by_time_template():

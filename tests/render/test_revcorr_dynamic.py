@@ -102,6 +102,9 @@ def test_dynamic_analysis_writes_the_ci_heat_map_and_clip(project):
     heat = Image.open(report.folder / "ci_heatmap.png")
     assert heat.size[0] > 2 * study.HEAT_CELL and heat.size[1] >= study.MIN_BAR
     assert report.heat_limit == pytest.approx(np.abs(per_bin).max())
+    again = study.analyse_dynamic(project, "analysed", responses, method="difference", video=False)
+    assert not (again.folder / "ci_expression.mp4").exists() and not (again.folder / "ci_frames.png").exists()
+    np.testing.assert_array_equal(np.load(again.folder / "ci.npy"), s.per_bin(rc.classification_image(s, answers).ci))
 
 
 def run(capsys, *argv):
