@@ -613,7 +613,7 @@ def _add_revcorr_parser(sub) -> None:
 
 def cmd_serve(args) -> int:
     """``facestim serve``: render requested stimuli over local HTTP (:mod:`pipeline.serve.server`)."""
-    from pipeline.serve.server import make_server, warm_up
+    from pipeline.serve.server import make_server
 
     server = make_server(args.project, args.host, args.port, allow_remote=args.allow_remote)
     if args.basis:
@@ -633,11 +633,13 @@ def cmd_serve(args) -> int:
     if not faces:
         log.warning("%s has no faces/<name>/rig.usdc yet: every render request will fail until one is made "
                     "(facestim rig --face NAME)", args.project)
-    if args.warm:
-        for face, seconds in warm_up(server.engine, faces).items():
-            log.info("warm scene of %s built in %.1f s", face, seconds)
-    print(f"facestim serve: {server.url}/ (explorer) and {server.url}/api/render; faces: {', '.join(faces) or 'none'}; "
-          "Ctrl-C stops", flush=True)
+    if args.warm != "off" and faces:
+        warming = server.engine.start_warm_up(faces)   # background: requests are answered meanwhile
+        if args.warm == "wait":
+            warming.wait()
+    warming = "" if args.warm != "background" or not faces else " (preparing their preview scenes in the background)"
+    print(f"facestim serve: {server.url}/ (explorer) and {server.url}/api/render; faces: {', '.join(faces) or 'none'}"
+          f"{warming}; Ctrl-C stops", flush=True)
     try:
         server.serve_forever()
     except KeyboardInterrupt:
@@ -660,7 +662,12 @@ def _add_serve_parser(sub) -> None:
     s.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT}; 0 picks a free one)")
     s.add_argument("--allow-remote", action="store_true",
                    help="allow a non-loopback --host (anyone who reaches it can render on this machine)")
-    s.add_argument("--warm", action="store_true", help="build every face's 256x256 preview scene before serving")
+    warm = s.add_mutually_exclusive_group()
+    warm.add_argument("--no-warm", dest="warm", action="store_const", const="off", default="background",
+                      help="do not prepare the faces' 256x256 preview scenes at start-up (by default they are "
+                           "prepared in the background while requests are answered)")
+    warm.add_argument("--warm", dest="warm", action="store_const", const="wait",
+                      help="prepare the faces' 256x256 preview scenes before listening")
     s.add_argument("--basis", type=int, default=0, metavar="K",
                    help="build (or read from faces/_basis/) the rig basis of the first K shape components before "
                         "serving: identity sliders in the explorer (K + 1 rig runs, ~15-30 s each; 0: none)")

@@ -77,7 +77,8 @@ import os
 import subprocess
 import sys
 import warnings
-from dataclasses import dataclass
+from collections import OrderedDict
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -523,16 +524,33 @@ def load_texture(file: str, colour_space: str = "auto") -> np.ndarray:
     channels = raw.shape[2]
     raw = raw[..., :1] if channels in (1, 2) else raw[..., :3]
     if raw.dtype.kind in "ui":
-        data = raw.astype(np.float64) / float(np.iinfo(raw.dtype).max)
-        if colour_space != "raw":
-            from pipeline.render.colour import srgb_decode
-
-            data = srgb_decode(data)
+        data = _decode_table(raw.dtype.str, colour_space != "raw")[raw] if raw.dtype.itemsize <= 2 else \
+            _decode_integers(raw.astype(np.float64) / float(np.iinfo(raw.dtype).max), colour_space != "raw")
     else:
         data = raw.astype(np.float64)
     if data.shape[2] == 1:
         data = np.repeat(data, 3, axis=2)
     return np.ascontiguousarray(data, np.float32)
+
+
+def _decode_integers(data: np.ndarray, srgb: bool) -> np.ndarray:
+    """Integer texel values scaled to [0, 1] (float64), decoded with IEC 61966-2-1 when ``srgb``."""
+    if not srgb:
+        return data
+    from pipeline.render.colour import srgb_decode
+
+    return srgb_decode(data)
+
+
+@functools.cache
+def _decode_table(dtype: str, srgb: bool) -> np.ndarray:
+    """float64 decoded value of every 8- or 16-bit texel value (indexed by the value): the same
+    numbers :func:`_decode_integers` gives element by element (the same float64 operations on
+    the same inputs), for a table look-up instead of a power per texel (a 1024² albedo: ~0.1 s
+    -> ~0.01 s)."""
+    kind = np.dtype(dtype)
+    values = np.arange(int(np.iinfo(kind).max) + 1, dtype=np.float64) / float(np.iinfo(kind).max)
+    return _decode_integers(values, srgb)
 
 
 def _display_colour(prim: Usd.Prim, time):
@@ -562,16 +580,22 @@ def vertex_colours(prim: Usd.Prim, time) -> np.ndarray:
                       np.float32).reshape(-1, 3)
 
 
+def texture_data(value: TextureRef, scale: float = 1.0) -> np.ndarray:
+    """(h, w, 3) float32 texels a Mitsuba bitmap of a UsdUVTexture gets: the decoded file
+    (:func:`load_texture`) with the texture's scale / bias and channel, times ``scale``."""
+    data = load_texture(value.file, value.colour_space)
+    if value.scale[:3] != (1.0, 1.0, 1.0) or value.bias[:3] != (0.0, 0.0, 0.0):
+        data = data * np.asarray(value.scale[:3], np.float32) + np.asarray(value.bias[:3], np.float32)
+    if value.channel in ("r", "g", "b"):
+        data = np.repeat(data[..., "rgb".index(value.channel)][..., None], 3, -1)
+    return np.ascontiguousarray(data * scale, np.float32)
+
+
 def _colour_texture(mi, value, scale: float = 1.0):
     if isinstance(value, str) and value == VERTEX_COLOUR:
         return {"type": "mesh_attribute", "name": VERTEX_COLOUR, "scale": scale}
     if isinstance(value, TextureRef):
-        data = load_texture(value.file, value.colour_space)
-        if value.scale[:3] != (1.0, 1.0, 1.0) or value.bias[:3] != (0.0, 0.0, 0.0):
-            data = data * np.asarray(value.scale[:3], np.float32) + np.asarray(value.bias[:3], np.float32)
-        if value.channel in ("r", "g", "b"):
-            data = np.repeat(data[..., "rgb".index(value.channel)][..., None], 3, -1)
-        return {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(data * scale, np.float32)), "raw": True,
+        return {"type": "bitmap", "bitmap": mi.Bitmap(texture_data(value, scale)), "raw": True,
                 "filter_type": "bilinear", "wrap_mode": "clamp"}
     return {"type": "rgb", "value": [float(v) * scale for v in value]}
 
@@ -999,11 +1023,9 @@ class StageRenderer:
         options = self.options
         self.stage = stage
         cache = UsdGeom.XformCache(time)
-        skel_cache = UsdSkel.Cache()
-        for root in stage.Traverse():
-            if root.IsA(UsdSkel.Root):
-                skel_cache.Populate(UsdSkel.Root(root), Usd.PrimDefaultPredicate)
+        skel_cache = _skel_cache(stage)
         self.sources: list[MeshSource] = []
+        self._topology: dict[str, tuple] = {}   # mesh key -> what retarget() compares (triangles, uv)
         scene: dict = {"type": "scene"}
         photoreal = options.quality == "photoreal"
         if photoreal:
@@ -1031,6 +1053,7 @@ class StageRenderer:
                 n, triangles, corners = _read_topology(prim, time, where)
                 uv_faces, uv_values = _read_uv(prim, n, triangles, corners, time, where)
             split, faces, uv = _split_vertices(triangles, uv_faces, uv_values)
+            self._topology[f"mesh_{i}"] = (triangles, uv_faces, uv_values, local)
             material = material_spec(prim, time, where)
             shapes, skinning, skel_query = (None, None, None) if local is not None else \
                 _blend_shapes(stage, prim, n, skel_cache, where)
@@ -1044,14 +1067,17 @@ class StageRenderer:
         if "allow_thread_reordering" in self.params:
             self.params["allow_thread_reordering"] = False
             self.params.update()
+        self._lights = lights
+        light_params = _light_params(mi, lights)
+        self._set_light_params(light_params)
+        self._prepared = OrderedDict()   # id(stage) -> _Prepared, for retarget()
+        self._prepared[id(stage)] = _Prepared(stage, list(self.sources), {}, light_params, self._signature_value,
+                                              self._lights_signature)
 
     def _refresh_skeletons(self, stage: Usd.Stage) -> None:
         """Skinning / skeleton queries of ``stage`` (another stage object, or the same after a
         variant switch, may bind another animation); blend-shape matrices are kept (same topology)."""
-        skel_cache = UsdSkel.Cache()
-        for root in stage.Traverse():
-            if root.IsA(UsdSkel.Root):
-                skel_cache.Populate(UsdSkel.Root(root), Usd.PrimDefaultPredicate)
+        skel_cache = _skel_cache(stage)
         for source in self.sources:
             if source.shapes is None:
                 continue
@@ -1157,6 +1183,138 @@ class StageRenderer:
             self.camera = camera
         params.update()
 
+    # -- another stage in the same scene
+
+    def shows(self, stage: Usd.Stage) -> bool:
+        """Whether ``stage`` was built or retargeted into this scene before (and is still kept)."""
+        prepared = self._prepared.get(id(stage))
+        return prepared is not None and prepared.stage is stage
+
+    def retarget(self, stage: Usd.Stage, time=DEFAULT_TIME) -> bool:
+        """Show ``stage``, another composed stage of the same structure, in this built scene
+        and pose it (:meth:`update`); False, with nothing changed, when the structure differs.
+
+        Same structure: preview quality, the same visible mesh prims with the same topology, UV
+        layout and materials up to the diffuse texture's file (textures of the same size), and
+        the same lights -- e.g. another face rigged on the same generic head (hm08 topology).
+        What differs is swapped through ``mi.traverse``: each mesh's blend shapes and points, the
+        diffuse textures' texels, the lights' sampling weights (:func:`_set_sampling_weights`
+        depends on the meshes' bounding box). No Mitsuba object is created, so the JIT kernels
+        compiled for this scene are reused (a new scene registers new BSDFs and shapes, which
+        changes the kernels: ~0.3 s of compilation, plus ~0.5 s building it). The image is the
+        one a new scene of ``stage`` renders, bit for bit (tests/render/test_bridge.py). The
+        last :data:`RETARGET_KEEP` stages' meshes and textures are kept, so switching back is
+        cheap."""
+        if stage is self.stage:
+            self.update(stage, time)
+            return True
+        prepared = self._prepared.get(id(stage))
+        if prepared is None or prepared.stage is not stage:
+            prepared = self._prepare(stage, time)
+            if prepared is None:
+                return False
+            self._prepared[id(stage)] = prepared
+            while len(self._prepared) > RETARGET_KEEP:
+                self._prepared.popitem(last=False)
+        self._prepared.move_to_end(id(stage))
+        params = self.params
+        for key, value in self._texture_values(prepared).items():
+            params[key] = value
+        self._set_light_params(prepared.light_params, update=False)
+        self.sources = list(prepared.sources)
+        self._signature_value = prepared.signature
+        self._lights_signature = prepared.lights_signature
+        self.update(stage, time)
+        return True
+
+    def _set_light_params(self, values: dict, update: bool = True) -> None:
+        """Set the lights' sampling weights and placements (:func:`_light_params`), the
+        placements as opaque JIT values: Mitsuba bakes a rectangle light's ``to_world`` into the
+        kernels as constants, so a key light aimed at another head would compile new kernels
+        (~0.5 s); opaque, every face shares them. A new scene does the same (:meth:`_build`), so
+        a built and a retargeted scene run the same kernels on the same values."""
+        params = self.params
+        for key, value in values.items():
+            if key.endswith(".to_world") and not self.variant.startswith("scalar"):
+                import drjit as dr
+
+                value = type(params[key])(np.array(value.matrix, np.float32))
+                dr.make_opaque(value)
+            params[key] = value
+        if update:
+            params.update()
+
+    def _texture_values(self, prepared: "_Prepared") -> dict:
+        """The texture tensors of a prepared stage (those of the stage the scene was built with
+        made again from its files -- :func:`load_texture` keeps them -- when it is shown again)."""
+        if prepared.textures or not any(isinstance(s.material.diffuse, TextureRef) for s in prepared.sources):
+            return prepared.textures
+        for source in prepared.sources:
+            if isinstance(source.material.diffuse, TextureRef):
+                prepared.textures[self._texture_key(source)] = self.mi.TensorXf(texture_data(source.material.diffuse))
+        return prepared.textures
+
+    def _texture_key(self, source: MeshSource) -> str | None:
+        """The ``mi.traverse`` key of a preview mesh's diffuse texture (None: not exactly one)."""
+        keys = [k for k in self.params.keys() if k.startswith(f"{source.key}.bsdf.") and k.endswith("base_color.data")]
+        return keys[0] if len(keys) == 1 else None
+
+    def _prepare(self, stage: Usd.Stage, time) -> "_Prepared | None":
+        """What :meth:`retarget` swaps in for ``stage``, or None when its structure differs."""
+        mi = self.mi
+        if self.options.quality != "preview":
+            return None
+        where = _where(stage)
+        cache = UsdGeom.XformCache(time)
+        lights_signature = _light_signature(stage, time, cache)
+        if [entry[:4] for entry in lights_signature] != [entry[:4] for entry in self._lights_signature]:
+            return None   # other lights (their transforms may differ: the studio lights aim at the head)
+        prims = _visible_meshes(stage, time)
+        if [str(p.GetPath()) for p in prims] != [s.path for s in self.sources]:
+            return None
+        skel_cache = _skel_cache(stage)
+        sources, textures = [], {}
+        for prim, old in zip(prims, self.sources):
+            material = material_spec(prim, time, where)
+            texture = isinstance(material.diffuse, TextureRef)
+            if (replace(material, diffuse=None) != replace(old.material, diffuse=None)
+                    or texture != isinstance(old.material.diffuse, TextureRef)
+                    or (not texture and material.diffuse != old.material.diffuse)):
+                return None
+            triangles, uv_faces, uv_values, local = self._topology[old.key]
+            if local is not None:
+                if not prim.IsA(UsdGeom.Sphere):
+                    return None
+                mesh, _, _ = sphere_mesh(float(UsdGeom.Sphere(prim).GetRadiusAttr().Get(time)))
+                if not np.array_equal(mesh, local):
+                    return None
+                shapes, skinning, skel_query = None, None, None
+            else:
+                if prim.IsA(UsdGeom.Sphere):
+                    return None
+                n, new_triangles, corners = _read_topology(prim, time, where)
+                new_uv_faces, new_uv_values = _read_uv(prim, n, new_triangles, corners, time, where)
+                if not (np.array_equal(new_triangles, triangles) and _same(new_uv_faces, uv_faces)
+                        and _same(new_uv_values, uv_values)):
+                    return None
+                shapes, skinning, skel_query = _blend_shapes(stage, prim, n, skel_cache, where)
+                if (shapes is None) != (old.shapes is None):
+                    return None
+            if texture:
+                key = self._texture_key(old)
+                data = texture_data(material.diffuse)
+                if key is None or tuple(self.params[key].shape) != data.shape:
+                    return None
+                textures[key] = mi.TensorXf(data)
+            sources.append(MeshSource(old.path, old.key, old.triangles, old.split, old.mitsuba_faces, old.uv,
+                                      material, shapes, skinning, skel_query, old.local_points))
+        lights = _light_dicts(mi, stage, time, cache)
+        light_params = _light_params(mi, lights)
+        if (_light_kinds(lights) != _light_kinds(self._lights) or set(light_params) != set(_light_params(mi, self._lights))
+                or any(key not in self.params for key in light_params)):
+            return None
+        return _Prepared(stage, sources, textures, light_params, self._signature(stage, time), lights_signature)
+
     def render(self, seed: int | None = None, spp: int | None = None) -> np.ndarray:
         """(h, w, 3) float32 linear Rec.709 radiance (with ``options.alpha``: (h, w, 4), premultiplied,
         coverage alpha); ``seed`` / ``spp`` default to the options'."""
@@ -1222,6 +1380,74 @@ class StageRenderer:
                     out[key] = out.get(key, np.zeros(w * h, bool)) | (passed[i] if source.material.is_dielectric
                                                                       else first == i)
         return {k: v.reshape(h, w) for k, v in out.items()}
+
+
+#: Stages a :class:`StageRenderer` keeps ready to switch back to (:meth:`StageRenderer.retarget`).
+RETARGET_KEEP = 8
+
+
+@dataclass(eq=False)
+class _Prepared:
+    """A stage's meshes, textures (``mi.traverse`` key -> tensor; empty: made from the files
+    when needed), light parameters (:func:`_light_params`) and signatures, for
+    :meth:`StageRenderer.retarget`."""
+
+    stage: Usd.Stage
+    sources: list
+    textures: dict
+    light_params: dict
+    signature: tuple
+    lights_signature: tuple
+
+
+#: Light dict entries :meth:`StageRenderer.retarget` sets through ``mi.traverse`` (by light type);
+#: any other difference between two stages' lights needs a new scene.
+_LIGHT_PLACEMENT = {"rectangle": ("to_world",), "disk": ("to_world",), "sphere": ("center", "radius")}
+
+
+def _light_params(mi, lights: dict[str, dict]) -> dict:
+    """``mi.traverse`` key -> value of what may differ between two stages' lights of one kind:
+    each emitter's sampling weight, a rectangle's or disk's ``to_world``, a sphere light's
+    ``to_world`` made from its centre and radius as Mitsuba's sphere does (translate * scale)."""
+    out = {}
+    for key, entry in lights.items():
+        target, path = (entry["emitter"], f"{key}.emitter") if "emitter" in entry else (entry, key)
+        if "sampling_weight" in target:
+            out[f"{path}.sampling_weight"] = float(target["sampling_weight"])
+        if entry["type"] in ("rectangle", "disk"):
+            out[f"{key}.to_world"] = entry["to_world"]
+        elif entry["type"] == "sphere":
+            out[f"{key}.to_world"] = mi.ScalarTransform4f().translate(entry["center"]).scale(entry["radius"])
+    return out
+
+
+def _light_kinds(lights: dict[str, dict]) -> list:
+    """The light dicts without what :func:`_light_params` sets, comparable with ``==``."""
+    def plain(value):
+        if isinstance(value, dict):
+            return tuple(sorted((k, plain(v)) for k, v in value.items() if k != "sampling_weight"))
+        if isinstance(value, (list, tuple)):
+            return tuple(plain(v) for v in value)
+        if isinstance(value, (int, float, str, bool)) or value is None:
+            return value
+        array = np.array(value)   # ScalarTransform4f (its matrix), Bitmap (its texels)
+        return (type(value).__name__, array.shape, array.tobytes())
+
+    return [(key, plain({k: v for k, v in entry.items() if k not in _LIGHT_PLACEMENT.get(entry["type"], ())}))
+            for key, entry in lights.items()]
+
+
+def _same(a, b) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
+
+
+def _skel_cache(stage: Usd.Stage) -> UsdSkel.Cache:
+    """A UsdSkel.Cache populated with every SkelRoot of ``stage``."""
+    cache = UsdSkel.Cache()
+    for root in stage.Traverse():
+        if root.IsA(UsdSkel.Root):
+            cache.Populate(UsdSkel.Root(root), Usd.PrimDefaultPredicate)
+    return cache
 
 
 def _buffer(current, values: np.ndarray):

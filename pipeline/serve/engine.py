@@ -38,9 +38,17 @@ How an image is made: per face, the stimulus stage of a one-row design
 :data:`pipeline.render.design.DEFAULT_LIGHTS`) is composed once and kept in memory (never
 written). A request authors its AU weights (with the gaze's lid weights combined in, as in a
 design), its eye orientations and its camera transform as defaults in that stage's *session*
-layer, and the face's :class:`~pipeline.render.bridge.StageRenderer` (built once per face, size and
-quality; :data:`MAX_SCENES` kept, least recently used dropped) updates vertex positions, eye
-transforms and the camera through ``mi.traverse`` before ``mi.render``. Renders are serialised
+layer, and a :class:`~pipeline.render.bridge.StageRenderer` of that size and quality updates vertex
+positions, eye transforms and the camera through ``mi.traverse`` before ``mi.render``. Faces share
+scenes: every rig of a project is the generic head's topology, so a face new to a preview scene
+of its size is swapped into it (:meth:`~pipeline.render.bridge.StageRenderer.retarget`: its blend
+shapes, points and textures, the lights' aim) instead of building a Mitsuba scene and compiling
+its kernels again -- the same pixels, bit for bit; a scene keeps the last
+:data:`~pipeline.render.bridge.RETARGET_KEEP` faces ready to switch back to. A new scene is built
+only for a new size or quality (photoreal: one per face), or a face of another structure (no
+eyes, other materials); :data:`MAX_SCENES` kept, least recently used dropped.
+:meth:`Engine.start_warm_up` (``facestim serve`` does it by default) prepares the project's
+faces in a background thread while requests are answered. Renders are serialised
 (one lock: one Mitsuba scene renders at a time, so requests never compete for the cores), and an
 image depends only on its request: the same request gives the same pixels (the seed is the
 request's, the scene state is fully re-authored per request).
@@ -292,9 +300,11 @@ def parse_request(data: Mapping) -> RenderRequest:
 @dataclass
 class Result:
     """A rendered request: ``image`` (h, w, 3) float32 linear Rec.709, ``png`` its 8-bit sRGB PNG
-    bytes (exposure 0, clipped), ``seconds`` {compose, render, encode, total}, ``scene``
-    ``"built"`` (this request built the face's scene) or ``"warm"``, ``info`` (the AU weights on
-    the rig's tokens, the eyes' angles, the Mitsuba variant)."""
+    bytes (exposure 0, clipped), ``seconds`` {compose, render, encode, total}, ``scene``:
+    ``"built"`` (this request built a Mitsuba scene), ``"reused"`` (the face was swapped into a
+    scene built for another face: its meshes and textures read) or ``"warm"`` (the scene had the
+    face ready); ``info`` (the AU weights on the rig's tokens, the eyes' angles, the Mitsuba
+    variant)."""
 
     request: RenderRequest
     image: np.ndarray
@@ -331,7 +341,12 @@ class Engine:
         self.lock = threading.RLock()  # one render (and one stage edit) at a time
         self._faces: dict[str, _Face] = {}
         self._shapes: dict[str, tuple] = {}
-        self._scenes: OrderedDict = OrderedDict()
+        self._scenes: OrderedDict = OrderedDict()   # (width, height, quality, serial) -> StageRenderer
+        self._serial = 0
+        self._waiting = 0                            # requests waiting for the lock (the warm-up lets them go first)
+        self._waiting_lock = threading.Lock()
+        #: The :class:`WarmUp` started by :meth:`start_warm_up` (None: none).
+        self.warming: WarmUp | None = None
 
     # ------------------------------------------------------------------ catalogue
 
@@ -417,9 +432,7 @@ class Engine:
                         {"studio": Lighting("studio", DEFAULT_LIGHTS)}, Camera())
         stage = sl.build_stimulus_stage(design, rigs, self.project.stimulus_layer("serve"))
         face = _Face(name, design, rigs, stage, stamp)
-        self._faces[name] = face
-        for key in [k for k in self._scenes if k[0] == name]:  # the rig changed: its scenes are stale
-            del self._scenes[key]
+        self._faces[name] = face   # a changed rig: a new stage, which the scenes take as a new face
         return face
 
     def _shape(self, name: str) -> tuple:
@@ -545,25 +558,56 @@ class Engine:
         return info
 
     def _renderer(self, face: _Face, request: RenderRequest):
-        """The warm StageRenderer of (face, size, quality), updated to the authored stage; and
-        whether it was built now."""
+        """A StageRenderer of the request's size and quality posed for the face's authored stage,
+        and how it was had: ``"warm"`` (it had the face), ``"reused"`` (the face was swapped into
+        a scene of another face, :meth:`~pipeline.render.bridge.StageRenderer.retarget`) or
+        ``"built"``."""
         from pipeline.render.bridge import RenderOptions, StageRenderer
         from pipeline.usd.serve_layer import TIME
 
-        key = (face.name, face.stamp, request.width, request.height, request.quality)
-        renderer = self._scenes.get(key)
-        if renderer is not None:
-            self._scenes.move_to_end(key)
-            renderer.update(face.stage, TIME)
-            return renderer, "warm"
+        size = (request.width, request.height, request.quality)
+        slots = [slot for slot in reversed(self._scenes) if slot[:3] == size]   # most recently used first
+        for how, wanted in (("warm", True), ("reused", False)):
+            for slot in slots:
+                renderer = self._scenes[slot]
+                if renderer.shows(face.stage) == wanted and renderer.retarget(face.stage, TIME):
+                    self._scenes.move_to_end(slot)
+                    return renderer, how
         options = RenderOptions(width=request.width, height=request.height, spp=request.spp, seed=request.seed,
                                 quality=request.quality, variant=self.variant)
         renderer = StageRenderer(face.stage, options, TIME)
-        self._scenes[key] = renderer
+        self._serial += 1
+        self._scenes[size + (self._serial,)] = renderer
         while len(self._scenes) > self.max_scenes:
             dropped, _ = self._scenes.popitem(last=False)
-            log.info("dropped the warm scene of %s %dx%d %s", dropped[0], dropped[2], dropped[3], dropped[4])
+            log.info("dropped a warm scene of %dx%d %s", *dropped[:3])
         return renderer, "built"
+
+    # ------------------------------------------------------------------ warm-up
+
+    def warm(self, name: str, size: int = DEFAULT_SIZE) -> str:
+        """Make face ``name``'s first ``size``² preview request warm: render it once (neutral,
+        default spp, seed 0; the image is dropped) unless a scene already has the face. Returns
+        the scene state that render had (``"built"`` / ``"reused"``) or ``"warm"``."""
+        with self.lock:
+            face = self._face(name)
+            key = (size, size, "preview")
+            if any(slot[:3] == key and renderer.shows(face.stage) for slot, renderer in self._scenes.items()):
+                return "warm"
+            return self.render({"face": name, "size": size}).scene
+
+    def start_warm_up(self, faces=None, size: int = DEFAULT_SIZE) -> WarmUp:
+        """Prepare ``faces`` (default: all the project's) at ``size``² preview in a background
+        thread (:class:`WarmUp`, also kept as :attr:`warming`); requests are answered meanwhile."""
+        warming = WarmUp(self, self.faces() if faces is None else faces, size)
+        self.warming = warming
+        warming.thread.start()
+        return warming
+
+    def yield_to_requests(self, poll: float = 0.005) -> None:
+        """Return once no request is waiting for the render lock (the warm-up calls it between faces)."""
+        while self._waiting:
+            time.sleep(poll)
 
     # ------------------------------------------------------------------ rendering
 
@@ -574,7 +618,14 @@ class Engine:
 
         if not isinstance(request, RenderRequest):
             request = parse_request(request)
-        with self.lock:
+        with self._waiting_lock:
+            self._waiting += 1
+        try:
+            self.lock.acquire()
+        finally:
+            with self._waiting_lock:
+                self._waiting -= 1
+        try:
             start = time.perf_counter()
             face = self._face(request.face)
             info = self._author(face, request)
@@ -582,6 +633,8 @@ class Engine:
             composed = time.perf_counter()
             image = renderer.render(seed=request.seed, spp=request.spp)
             rendered = time.perf_counter()
+        finally:
+            self.lock.release()
         exposed = expose(image)
         png = encode_png(exposed.image)
         done = time.perf_counter()
@@ -595,3 +648,56 @@ class Engine:
 def _short(spec) -> str:
     text = spec if isinstance(spec, str) else json.dumps(spec)
     return repr(text if len(text) <= 60 else text[:57] + "...")
+
+
+# ---------------------------------------------------------------------------- warm-up
+
+
+class WarmUp:
+    """Faces' preview scenes prepared in a background thread (:meth:`Engine.start_warm_up`).
+
+    One face at a time, each under the engine's lock, letting waiting requests go first between
+    faces: a request for a face being prepared waits for it and then finds it warm (nothing is
+    done twice); a request for another face waits at most for the face in progress. The first
+    face builds the Mitsuba scene (and pays the process's one-off costs: importing Mitsuba,
+    probing the variant, compiling the kernels); the others are swapped into it.
+    ``seconds`` face -> seconds it took, ``errors`` face -> message (a face that fails is logged
+    and skipped), ``ready`` (set when every face is done)."""
+
+    def __init__(self, engine: Engine, faces, size: int = DEFAULT_SIZE):
+        self.engine = engine
+        self.faces = list(faces)
+        self.size = int(size)
+        self.seconds: dict[str, float] = {}
+        self.errors: dict[str, str] = {}
+        self.started = time.perf_counter()
+        self.finished: float | None = None
+        self.ready = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="facestim-warm-up", daemon=True)
+
+    def _run(self) -> None:
+        try:
+            for face in self.faces:
+                self.engine.yield_to_requests()
+                start = time.perf_counter()
+                try:
+                    self.engine.warm(face, self.size)
+                except Exception as exc:  # noqa: BLE001  a bad rig must not stop the others (it errors on request)
+                    self.errors[face] = " ".join(str(exc).split()) or type(exc).__name__
+                    log.warning("warm-up of %s failed: %s", face, self.errors[face])
+                else:
+                    self.seconds[face] = time.perf_counter() - start
+                    log.info("warm scene of %s ready in %.2f s", face, self.seconds[face])
+        finally:
+            self.finished = time.perf_counter()
+            self.ready.set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait for the warm-up to finish; whether it did."""
+        return self.ready.wait(timeout)
+
+    def status(self) -> dict:
+        """JSON status: faces, warm (done), failed, done, seconds (since the start or in all)."""
+        end = self.finished if self.finished is not None else time.perf_counter()
+        return {"faces": self.faces, "size": self.size, "warm": sorted(self.seconds), "failed": dict(self.errors),
+                "done": self.ready.is_set(), "seconds": round(end - self.started, 3)}

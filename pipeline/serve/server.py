@@ -11,7 +11,8 @@ Endpoints (JSON bodies and answers are UTF-8; every error is ``{"error": "<one l
 
     GET  /                      the explorer page (pipeline/serve/static/index.html)
     GET  /static/<file>         its script and style sheet
-    GET  /api/health            {"ok": true, "faces": [...], "version": ...}
+    GET  /api/health            {"ok": true, "faces": [...], "version": ..., "warm_up": null or
+                                {"faces", "size", "warm", "failed", "done", "seconds"}}
     GET  /api/faces             {"faces": [...]}
     GET  /api/faces/<name>      {"face", "tokens", "eyes", "centre", "eye_centres"}
     GET  /api/resolve?face=&expression=   {"weights": on the rig's tokens, "sides": L/R split}
@@ -30,7 +31,13 @@ Endpoints (JSON bodies and answers are UTF-8; every error is ``{"error": "<one l
 ``{"path", "latency_ms", ...}`` after writing the PNG to ``<project>/renders/serve/`` (atomic).
 Every render answer carries the headers ``X-FaceStim-Latency-Ms`` (request received to answer
 ready, on the server), ``X-FaceStim-Render-Ms`` (mi.render alone), ``X-FaceStim-Scene``
-(``warm`` or ``built``) and ``X-FaceStim-Request`` (a digest of the request).
+(``warm``, ``reused`` or ``built``: :class:`pipeline.serve.engine.Result`) and
+``X-FaceStim-Request`` (a digest of the request).
+
+Start-up: ``facestim serve`` answers as soon as it listens and prepares every face's 256²
+preview scene in a background thread meanwhile (:meth:`Engine.start_warm_up`; ``--no-warm``
+skips it, ``--warm`` waits for it before listening); a request for a face still being prepared
+waits for it (``/api/health`` shows the progress).
 """
 
 from __future__ import annotations
@@ -171,7 +178,9 @@ class Handler(BaseHTTPRequestHandler):
                 data = self._body() if method == "POST" else query_request(url.query)
                 return self._render(data, start)
             if method == "GET" and path == "/api/health":
-                return self._json(200, {"ok": True, "faces": self.server.engine.faces(), "version": __version__})
+                warming = self.server.engine.warming
+                return self._json(200, {"ok": True, "faces": self.server.engine.faces(), "version": __version__,
+                                        "warm_up": None if warming is None else warming.status()})
             if method == "GET" and path == "/api/basis":
                 return self._json(200, self.server.engine.basis_info())
             if method == "GET" and path == "/api/faces":
@@ -279,11 +288,11 @@ def start_in_thread(server: FaceStimServer) -> threading.Thread:
 
 
 def warm_up(engine: Engine, faces, size: int = 256) -> dict[str, float]:
-    """Build each face's preview scene at ``size``² (so the first request is warm); face ->
-    seconds."""
-    out = {}
-    for face in faces:
-        start = time.perf_counter()
-        engine.render({"face": face, "size": size, "spp": 1})
-        out[face] = time.perf_counter() - start
-    return out
+    """Prepare each face's preview scene at ``size``² (so its first request is warm) and wait
+    for it (:meth:`Engine.start_warm_up`); face -> seconds. RuntimeError naming the faces that
+    failed."""
+    warming = engine.start_warm_up(faces, size)
+    warming.wait()
+    if warming.errors:
+        raise RuntimeError("warm-up failed: " + "; ".join(f"{k}: {v}" for k, v in warming.errors.items()))
+    return dict(warming.seconds)

@@ -621,3 +621,77 @@ def test_lights_are_sampled_in_proportion_to_their_estimated_irradiance():
     assert key["emitter"]["sampling_weight"] == pytest.approx(1.0)
     assert sky["sampling_weight"] == pytest.approx(math.pi * 0.01 / e_key)
     assert back["emitter"]["sampling_weight"] == pytest.approx(bridge.MIN_SAMPLING_SHARE)
+
+
+# --------------------------------------------------------------------------- retarget (another stage, same scene)
+
+
+def _face_like_stage(tmp_path, name: str, seed: int, shift=(0.0, 0.0, 0.0), key_x=0.0, texture_size=8,
+                     textured=True) -> Usd.Stage:
+    """A textured ball (the same topology and UV layout for every ``name``; its points, texels and
+    placement differ with ``seed`` / ``shift``), a key RectLight aimed from ``key_x``, a fill
+    SphereLight and a dome -- the shape of two faces' stimulus stages."""
+    rng = np.random.default_rng(seed)
+    texture = tmp_path / f"{name}.png"
+    Image.fromarray(rng.integers(0, 256, (texture_size, texture_size, 3)).astype(np.uint8), "RGB").save(texture)
+    stage = scenes.new_stage()
+    scenes.add_camera(stage, translate=(0, 0, 300), focal=50, aperture=(36, 36))
+    look = scenes.add_material(stage, "/Looks/Skin", texture=texture if textured else None, diffuse=(0.6, 0.4, 0.3),
+                               roughness=0.5)
+    points, faces, uv = scenes.uv_sphere(30.0, 12, 24)
+    points = points * (1.0 + 0.05 * rng.standard_normal(points.shape)) + np.asarray(shift)
+    scenes.add_mesh(stage, "/Head", points, faces, uv, material=look)
+    scenes.add_rect_light(stage, size=(120.0, 120.0), intensity=4.0, translate=(key_x, 40.0, 350.0),
+                          rotate=(-6.0, math.degrees(math.atan2(key_x, 350.0)), 0.0))
+    fill = UsdLux.SphereLight.Define(stage, "/Lights/Fill")
+    fill.CreateRadiusAttr(25.0)
+    fill.CreateIntensityAttr(2.0)
+    UsdGeom.XformCommonAPI(fill).SetTranslate(Gf.Vec3d(-200.0 + key_x, 0.0, 300.0))
+    UsdLux.DomeLight.Define(stage, "/Lights/Sky").CreateIntensityAttr(0.2)
+    return stage
+
+
+def test_retarget_shows_another_stage_exactly_as_a_new_scene_would(tmp_path):
+    """The serve scene reuse: a stage of the same structure (other points, texels, light aim) is
+    swapped into a built scene; its image is the new scene's, bit for bit, and switching back
+    gives the first image again. Another structure (no texture; photoreal) is refused, and the
+    scene is left as it was."""
+    options = RenderOptions(width=24, height=24, spp=4, seed=3)
+    a = _face_like_stage(tmp_path, "a", 1)
+    b = _face_like_stage(tmp_path, "b", 2, shift=(4.0, -3.0, 2.0), key_x=60.0)
+    renderer = StageRenderer(a, options)
+    image_a = renderer.render()
+    assert renderer.shows(a) and not renderer.shows(b)
+    assert renderer.retarget(b)
+    image_b = renderer.render()
+    assert renderer.shows(b) and renderer.stage is b
+    fresh_b = StageRenderer(b, options).render()
+    assert image_b.tobytes() == fresh_b.tobytes()
+    assert not np.array_equal(image_a, image_b)
+    assert renderer.retarget(a) and renderer.render().tobytes() == image_a.tobytes()
+    plain = _face_like_stage(tmp_path, "plain", 3, textured=False)
+    bigger = _face_like_stage(tmp_path, "bigger", 4, texture_size=16)
+    for other in (plain, bigger):
+        assert not renderer.retarget(other) and renderer.stage is a
+    assert renderer.render().tobytes() == image_a.tobytes()
+    photoreal = StageRenderer(a, RenderOptions(width=8, height=8, spp=1, quality="photoreal"))
+    assert not photoreal.retarget(b)
+
+
+def test_integer_textures_decode_through_a_table_as_the_formula_does(tmp_path):
+    """load_texture decodes 8- and 16-bit texels by table look-up: the same float32 values as
+    IEC 61966-2-1 on value / max, texel by texel."""
+    rng = np.random.default_rng(0)
+    eight = rng.integers(0, 256, (5, 7, 3)).astype(np.uint8)
+    Image.fromarray(eight, "RGB").save(tmp_path / "eight.png")
+    sixteen = rng.integers(0, 65536, (5, 7)).astype(np.uint16)
+    Image.fromarray(sixteen).save(tmp_path / "sixteen.png")
+    for file, raw, top in (("eight.png", eight, 255.0), ("sixteen.png", sixteen, 65535.0)):
+        expected = colour.srgb_decode(raw.astype(np.float64) / top).astype(np.float32)
+        if expected.ndim == 2:
+            expected = np.repeat(expected[..., None], 3, axis=2)
+        got = bridge.load_texture(str(tmp_path / file), "sRGB")
+        assert got.dtype == np.float32 and got.tobytes() == expected.tobytes()
+        first = raw if raw.ndim == 2 else raw[..., 0]
+        raw_values = bridge.load_texture(str(tmp_path / file), "raw")
+        assert raw_values[..., 0].tobytes() == (first / top).astype(np.float32).tobytes()

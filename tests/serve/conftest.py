@@ -3,6 +3,7 @@ and a server on an ephemeral loopback port, in a thread of this process."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -34,6 +35,18 @@ def _add_pupils(rig: Path) -> None:
         pupil.AddTranslateOp().Set(Gf.Vec3d(0, 0, 130))  # in front of the face (the eyes are inside it)
         pupil.CreateDisplayColorAttr([Gf.Vec3f(0.02, 0.02, 0.02)])
     stage.GetRootLayer().Save()
+
+
+@pytest.fixture(scope="module")
+def twins(project, tmp_path_factory):
+    """A copy of the project in which face_b too has the test eyes and pupils: two faces of one
+    structure (5 % wider, another albedo), so one Mitsuba scene serves both."""
+    root = tmp_path_factory.mktemp("twins") / "project"
+    shutil.copytree(project, root)
+    rig = root / "faces" / "face_b" / "rig.usdc"
+    add_eyes(rig)
+    _add_pupils(rig)
+    return root
 
 
 @pytest.fixture(scope="module")
