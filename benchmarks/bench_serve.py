@@ -1,20 +1,28 @@
-"""Time ``facestim serve`` round trips (issue 11 item 4): a server on a loopback port in a thread
-of this process, asked through :class:`pipeline.serve.client.FaceStimClient` over real HTTP.
+"""Time ``facestim serve`` round trips (issue 11 item 4), asked through
+:class:`pipeline.serve.client.FaceStimClient` over real loopback HTTP.
 
     python benchmarks/bench_serve.py [--project DIR] [--size 256] [--spp 4 8 16] [--requests 12]
 
-The project is ``--project`` (its rigs are only read), else a copy of the demo project at
-``/tmp/demo_final2/demo`` when present (the demo's rigs with eyes: ~90k-vertex average heads,
-1024² albedo), else two small rigs from the generic model (tests/stimulus_rigs.py; quoted figures
-need a demo rig). Figures, preview quality at ``--size``²:
+The project's ``faces/`` are copied into a temporary project (a face is added to the copy
+during the run; the given project is only read): ``--project``, else the first demo project
+present of :data:`DEMOS` (rigs with eyes: ~90k-vertex average heads, 1024² albedo), else two
+small rigs from the generic model (tests/stimulus_rigs.py; quoted figures need a demo rig).
+Figures, preview quality at ``--size``², in this order:
 
-* first request of a face (cold): the face's stimulus stage composed, the Mitsuba scene built
-  (textures, kernels compiled) and rendered -- once per face and size (``--warm`` at start-up);
-* a warm scene, a new request each time (expression, gaze and view all change: AU weights, eye
-  orientations and camera re-authored, vertices updated through mi.traverse): median and max
-  round trip of ``--requests`` over each ``--spp`` value (target <= 1 s; <= 0.3 s warm);
-* the same request again (deterministic: the same bytes);
-* alternating between two faces, both scenes warm;
+* **start-up, as ``facestim serve`` starts** (a fresh process, the CLI; default start-up: the
+  faces are prepared in a background thread): process start to the server's ready line; the
+  first request of a face sent as soon as it is ready (it waits for that face's preparation);
+  the warm-up's end (process start to ``/api/health`` saying done; the warm-up's own time); the
+  first request of the second face after the warm-up; the first request of a face **not
+  preloaded** (a rig folder copied into ``faces/`` after the warm-up: its stage composed and
+  swapped into the existing scene) and its second request;
+* the same with ``--no-warm`` (the cold path: the first request builds the scene);
+* a warm scene in this process, a new request each time (expression, gaze and view all change:
+  AU weights, eye orientations and camera re-authored, vertices updated through mi.traverse):
+  median and max round trip of ``--requests`` over each ``--spp`` value (target <= 1 s;
+  <= 0.3 s warm);
+* the same request again (deterministic: the same bytes); alternating two faces (one shared
+  scene); an identity mix (a synthesised shape on a warm face);
 * photoreal (volpath, subsurface skin) at its default spp: the first request (its own scene)
   and warm ones;
 * the server-side split (compose = session-layer authoring + scene update, render = mi.render,
@@ -24,33 +32,113 @@ need a demo rig). Figures, preview quality at ``--size``²:
 from __future__ import annotations
 
 import argparse
+import os
+import re
 import shutil
+import signal
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-from _table import Row, print_table  # also makes the repository root importable
+from _table import ROOT, Row, print_table  # also makes the repository root importable
 
 import pipeline.usd  # noqa: F401  (registers the schema plugin first)
 
 TITLE = "bench_serve: facestim serve round trips (loopback HTTP, preview quality)"
-DEMO = Path("/tmp/demo_final2/demo")
+#: Demo projects tried when no --project is given (the first present).
+DEMOS = (Path("/work/ci-clone/facestim-demo"), Path("/tmp/demo_final2/demo"))
 EXPRESSIONS = ("happiness", "surprise", "sadness", "disgust", "neutral", "6C+12E", "1D+2D", "12_L:0.6")
 GAZES = (None, "camera", {"azimuth": 15}, {"azimuth": -10, "elevation": 8}, {"azimuth": 5, "elevation": -5})
 VIEWS = (0, 10, -15, 20, -5)
+READY = re.compile(r"facestim serve: (http://\S+?)/ \(explorer\)")
 
 
 def _project(args, folder: Path) -> tuple[Path, str]:
-    if args.project:
-        return Path(args.project), "given project"
-    if DEMO.is_dir():
-        target = folder / "demo"
-        shutil.copytree(DEMO / "faces", target / "faces")
-        return target, "demo rigs (copy)"
+    """A temporary project holding a copy of the faces/ of --project or a demo (or test rigs)."""
+    target = folder / "project"
+    sources = [Path(args.project)] if args.project else [d for d in DEMOS if (d / "faces").is_dir()][:1]
+    if sources:
+        shutil.copytree(sources[0] / "faces", target / "faces")
+        return target, f"{'given project' if args.project else 'demo'} {sources[0]} (faces copied)"
     from tests.stimulus_rigs import make_rigs
 
-    return make_rigs(folder / "rigs").root, "generic-model test rigs (not the quoted figures)"
+    return make_rigs(target).root, "generic-model test rigs (not the quoted figures)"
+
+
+def _timed(client, body: dict) -> tuple[float, str]:
+    start = time.perf_counter()
+    client.render(**body)
+    return time.perf_counter() - start, client.last_scene
+
+
+def _startup(project: Path, faces: list[str], size: int, spp: int, flags: tuple[str, ...] = ()) -> dict:
+    """Start ``facestim serve --project PROJECT --port 0 FLAGS`` in a fresh process and time its
+    start-up and first requests (module docstring); adds (and removes) a copied face."""
+    from pipeline.serve.client import FaceStimClient
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+    command = [sys.executable, "-c", "import sys; from pipeline.cli import main; sys.exit(main())", "serve",
+               "--project", str(project), "--port", "0", *flags]
+    out: dict = {}
+    added = project / "faces" / f"{faces[0]}_added"
+    start = time.perf_counter()
+    server = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        for line in server.stdout:
+            match = READY.search(line)
+            if match:
+                break
+        else:
+            raise RuntimeError(f"facestim serve exited ({server.wait()}) before it was ready")
+        out["ready"] = time.perf_counter() - start
+        client = FaceStimClient(match.group(1), timeout=600)
+        body = {"face": faces[0], "size": size, "spp": spp, "expression": "happiness"}
+        out["first"] = _timed(client, body)
+        out["second"] = _timed(client, {**body, "expression": "surprise"})
+        while True:
+            warming = client.health()["warm_up"]
+            if warming is None or warming["done"]:
+                break
+            time.sleep(0.02)
+        if warming is not None:
+            out["warm_up"] = (time.perf_counter() - start, warming["seconds"], warming["failed"])
+        if len(faces) > 1:
+            out["other"] = _timed(client, {**body, "face": faces[1]})
+        shutil.copytree(project / "faces" / faces[0], added)
+        out["added"] = _timed(client, {**body, "face": added.name})
+        out["added_again"] = _timed(client, {**body, "face": added.name, "expression": "surprise"})
+    finally:
+        server.send_signal(signal.SIGINT)
+        try:
+            server.wait(30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+        shutil.rmtree(added, ignore_errors=True)
+    return out
+
+
+def _startup_rows(label: str, got: dict, faces: list[str]) -> list[Row]:
+    def rt(key):
+        seconds, scene = got[key]
+        return f"{seconds:.2f} s ({scene})"
+
+    rows = [Row("serve", f"{label}: process start -> ready line", f"{got['ready']:.2f} s"),
+            Row("serve", f"{label}: first request of {faces[0]}, sent at ready", rt("first"), "<= 1 s"),
+            Row("serve", f"{label}: its second request", rt("second"), "<= 0.3 s warm")]
+    if "warm_up" in got:
+        since_start, own, failed = got["warm_up"]
+        rows.append(Row("serve", f"{label}: warm-up done (process start -> health says done; its own time)",
+                        f"{since_start:.2f} s; {own:.2f} s" + (f", failed: {failed}" if failed else "")))
+    if "other" in got:
+        rows.append(Row("serve", f"{label}: first request of {faces[1]}" +
+                        (" (after the warm-up)" if "warm_up" in got else ""), rt("other"), "<= 1 s"))
+    rows.append(Row("serve", f"{label}: first request of a face not preloaded (added after start-up)", rt("added"),
+                    "<= 1 s"))
+    rows.append(Row("serve", f"{label}: its second request", rt("added_again"), "<= 0.3 s warm"))
+    return rows
 
 
 def _requests(face: str, n: int, spp: int, size: int, seed: int = 0) -> list[dict]:
@@ -72,23 +160,26 @@ def rows(argv=None) -> list[Row]:
     parser.add_argument("--spp", type=int, nargs="+", default=sorted({4, 8, 16, PREVIEW_SPP}))
     parser.add_argument("--requests", type=int, default=12)
     parser.add_argument("--no-photoreal", action="store_true", help="skip the photoreal figures")
+    parser.add_argument("--no-startup", action="store_true", help="skip the start-up figures (fresh processes)")
     args = parser.parse_args(argv)
     out: list[Row] = []
     with tempfile.TemporaryDirectory(prefix="bench_serve_") as tmp:
         project, what = _project(args, Path(tmp))
+        from pipeline.serve.engine import Engine
+
+        faces = Engine(project).faces()
+        s = args.size
+        out.append(Row("serve", "project", f"{what}: {', '.join(faces)}"))
+        out.append(Row("serve", "load average (1, 5, 15 min) at the start", _load()))
+        if not args.no_startup:
+            out += _startup_rows("default start-up", _startup(project, faces, s, PREVIEW_SPP), faces)
+            out += _startup_rows("--no-warm", _startup(project, faces, s, PREVIEW_SPP, ("--no-warm",)), faces)
         server = make_server(project, "127.0.0.1", 0)
         start_in_thread(server)
         try:
             client = FaceStimClient(server.url, timeout=600)
-            faces = client.faces()
             face = faces[0]
-            s = args.size
-            out.append(Row("serve", "project", f"{what}: {', '.join(faces)}"))
-            start = time.perf_counter()
-            client.render(face, size=s, spp=PREVIEW_SPP)
-            cold = time.perf_counter() - start
-            out.append(Row("serve", f"first request of a face (cold: compose + scene build + render), {s}²",
-                           f"{cold:.2f} s", "once per face (facestim serve --warm)"))
+            server.engine.start_warm_up(size=s).wait()
             for spp in args.spp:
                 times, server_ms = [], []
                 for body in _requests(face, args.requests, spp, s):
@@ -108,14 +199,19 @@ def rows(argv=None) -> list[Row]:
             out.append(Row("serve", f"the same request again, {s}², {PREVIEW_SPP} spp",
                            f"median {statistics.median(again):.3f} s, bytes identical: {same == first}"))
             if len(faces) > 1:
-                client.render(faces[1], size=s, spp=PREVIEW_SPP)  # build the second face's scene
                 alternate = []
                 for i, body in enumerate(_requests(face, 6, PREVIEW_SPP, s)):
                     body["face"] = faces[i % 2]
                     client.render(**body)
                     alternate.append(client.last_round_trip_ms / 1000)
-                out.append(Row("serve", f"alternating two faces, both warm, {s}², {PREVIEW_SPP} spp",
-                               f"median {statistics.median(alternate):.3f} s"))
+                out.append(Row("serve", f"alternating two faces (one shared scene), {s}², {PREVIEW_SPP} spp",
+                               f"median {statistics.median(alternate):.3f} s", "<= 0.3 s warm"))
+                mixes = []
+                for i, body in enumerate(_requests(face, 4, PREVIEW_SPP, s)):
+                    client.render(**body, blend={faces[1]: 0.25 + 0.25 * i})
+                    mixes.append(client.last_round_trip_ms / 1000)
+                out.append(Row("serve", f"identity mix (a synthesised shape on a warm face), {s}², {PREVIEW_SPP} spp",
+                               f"first {mixes[0]:.3f} s, median {statistics.median(mixes):.3f} s", "<= 1 s"))
             engine = server.engine
             split = {"compose": [], "render": [], "encode": []}
             for body in _requests(face, 6, PREVIEW_SPP, s, seed=100):
@@ -136,7 +232,12 @@ def rows(argv=None) -> list[Row]:
         finally:
             server.shutdown()
             server.server_close()
+    out.append(Row("serve", "load average (1, 5, 15 min) at the end", _load()))
     return out
+
+
+def _load() -> str:
+    return ", ".join(f"{v:.2f}" for v in os.getloadavg()) + f" ({os.cpu_count()} cores)"
 
 
 def main() -> None:

@@ -2,9 +2,10 @@
 
 Start the server first (loopback only)::
 
-    facestim serve --project my-project --warm
+    facestim serve --project my-project
 
-then run this script with PsychoPy (``psychopy`` is not a facestim dependency; install it in
+(it answers at once and prepares the project's faces in the background; the script waits for
+that before its first trial) then run this script with PsychoPy (``psychopy`` is not a facestim dependency; install it in
 the experiment's own environment, with facestim importable for :mod:`pipeline.serve.client`,
 or copy that one standard-library module next to the script). Each trial asks the server for
 one face: an expression, a gaze toward the viewer or averted, a small camera orbit; the server
@@ -51,6 +52,7 @@ def main() -> None:
 
     client = FaceStimClient(SERVER)
     print("faces on the server:", client.faces())
+    client.wait_warm()   # every face's scene prepared: no trial waits for one
     win = visual.Window(size=(800, 600), color=(0.5, 0.5, 0.5), units="pix", fullscr=False)
     stim = visual.ImageStim(win, size=(SIZE * 2, SIZE * 2))
     prompt = visual.TextStim(win, text="Is the face looking at you?  y / n", pos=(0, -300), height=20)

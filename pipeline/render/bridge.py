@@ -76,6 +76,7 @@ import math
 import os
 import subprocess
 import sys
+import threading
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, replace
@@ -121,11 +122,20 @@ PREVIEW_SURFACE_DEFAULTS = {"diffuseColor": (0.18, 0.18, 0.18), "roughness": 0.5
 # --------------------------------------------------------------------------- variant
 
 
-@functools.cache
+_PROBE_LOCK = threading.Lock()
+
+
 def variant_usable(name: str) -> bool:
     """True when Mitsuba variant ``name`` loads and renders here. Probed in a subprocess: with an
     unusable LLVM (Debian 12's LLVM 15) the llvm variants abort the process (SIGABRT), which no
-    exception handler catches. Cached per process."""
+    exception handler catches. Cached per process; threads asking at once wait for one probe
+    (``facestim serve`` probes in the background while it composes the first face)."""
+    with _PROBE_LOCK:
+        return _probe_variant(name)
+
+
+@functools.cache
+def _probe_variant(name: str) -> bool:
     import mitsuba as mi
 
     if name not in mi.variants():

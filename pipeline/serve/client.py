@@ -77,6 +77,23 @@ class FaceStimClient:
     def health(self) -> dict:
         return self._json("/api/health")
 
+    def wait_warm(self, timeout: float = 300.0, poll: float = 0.1) -> dict:
+        """Wait until the server's start-up warm-up has prepared its faces (``/api/health``
+        ``warm_up.done``; at once when it runs none, ``--no-warm``) and return that status (or
+        None); ServeRequestError after ``timeout`` seconds. An experiment calls it once before
+        its first trial, so no trial waits for a scene to be prepared."""
+        import time
+
+        end = time.monotonic() + timeout
+        while True:
+            status = self.health().get("warm_up")
+            if status is None or status["done"]:
+                return status
+            if time.monotonic() > end:
+                raise ServeRequestError(f"facestim serve at {self.url} is still preparing its faces after "
+                                        f"{timeout:g} s ({len(status['warm'])} of {len(status['faces'])} ready)")
+            time.sleep(poll)
+
     def faces(self) -> list[str]:
         return self._json("/api/faces")["faces"]
 
@@ -92,14 +109,18 @@ class FaceStimClient:
 
     @staticmethod
     def request(face: str, expression=None, gaze=None, view=None, quality: str | None = None, size=None,
-                spp: int | None = None, seed: int | None = None) -> dict:
-        """The JSON render request of these arguments (None: the server's default)."""
+                spp: int | None = None, seed: int | None = None, *, blend: dict | None = None,
+                identity: dict | None = None) -> dict:
+        """The JSON render request of these arguments (None: the server's default; ``blend``
+        and ``identity`` as in :mod:`pipeline.serve.engine`)."""
         out = {"face": face, "expression": expression, "gaze": gaze, "view": view, "quality": quality,
-               "size": list(size) if isinstance(size, (tuple, list)) else size, "spp": spp, "seed": seed}
+               "size": list(size) if isinstance(size, (tuple, list)) else size, "spp": spp, "seed": seed,
+               "blend": blend, "identity": identity}
         return {k: v for k, v in out.items() if v is not None}
 
     def render(self, face: str, expression=None, gaze=None, view=None, quality: str | None = None, size=None,
-               spp: int | None = None, seed: int | None = None, output: str = "bytes"):
+               spp: int | None = None, seed: int | None = None, output: str = "bytes", *, blend: dict | None = None,
+               identity: dict | None = None):
         """Render one stimulus: PNG bytes (``output="bytes"``), a PIL image (``"image"``), an
         (h, w, 3) uint8 sRGB array (``"array"``) or the saved PNG's path on the server's machine
         (``"path"``)."""
@@ -107,7 +128,7 @@ class FaceStimClient:
 
         if output not in OUTPUTS:
             raise ValueError(f"output must be one of {', '.join(OUTPUTS)}, got {output!r}")
-        body = self.request(face, expression, gaze, view, quality, size, spp, seed)
+        body = self.request(face, expression, gaze, view, quality, size, spp, seed, blend=blend, identity=identity)
         if output == "path":
             body["format"] = "path"
         start = time.perf_counter()

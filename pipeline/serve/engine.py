@@ -591,6 +591,9 @@ class Engine:
         the scene state that render had (``"built"`` / ``"reused"``) or ``"warm"``."""
         with self.lock:
             face = self._face(name)
+        self.yield_to_requests()     # composing the stage was a step: waiting requests go first
+        with self.lock:
+            face = self._face(name)
             key = (size, size, "preview")
             if any(slot[:3] == key and renderer.shows(face.stage) for slot, renderer in self._scenes.items()):
                 return "warm"
@@ -676,6 +679,12 @@ class WarmUp:
         self.thread = threading.Thread(target=self._run, name="facestim-warm-up", daemon=True)
 
     def _run(self) -> None:
+        from pipeline.render.bridge import choose_variant
+
+        # the Mitsuba variant probe (a subprocess, ~0.5 s) and import run while the first face is composed
+        probe = threading.Thread(target=lambda: choose_variant(self.engine.variant), name="facestim-probe",
+                                 daemon=True)
+        probe.start()
         try:
             for face in self.faces:
                 self.engine.yield_to_requests()

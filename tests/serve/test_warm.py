@@ -75,12 +75,15 @@ def test_background_warm_up_answers_requests_meanwhile_and_does_nothing_twice(tw
         assert health["warm_up"]["done"] is False and health["warm_up"]["faces"] == ["face_a", "face_b"]
         engine.lock.release()
         asking.join(300)
-        assert warming.wait(300)
+        assert client.wait_warm(300)["done"] and warming.ready.is_set()
         assert answers["png"] == cold and answers["scene"] in ("built", "reused", "warm")
         status = client.health()["warm_up"]
         assert status["done"] is True and status["warm"] == ["face_a", "face_b"] and status["failed"] == {}
         assert built == [32]              # one scene, for both faces and the request
-        assert client.render("face_a", **TINY) is not None and client.last_scene == "warm"
+        plain = client.render("face_a", **TINY)
+        assert client.last_scene == "warm"
+        mixed = client.render("face_a", blend={"face_b": 1.0}, **TINY)   # a synthesised shape: the warm scene
+        assert client.last_scene == "warm" and mixed != plain
         assert client.render(**RECIPE) == cold and client.last_scene == "warm"
     finally:
         server.shutdown()
@@ -102,3 +105,47 @@ def test_a_face_that_fails_to_warm_is_reported_and_the_others_warm(twins, tmp_pa
     assert status["warm"] == ["face_a", "face_b"] and list(status["failed"]) == ["broken"]
     assert status["failed"]["broken"].startswith(f"{broken}: cannot read USD file")
     assert engine.render({"face": "face_b", **TINY}).scene == "warm"
+
+
+@pytest.mark.parametrize("flags, expected", [((), "background"), (("--warm",), "wait"), (("--no-warm",), None)])
+def test_cli_warms_in_the_background_by_default(twins, monkeypatch, capsys, flags, expected):
+    """facestim serve starts the warm-up before it says it is ready (--warm: and finishes it;
+    --no-warm: none), then serves (stopped here at once, as by Ctrl-C)."""
+    from pipeline.cli import main
+    from pipeline.serve import server as serve_server
+
+    seen = {}
+    gate = threading.Event()        # the background warm-up cannot finish before the server serves
+    if expected == "wait":
+        gate.set()
+    warm = Engine.warm
+    monkeypatch.setattr(Engine, "warm", lambda self, *args: (gate.wait(300), warm(self, *args))[1])
+
+    def stop(self, *args, **kwargs):
+        warming = self.engine.warming
+        seen["warming"] = warming
+        seen["done_at_ready"] = warming is not None and warming.ready.is_set()
+        gate.set()
+        if warming is not None:
+            warming.wait(300)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(serve_server.FaceStimServer, "serve_forever", stop)
+    start_warm_up = Engine.start_warm_up
+    monkeypatch.setattr(Engine, "start_warm_up", lambda self, faces=None, size=256: start_warm_up(self, faces, 32))
+    assert main(["serve", "--project", str(twins), "--port", "0", *flags]) == 0
+    out = capsys.readouterr().out
+    if expected is None:
+        assert seen["warming"] is None and "background" not in out
+    else:
+        assert seen["warming"].faces == ["face_a", "face_b"] and not seen["warming"].errors
+        assert seen["done_at_ready"] is (expected == "wait")
+        assert ("preparing their preview scenes in the background" in out) is (expected == "background")
+
+
+def test_cli_warm_and_no_warm_exclude_each_other(twins, capsys):
+    from pipeline.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["serve", "--project", str(twins), "--warm", "--no-warm"])
+    assert exit_info.value.code == 2 and "not allowed with argument" in capsys.readouterr().err
