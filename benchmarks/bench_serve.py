@@ -16,7 +16,8 @@ Figures, preview quality at ``--size``², in this order:
   first request of the second face after the warm-up; the first request of a face **not
   preloaded** (a rig folder copied into ``faces/`` after the warm-up: its stage composed and
   swapped into the existing scene) and its second request;
-* the same with ``--no-warm`` (the cold path: the first request builds the scene);
+* the same with ``--no-warm`` (the cold path: the first request builds the scene), and with
+  ``--before DIR`` the default start-up of another checkout (before / after in one run);
 * a warm scene in this process, a new request each time (expression, gaze and view all change:
   AU weights, eye orientations and camera re-authored, vertices updated through mi.traverse):
   median and max round trip of ``--requests`` over each ``--spp`` value (target <= 1 s;
@@ -74,18 +75,19 @@ def _timed(client, body: dict) -> tuple[float, str]:
     return time.perf_counter() - start, client.last_scene
 
 
-def _startup(project: Path, faces: list[str], size: int, spp: int, flags: tuple[str, ...] = ()) -> dict:
-    """Start ``facestim serve --project PROJECT --port 0 FLAGS`` in a fresh process and time its
-    start-up and first requests (module docstring); adds (and removes) a copied face."""
+def _startup(project: Path, faces: list[str], size: int, spp: int, flags: tuple[str, ...] = (), code: Path = ROOT) -> dict:
+    """Start ``facestim serve --project PROJECT --port 0 FLAGS`` of the checkout ``code`` in a
+    fresh process and time its start-up and first requests (module docstring); adds (and
+    removes) a copied face."""
     from pipeline.serve.client import FaceStimClient
 
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(code), os.environ.get("PYTHONPATH")])))
     command = [sys.executable, "-c", "import sys; from pipeline.cli import main; sys.exit(main())", "serve",
                "--project", str(project), "--port", "0", *flags]
     out: dict = {}
     added = project / "faces" / f"{faces[0]}_added"
     start = time.perf_counter()
-    server = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    server = subprocess.Popen(command, env=env, cwd=code, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         for line in server.stdout:
             match = READY.search(line)
@@ -99,7 +101,7 @@ def _startup(project: Path, faces: list[str], size: int, spp: int, flags: tuple[
         out["first"] = _timed(client, body)
         out["second"] = _timed(client, {**body, "expression": "surprise"})
         while True:
-            warming = client.health()["warm_up"]
+            warming = client.health().get("warm_up")   # None: no warm-up (--no-warm, or a version without)
             if warming is None or warming["done"]:
                 break
             time.sleep(0.02)
@@ -161,6 +163,9 @@ def rows(argv=None) -> list[Row]:
     parser.add_argument("--requests", type=int, default=12)
     parser.add_argument("--no-photoreal", action="store_true", help="skip the photoreal figures")
     parser.add_argument("--no-startup", action="store_true", help="skip the start-up figures (fresh processes)")
+    parser.add_argument("--before", metavar="DIR",
+                        help="also time the default start-up of the facestim checkout DIR (e.g. an older commit "
+                             "extracted with git archive), in the same run: before / after on one machine")
     args = parser.parse_args(argv)
     out: list[Row] = []
     with tempfile.TemporaryDirectory(prefix="bench_serve_") as tmp:
@@ -172,6 +177,9 @@ def rows(argv=None) -> list[Row]:
         out.append(Row("serve", "project", f"{what}: {', '.join(faces)}"))
         out.append(Row("serve", "load average (1, 5, 15 min) at the start", _load()))
         if not args.no_startup:
+            if args.before:
+                out += _startup_rows(f"before ({args.before}), default start-up",
+                                     _startup(project, faces, s, PREVIEW_SPP, code=Path(args.before).resolve()), faces)
             out += _startup_rows("default start-up", _startup(project, faces, s, PREVIEW_SPP), faces)
             out += _startup_rows("--no-warm", _startup(project, faces, s, PREVIEW_SPP, ("--no-warm",)), faces)
         server = make_server(project, "127.0.0.1", 0)

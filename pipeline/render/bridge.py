@@ -554,13 +554,13 @@ def _decode_integers(data: np.ndarray, srgb: bool) -> np.ndarray:
 
 @functools.cache
 def _decode_table(dtype: str, srgb: bool) -> np.ndarray:
-    """float64 decoded value of every 8- or 16-bit texel value (indexed by the value): the same
+    """float32 decoded value of every 8- or 16-bit texel value (indexed by the value): the
     numbers :func:`_decode_integers` gives element by element (the same float64 operations on
-    the same inputs), for a table look-up instead of a power per texel (a 1024² albedo: ~0.1 s
-    -> ~0.01 s)."""
+    the same inputs, then rounded to float32 as :func:`load_texture` returns them), for a table
+    look-up instead of a power per texel and a float64 image (a 1024² albedo: ~0.2 s -> ~0.02 s)."""
     kind = np.dtype(dtype)
     values = np.arange(int(np.iinfo(kind).max) + 1, dtype=np.float64) / float(np.iinfo(kind).max)
-    return _decode_integers(values, srgb)
+    return _decode_integers(values, srgb).astype(np.float32)
 
 
 def _display_colour(prim: Usd.Prim, time):
@@ -598,7 +598,7 @@ def texture_data(value: TextureRef, scale: float = 1.0) -> np.ndarray:
         data = data * np.asarray(value.scale[:3], np.float32) + np.asarray(value.bias[:3], np.float32)
     if value.channel in ("r", "g", "b"):
         data = np.repeat(data[..., "rgb".index(value.channel)][..., None], 3, -1)
-    return np.ascontiguousarray(data * scale, np.float32)
+    return np.ascontiguousarray(data * scale, np.float32)   # a copy: load_texture's arrays are shared (cached)
 
 
 def _colour_texture(mi, value, scale: float = 1.0):
