@@ -106,7 +106,8 @@ def _startup(project: Path, faces: list[str], size: int, spp: int, flags: tuple[
                 break
             time.sleep(0.02)
         if warming is not None:
-            out["warm_up"] = (time.perf_counter() - start, warming["seconds"], warming["failed"])
+            out["warm_up"] = (time.perf_counter() - start, warming["seconds"], warming["failed"],
+                              warming.get("scenes", {}))
         if len(faces) > 1:
             out["other"] = _timed(client, {**body, "face": faces[1]})
         shutil.copytree(project / "faces" / faces[0], added)
@@ -131,9 +132,10 @@ def _startup_rows(label: str, got: dict, faces: list[str]) -> list[Row]:
             Row("serve", f"{label}: first request of {faces[0]}, sent at ready", rt("first"), "<= 1 s"),
             Row("serve", f"{label}: its second request", rt("second"), "<= 0.3 s warm")]
     if "warm_up" in got:
-        since_start, own, failed = got["warm_up"]
+        since_start, own, failed, scenes = got["warm_up"]
+        hows = ", ".join(f"{face} {how}" for face, how in scenes.items())
         rows.append(Row("serve", f"{label}: warm-up done (process start -> health says done; its own time)",
-                        f"{since_start:.2f} s; {own:.2f} s" + (f", failed: {failed}" if failed else "")))
+                        f"{since_start:.2f} s; {own:.2f} s ({hows})" + (f", failed: {failed}" if failed else "")))
     if "other" in got:
         rows.append(Row("serve", f"{label}: first request of {faces[1]}" +
                         (" (after the warm-up)" if "warm_up" in got else ""), rt("other"), "<= 1 s"))

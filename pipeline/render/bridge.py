@@ -3,7 +3,11 @@
 Mitsuba has no USD loader, so :class:`StageRenderer` reads the stage at a time code and builds
 the Mitsuba scene in memory, once; :meth:`StageRenderer.update` then moves only what changed
 (vertex positions and normals, the camera) through ``mi.traverse``, so a batch of expressions of
-one identity reuses the scene (textures, BVH set-up, JIT kernels).
+one identity reuses the scene (textures, BVH set-up, JIT kernels); :meth:`StageRenderer.retarget`
+puts another stage of the same structure -- another identity on the same generic head -- into a
+built scene (its blend shapes, points, texels and the lights' aim swapped in), with the image a
+new scene would give. Light placements are opaque JIT values, so scenes whose lights are aimed
+differently (the studio lights aim at each head) share compiled kernels.
 
 What is read, and how (stage units are kept: the scene is in mm when metersPerUnit is 0.001):
 

@@ -566,13 +566,9 @@ class Engine:
         from pipeline.usd.serve_layer import TIME
 
         size = (request.width, request.height, request.quality)
-        slots = [slot for slot in reversed(self._scenes) if slot[:3] == size]   # most recently used first
-        for how, wanted in (("warm", True), ("reused", False)):
-            for slot in slots:
-                renderer = self._scenes[slot]
-                if renderer.shows(face.stage) == wanted and renderer.retarget(face.stage, TIME):
-                    self._scenes.move_to_end(slot)
-                    return renderer, how
+        found = self._scene_of(face, size)
+        if found is not None:
+            return found
         options = RenderOptions(width=request.width, height=request.height, spp=request.spp, seed=request.seed,
                                 quality=request.quality, variant=self.variant)
         renderer = StageRenderer(face.stage, options, TIME)
@@ -583,20 +579,36 @@ class Engine:
             log.info("dropped a warm scene of %dx%d %s", *dropped[:3])
         return renderer, "built"
 
+    def _scene_of(self, face: _Face, size: tuple):
+        """(renderer, ``"warm"`` / ``"reused"``) of a kept scene of ``size`` (width, height,
+        quality) posed for the face's stage -- one that has the face, else one that takes it
+        (:meth:`~pipeline.render.bridge.StageRenderer.retarget`) -- or None."""
+        from pipeline.usd.serve_layer import TIME
+
+        slots = [slot for slot in reversed(self._scenes) if slot[:3] == size]   # most recently used first
+        for how, wanted in (("warm", True), ("reused", False)):
+            for slot in slots:
+                renderer = self._scenes[slot]
+                if renderer.shows(face.stage) == wanted and renderer.retarget(face.stage, TIME):
+                    self._scenes.move_to_end(slot)
+                    return renderer, how
+        return None
+
     # ------------------------------------------------------------------ warm-up
 
     def warm(self, name: str, size: int = DEFAULT_SIZE) -> str:
-        """Make face ``name``'s first ``size``² preview request warm: render it once (neutral,
-        default spp, seed 0; the image is dropped) unless a scene already has the face. Returns
-        the scene state that render had (``"built"`` / ``"reused"``) or ``"warm"``."""
+        """Make face ``name``'s first ``size``² preview request warm: compose its stage, then
+        swap it into a kept preview scene of that size (its meshes and textures read; the kernels
+        are the scene's), or, without one, render it once (neutral, default spp, seed 0; the image
+        is dropped): the scene built and its kernels compiled. Returns ``"warm"`` (a scene had the
+        face), ``"reused"`` or ``"built"``."""
         with self.lock:
-            face = self._face(name)
+            self._face(name)             # compose (or read) the stage
         self.yield_to_requests()     # composing the stage was a step: waiting requests go first
         with self.lock:
-            face = self._face(name)
-            key = (size, size, "preview")
-            if any(slot[:3] == key and renderer.shows(face.stage) for slot, renderer in self._scenes.items()):
-                return "warm"
+            found = self._scene_of(self._face(name), (size, size, "preview"))
+            if found is not None:
+                return found[1]
             return self.render({"face": name, "size": size}).scene
 
     def start_warm_up(self, faces=None, size: int = DEFAULT_SIZE) -> WarmUp:
@@ -664,14 +676,16 @@ class WarmUp:
     done twice); a request for another face waits at most for the face in progress. The first
     face builds the Mitsuba scene (and pays the process's one-off costs: importing Mitsuba,
     probing the variant, compiling the kernels); the others are swapped into it.
-    ``seconds`` face -> seconds it took, ``errors`` face -> message (a face that fails is logged
-    and skipped), ``ready`` (set when every face is done)."""
+    ``seconds`` face -> seconds it took, ``scenes`` face -> how (:meth:`Engine.warm`), ``errors``
+    face -> message (a face that fails is logged and skipped), ``ready`` (set when every face is
+    done)."""
 
     def __init__(self, engine: Engine, faces, size: int = DEFAULT_SIZE):
         self.engine = engine
         self.faces = list(faces)
         self.size = int(size)
         self.seconds: dict[str, float] = {}
+        self.scenes: dict[str, str] = {}
         self.errors: dict[str, str] = {}
         self.started = time.perf_counter()
         self.finished: float | None = None
@@ -690,7 +704,7 @@ class WarmUp:
                 self.engine.yield_to_requests()
                 start = time.perf_counter()
                 try:
-                    self.engine.warm(face, self.size)
+                    self.scenes[face] = self.engine.warm(face, self.size)
                 except Exception as exc:  # noqa: BLE001  a bad rig must not stop the others (it errors on request)
                     self.errors[face] = " ".join(str(exc).split()) or type(exc).__name__
                     log.warning("warm-up of %s failed: %s", face, self.errors[face])
@@ -706,7 +720,8 @@ class WarmUp:
         return self.ready.wait(timeout)
 
     def status(self) -> dict:
-        """JSON status: faces, warm (done), failed, done, seconds (since the start or in all)."""
+        """JSON status: faces, warm (done), scenes (face -> built / reused / warm: how it was
+        prepared), failed, done, seconds (since the start or in all)."""
         end = self.finished if self.finished is not None else time.perf_counter()
-        return {"faces": self.faces, "size": self.size, "warm": sorted(self.seconds), "failed": dict(self.errors),
-                "done": self.ready.is_set(), "seconds": round(end - self.started, 3)}
+        return {"faces": self.faces, "size": self.size, "warm": sorted(self.seconds), "scenes": dict(self.scenes),
+                "failed": dict(self.errors), "done": self.ready.is_set(), "seconds": round(end - self.started, 3)}

@@ -12,7 +12,7 @@ Endpoints (JSON bodies and answers are UTF-8; every error is ``{"error": "<one l
     GET  /                      the explorer page (pipeline/serve/static/index.html)
     GET  /static/<file>         its script and style sheet
     GET  /api/health            {"ok": true, "faces": [...], "version": ..., "warm_up": null or
-                                {"faces", "size", "warm", "failed", "done", "seconds"}}
+                                {"faces", "size", "warm", "scenes", "failed", "done", "seconds"}}
     GET  /api/faces             {"faces": [...]}
     GET  /api/faces/<name>      {"face", "tokens", "eyes", "centre", "eye_centres"}
     GET  /api/resolve?face=&expression=   {"weights": on the rig's tokens, "sides": L/R split}

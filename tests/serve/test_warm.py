@@ -79,6 +79,8 @@ def test_background_warm_up_answers_requests_meanwhile_and_does_nothing_twice(tw
         assert answers["png"] == cold and answers["scene"] in ("built", "reused", "warm")
         status = client.health()["warm_up"]
         assert status["done"] is True and status["warm"] == ["face_a", "face_b"] and status["failed"] == {}
+        hows = [*status["scenes"].values(), answers["scene"]]
+        assert hows.count("built") == 1 and set(hows) <= {"built", "reused", "warm"}   # the others swapped in
         assert built == [32]              # one scene, for both faces and the request
         plain = client.render("face_a", **TINY)
         assert client.last_scene == "warm"
