@@ -15,7 +15,8 @@ Figures, preview quality at ``--size``², in this order:
   the warm-up's end (process start to ``/api/health`` saying done; the warm-up's own time); the
   first request of the second face after the warm-up; the first request of a face **not
   preloaded** (a rig folder copied into ``faces/`` after the warm-up: its stage composed and
-  swapped into the existing scene) and its second request;
+  swapped into the existing scene; its head made 2 % taller, so it is a face no kernel has been
+  compiled for) and its second request;
 * the same with ``--no-warm`` (the cold path: the first request builds the scene), and with
   ``--before DIR`` the default start-up of another checkout (before / after in one run);
 * a warm scene in this process, a new request each time (expression, gaze and view all change:
@@ -44,6 +45,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 from _table import ROOT, Row, print_table  # also makes the repository root importable
 
 import pipeline.usd  # noqa: F401  (registers the schema plugin first)
@@ -110,7 +112,7 @@ def _startup(project: Path, faces: list[str], size: int, spp: int, flags: tuple[
                               warming.get("scenes", {}))
         if len(faces) > 1:
             out["other"] = _timed(client, {**body, "face": faces[1]})
-        shutil.copytree(project / "faces" / faces[0], added)
+        _add_face(project / "faces" / faces[0], added)
         out["added"] = _timed(client, {**body, "face": added.name})
         out["added_again"] = _timed(client, {**body, "face": added.name, "expression": "surprise"})
     finally:
@@ -121,6 +123,25 @@ def _startup(project: Path, faces: list[str], size: int, spp: int, flags: tuple[
             server.kill()
         shutil.rmtree(added, ignore_errors=True)
     return out
+
+
+def _add_face(source: Path, target: Path) -> None:
+    """A new face for the server: ``source``'s rig folder copied to ``target`` with the neutral
+    head 2 % taller (another head centre, so the studio lights aim elsewhere: a face no scene or
+    kernel of the server -- nor the kernel cache on disk -- has seen)."""
+    from pxr import Usd, UsdGeom, Vt
+
+    from pipeline.usd.stimulus_layer import RIG_HEAD
+
+    shutil.copytree(source, target)
+    stage = Usd.Stage.Open(str(target / "rig.usdc"))
+    attr = UsdGeom.Mesh(stage.GetPrimAtPath(RIG_HEAD)).GetPointsAttr()
+    for time_code in [Usd.TimeCode.Default()] + [Usd.TimeCode(t) for t in attr.GetTimeSamples()]:
+        points = attr.Get(time_code)
+        if points is not None:
+            attr.Set(Vt.Vec3fArray.FromNumpy((np.asarray(points) * np.array([1.0, 1.02, 1.0])).astype(np.float32)),
+                     time_code)
+    stage.GetRootLayer().Save()
 
 
 def _startup_rows(label: str, got: dict, faces: list[str]) -> list[Row]:

@@ -634,12 +634,17 @@ def cmd_serve(args) -> int:
         log.warning("%s has no faces/<name>/rig.usdc yet: every render request will fail until one is made "
                     "(facestim rig --face NAME)", args.project)
     if args.warm != "off" and faces:
-        warming = server.engine.start_warm_up(faces)   # background: requests are answered meanwhile
+        def prepared(warm_up):
+            failed = f"; failed: {', '.join(warm_up.errors)} (see the log)" if warm_up.errors else ""
+            print(f"facestim serve: {len(warm_up.seconds)} of {len(warm_up.faces)} faces' preview scenes prepared in "
+                  f"{warm_up.finished - warm_up.started:.1f} s{failed}", flush=True)
+
+        warming = server.engine.start_warm_up(faces, on_done=prepared)   # background: requests answered meanwhile
         if args.warm == "wait":
             warming.wait()
-    warming = "" if args.warm != "background" or not faces else " (preparing their preview scenes in the background)"
+    note = "" if args.warm != "background" or not faces else " (preparing their preview scenes in the background)"
     print(f"facestim serve: {server.url}/ (explorer) and {server.url}/api/render; faces: {', '.join(faces) or 'none'}"
-          f"{warming}; Ctrl-C stops", flush=True)
+          f"{note}; Ctrl-C stops", flush=True)
     try:
         server.serve_forever()
     except KeyboardInterrupt:

@@ -611,10 +611,11 @@ class Engine:
                 return found[1]
             return self.render({"face": name, "size": size}).scene
 
-    def start_warm_up(self, faces=None, size: int = DEFAULT_SIZE) -> WarmUp:
+    def start_warm_up(self, faces=None, size: int = DEFAULT_SIZE, on_done=None) -> WarmUp:
         """Prepare ``faces`` (default: all the project's) at ``size``² preview in a background
-        thread (:class:`WarmUp`, also kept as :attr:`warming`); requests are answered meanwhile."""
-        warming = WarmUp(self, self.faces() if faces is None else faces, size)
+        thread (:class:`WarmUp`, also kept as :attr:`warming`; ``on_done(warm_up)`` called at its
+        end); requests are answered meanwhile."""
+        warming = WarmUp(self, self.faces() if faces is None else faces, size, on_done)
         self.warming = warming
         warming.thread.start()
         return warming
@@ -678,10 +679,11 @@ class WarmUp:
     probing the variant, compiling the kernels); the others are swapped into it.
     ``seconds`` face -> seconds it took, ``scenes`` face -> how (:meth:`Engine.warm`), ``errors``
     face -> message (a face that fails is logged and skipped), ``ready`` (set when every face is
-    done)."""
+    done, after ``on_done(warm_up)`` when given)."""
 
-    def __init__(self, engine: Engine, faces, size: int = DEFAULT_SIZE):
+    def __init__(self, engine: Engine, faces, size: int = DEFAULT_SIZE, on_done=None):
         self.engine = engine
+        self.on_done = on_done
         self.faces = list(faces)
         self.size = int(size)
         self.seconds: dict[str, float] = {}
@@ -713,7 +715,11 @@ class WarmUp:
                     log.info("warm scene of %s ready in %.2f s", face, self.seconds[face])
         finally:
             self.finished = time.perf_counter()
-            self.ready.set()
+            try:
+                if self.on_done is not None:
+                    self.on_done(self)
+            finally:
+                self.ready.set()
 
     def wait(self, timeout: float | None = None) -> bool:
         """Wait for the warm-up to finish; whether it did."""

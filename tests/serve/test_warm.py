@@ -134,7 +134,8 @@ def test_cli_warms_in_the_background_by_default(twins, monkeypatch, capsys, flag
 
     monkeypatch.setattr(serve_server.FaceStimServer, "serve_forever", stop)
     start_warm_up = Engine.start_warm_up
-    monkeypatch.setattr(Engine, "start_warm_up", lambda self, faces=None, size=256: start_warm_up(self, faces, 32))
+    monkeypatch.setattr(Engine, "start_warm_up",
+                        lambda self, faces=None, size=256, on_done=None: start_warm_up(self, faces, 32, on_done))
     assert main(["serve", "--project", str(twins), "--port", "0", *flags]) == 0
     out = capsys.readouterr().out
     if expected is None:
@@ -143,6 +144,7 @@ def test_cli_warms_in_the_background_by_default(twins, monkeypatch, capsys, flag
         assert seen["warming"].faces == ["face_a", "face_b"] and not seen["warming"].errors
         assert seen["done_at_ready"] is (expected == "wait")
         assert ("preparing their preview scenes in the background" in out) is (expected == "background")
+        assert "2 of 2 faces' preview scenes prepared in" in out
 
 
 def test_cli_warm_and_no_warm_exclude_each_other(twins, capsys):
