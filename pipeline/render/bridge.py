@@ -1444,7 +1444,7 @@ def _light_kinds(lights: dict[str, dict]) -> list:
             return tuple(plain(v) for v in value)
         if isinstance(value, (int, float, str, bool)) or value is None:
             return value
-        array = np.array(value)   # ScalarTransform4f (its matrix), Bitmap (its texels)
+        array = np.array(value.matrix if hasattr(value, "matrix") else value)   # a transform's matrix, a Bitmap's texels
         return (type(value).__name__, array.shape, array.tobytes())
 
     return [(key, plain({k: v for k, v in entry.items() if k not in _LIGHT_PLACEMENT.get(entry["type"], ())}))

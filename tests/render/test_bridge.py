@@ -695,3 +695,17 @@ def test_integer_textures_decode_through_a_table_as_the_formula_does(tmp_path):
         first = raw if raw.ndim == 2 else raw[..., 0]
         raw_values = bridge.load_texture(str(tmp_path / file), "raw")
         assert raw_values[..., 0].tobytes() == (first / top).astype(np.float32).tobytes()
+
+
+def test_light_kinds_compare_transforms_and_environment_maps_by_value():
+    """What retarget compares of two stages' lights: equal dome rotations and environment texels
+    are equal (not the Python objects), another rotation is not."""
+    import mitsuba as mi
+
+    def dome(angle, value=0.5):
+        return {"light_0": {"type": "envmap", "bitmap": mi.Bitmap(np.full((2, 4, 3), value, np.float32)),
+                            "to_world": mi.ScalarTransform4f().rotate([0, 1, 0], angle)}}
+
+    assert bridge._light_kinds(dome(10.0)) == bridge._light_kinds(dome(10.0))
+    assert bridge._light_kinds(dome(10.0)) != bridge._light_kinds(dome(20.0))
+    assert bridge._light_kinds(dome(10.0)) != bridge._light_kinds(dome(10.0, 0.25))
