@@ -2,6 +2,7 @@
 the rig's AUs of an ICT identity against that identity's true ICT expressions; prints a table per AU.
 
     .venv/bin/python benchmarks/bench_ict_expressions.py [--n 8] [--rigs 3] [--keep DIR] [--threshold 0.5]
+        [--no-eyes] [--no-scan-conform]
 
 ``n`` ICT identities (``identity(kit, seed=k)``, weights ~ N(0, 1), k = 0 .. n-1, named ictNNN) are
 scanned by the virtual range finder (default RangeFinderConfig, scan seed 7000 + k, the 68 iBUG
@@ -9,7 +10,12 @@ landmarks as annotated, jittered) and written as scan files (PLY + landmarks JSO
 scans folder; the project is built through resample (mm, metric; the pca stage is not needed), the
 fit stage fits the ICT expression model (``fit.Config(model=<ICT dir>)``, default sample: the face
 closest to the mean), and the rig stage rigs ``rigs`` subjects: the fit's sample first, then the
-first other subjects.
+first other subjects, as a user's ``facestim rig`` would: with anatomical eyes (the eyeball helpers,
+ICT region ``eyes``, are removed from the head, so the truth's vertices are taken without them;
+``--no-eyes`` keeps them) and with the head conformed to the subject's scan beyond the resampled
+region (:func:`pipeline.stages.rig.conform_head`; ``--no-scan-conform`` keeps the fit's
+extrapolation). Per rig: the neutral surface error over the face part, on the fit's inside vertices
+and the rest, and what the scan conform did.
 
 Ground truth of AU ``a`` for identity i: the kit's neutral + identity i + the AU's offsets, i.e.
 the kit's expression shapes (cm -> mm) combined by :data:`pipeline.model.expression.ARKIT_TO_FACS`
@@ -115,12 +121,24 @@ def rows(argv: list[str] | None = None) -> list[Row]:
     parser.add_argument("--rigs", type=int, default=3, help="subjects rigged: the fit's sample + the first others")
     parser.add_argument("--threshold", type=float, default=0.5, help="moved region: true displacement > MM")
     parser.add_argument("--keep", help="folder for the scans and project (default: temporary)")
+    parser.add_argument("--no-eyes", dest="eyes", action="store_false",
+                        help="rig without anatomical eyes (keeps the eyeball helpers; default: the rig stage's eyes)")
+    parser.add_argument("--no-scan-conform", dest="scan_conform", action="store_false",
+                        help="rig without conforming the head to the subject's scan beyond the resampled region")
     args = parser.parse_args(argv)
     if not (ICT_DIR / KIT_FILE).is_file():
         return [Row("ict gt", "ICT-FaceKit Light", "skipped: ../shared/data/ict-facekit-light is absent")]
     root = Path(args.keep or tempfile.mkdtemp(prefix="bench-ict-expr-"))
     kit = load_face_kit(ICT_DIR)
     keep, face, skin, truth_aus = kit_truth(ICT_DIR)
+    if args.eyes:  # the rig stage removes the eyeball helpers (region 'eyes') from the head
+        from pipeline.assets.expression import load_expression_model
+
+        bare = ~load_expression_model(str(ICT_DIR)).regions["eyes"]
+        keep, face, skin = keep[bare], face[bare], skin[bare]
+        truth_aus = {k: v[bare] for k, v in truth_aus.items()}
+    else:
+        bare = slice(None)
     scans, truth = root / "scans", {}
     start = time.perf_counter()
     for k in range(args.n):
@@ -142,12 +160,14 @@ def rows(argv: list[str] | None = None) -> list[Row]:
     sample = fitted.sample
     inside = np.zeros(fitted.n_vertices, bool)
     inside[fitted.inside] = True
+    inside = inside[bare]
     out.append(Row("ict gt", f"fit of the ICT model through {sample}", f"{report.seconds:.1f} s"))
     ids = project.subject_ids(RESAMPLE_LAYER)
     rigged = [sample] + [s for s in ids if s != sample][: max(args.rigs - 1, 0)]
     passed = total = passed_in = passed_offset = 0
     for sid in rigged:
-        report = rig.run(project, sid, rig.Config(model=str(ICT_DIR), texture_size=64), force=True)
+        report = rig.run(project, sid, rig.Config(model=str(ICT_DIR), texture_size=64, eyes=args.eyes,
+                                                   scan_conform=args.scan_conform), force=True)
         head = read_rig_layer(project.rig_layer(sid)).head
         vertices, pose, n = truth[sid]
 
@@ -166,6 +186,17 @@ def rows(argv: list[str] | None = None) -> list[Row]:
         out.append(Row(name, "rig stage seconds / neutral vertex error over the face part (known / Umeyama)",
                        f"{report.seconds:.1f} s / {neutral[face].mean():.2f} / {neutral_u[face].mean():.2f} mm"))
         skin_faces = head.faces[skin[head.faces].all(axis=1)]
+        surface0 = distance_to_surface(rig0[face], gt0, skin_faces) / n.scale
+        on_face = inside[face]
+        out.append(Row(name, "neutral SURFACE error over the face part: all / the fit's inside / the rest (mean, p95)",
+                       f"{surface0.mean():.2f} / {surface0[on_face].mean():.2f} / {surface0[~on_face].mean():.2f} mm, "
+                       f"p95 {np.percentile(surface0[~on_face], 95):.2f}" if (~on_face).any() else "-"))
+        conform = report.details[str(project.rig_layer(sid))].get("scan_conform")
+        out.append(Row(name, "scan conform: skin vertices beyond the resampled region conformed to the scan, "
+                             "their distance to it before -> after",
+                       f"{conform['conformed_vertices']} of {conform['candidates']} ({100 * conform['conformed_share']:.0f}%), "
+                       f"{conform['before_mean_mm']:.2f} -> {conform['residual_mean_mm']:.3f} mm, {conform['seconds']:.1f} s"
+                       if conform else "off"))
         for token in sorted(set(head.aus) & set(truth_aus), key=au_sort_key):
             offset = truth_aus[token]
             moved = face & (np.linalg.norm(offset, axis=1) > args.threshold)

@@ -324,6 +324,16 @@ def _eye_summary(d: dict) -> str:
             f"changed up to {d['max_offset_change_mm']:.2f} mm)")
 
 
+def _conform_summary(d: dict) -> str:
+    """The scan-conform part of a rig report line ('' when the head was not conformed)."""
+    c = d.get("scan_conform")
+    if not c:
+        return ""
+    return (f"; scan conform: {c['conformed_vertices']} of {c['candidates']} skin vertices beyond the resampled "
+            f"region ({100 * c['conformed_share']:.0f} %) moved onto the scan, {c['before_mean_mm']:.2f} -> "
+            f"{c['residual_mean_mm']:.2f} mm from it")
+
+
 def cmd_rig(args) -> int:
     """``facestim rig``: the FACS rig of one face (:mod:`pipeline.stages.rig`)."""
     from pipeline.stages import rig
@@ -332,7 +342,7 @@ def cmd_rig(args) -> int:
     report = rig.run(_project(args), args.face, config, force=args.force)
     for layer, d in report.details.items():
         print(f"{layer}: {d['aus']} AU blend shapes on {d['vertices']} vertices, {d['texture_size']}^2 albedo "
-              f"(seam {d['seam_percent']:.2f} %) in {d['seconds']:.1f} s{_eye_summary(d)}")
+              f"(seam {d['seam_percent']:.2f} %) in {d['seconds']:.1f} s{_eye_summary(d)}{_conform_summary(d)}")
     for layer in report.up_to_date:
         print(f"{layer}: up to date")
     return 0

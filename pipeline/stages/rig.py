@@ -38,12 +38,25 @@ no scanned eye colour is in the skin texture.
 **Identity coefficients**: the face projected into model.usdc (exact for a synthesised face), when
 the project has a model; empty otherwise.
 
-Provenance: fit.usdc, the face layer, model.usdc (when read) and the generic model's content; the
-rig is skipped when they and the options are unchanged. Errors: InputError, one line naming the file.
+**Scan conform** (a scanned subject, default; ``--no-scan-conform`` turns it off): beyond the resampled
+region the fitted head is the generic model's shape, extrapolated smoothly (3-5 mm off the true
+jaw line and chin of ICT identities, ``benchmarks/bench_ict_expressions.py``). For a subject with a
+scan, the head's skin beyond the resampled region is registered to the subject's own scan,
+normalised as the normalize stage does (:func:`conform_head`, :mod:`pipeline.model.conform`): only
+where the scan has surface (distance, normal and scan-edge rejection), the inside vertices held (no
+seam), the unseen parts following smoothly; then the AUs are transferred onto that head. The share
+conformed and the residual are in the report (``scan_conform``) and the layer's provenance notes
+(``scanConform``). Synthesised faces (averages, caricatures, ...) have no scan and are unchanged.
+
+Provenance: fit.usdc, the face layer, model.usdc (when read), the generic model's content, and for a
+conformed subject its normalize.usda and scan.usdc; the rig is skipped when they and the options are
+unchanged. Errors: InputError, one line naming the file.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,7 +65,7 @@ import numpy as np
 
 from pipeline.config import option
 from pipeline.errors import InputError
-from pipeline.project import FACE_LAYER, FIT_LAYER, MODEL_LAYER, Project
+from pipeline.project import FACE_LAYER, FIT_LAYER, MODEL_LAYER, NORMALIZE_LAYER, SCAN_LAYER, Project
 from pipeline.provenance import Provenance, file_sha256
 from pipeline.render.bake import DEFAULT_SIZE, MIN_SIZE
 from pipeline.stages import StageReport, Timer, is_up_to_date
@@ -71,6 +84,9 @@ class Config:
                                      "MakeHuman model)", metavar="PATH")
     eyes: bool = option(True, "replace the generic model's eyeball helpers by anatomical eyes looking straight "
                               "ahead at 1 m (issue 9; needs the model's 'eyes' region)")
+    scan_conform: bool = option(True, "a scanned subject's head beyond the resampled region is conformed to the "
+                                      "subject's own normalised scan (where the scan has surface); "
+                                      "--no-scan-conform: the fit's smooth extrapolation, as for synthesised faces")
 
     def __post_init__(self):
         size = self.texture_size
@@ -150,6 +166,50 @@ def rig_eyes(generic, rig, where: Path):
     return head, eyes, details
 
 
+def conform_head(c, generic, head: np.ndarray, face_points: np.ndarray, normalize_layer: Path, rules=None):
+    """The fitted head of a scanned subject with its skin beyond the resampled region conformed to
+    the subject's scan (:mod:`pipeline.model.conform`): the scan of ``normalize_layer`` in the
+    normalised frame (as the normalize and resample stages read it; a mesh, range grid or cloud:
+    :func:`pipeline.geometry.resample.scan_triangles`). Returns (head, details: conformed_share,
+    conformed_vertices, candidates, residual_mean_mm, residual_p95_mm, before_mean_mm,
+    shift_max_mm, shift_mean_mm, seconds). InputError naming the layer when the scan cannot be read
+    or triangulated."""
+    import time
+
+    from pipeline.geometry.registration import Surface
+    from pipeline.geometry.resample import scan_triangles
+    from pipeline.model.conform import ConformRules, beyond, conform_to_scan, outside_skin, scan_surface
+    from pipeline.model.fit import grid_border
+    from pipeline.usd.normalize_layer import read_normalized_scan
+
+    rules = ConformRules() if rules is None else rules
+    start = time.perf_counter()
+    record, _ = read_normalized_scan(normalize_layer)
+    points = np.asarray(record.scan.points, np.float64)
+    low = head[:, :2].min(axis=0) - rules.capture_mm
+    high = head[:, :2].max(axis=0) + rules.capture_mm
+    try:
+        triangles = scan_triangles(record.scan, points, region=(low, high), subject_id=record.subject_id)
+    except InputError as exc:
+        raise InputError(exc.problem, normalize_layer) from None
+    n = len(head)
+    excluded = np.zeros(n, bool)
+    for region in ("eyes", "mouth_interior"):
+        if region in generic.regions:
+            excluded |= generic.regions[region]
+    resampled = Surface(face_points, c.layout.faces, grid_border(c.layout))
+    excluded |= ~beyond(head, resampled, rules.capture_mm)
+    free, data = outside_skin(n, c.inside, c.groups, c.shell, excluded)
+    result = conform_to_scan(head, c.faces, scan_surface(points, triangles), free, data, rules)
+    details = {**result.summary(), "seconds": time.perf_counter() - start}
+    log.info("scan conform: %d of %d skin vertices beyond the resampled region conformed to the scan (%.0f%%), "
+             "%.2f mm from it before, %.3f mm after (p95 %.3f), largest shift %.2f mm, %.1f s",
+             details["conformed_vertices"], details["candidates"], 100 * details["conformed_share"],
+             details["before_mean_mm"], details["residual_mean_mm"], details["residual_p95_mm"],
+             details["shift_max_mm"], details["seconds"])
+    return result.head, details
+
+
 def run(project: Project, name: str, config: Config = Config(), *, force: bool = False) -> StageReport:
     """Write ``faces/<name>/rig.usdc`` (module docstring); skipped when up to date unless ``force``.
     report.details[<rig path>]: seconds, seam_percent, aus, vertices, texture_size, face layer, and
@@ -181,6 +241,16 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
         inputs = {FIT_LAYER: file_sha256(project.fit_layer), "face": file_sha256(layer), "model": model_digest(generic)}
         if has_model:
             inputs[MODEL_LAYER] = file_sha256(model_path)
+        scanned = None   # a subject's normalize.usda: its scan conforms the head beyond the resampled region
+        if config.scan_conform and not synthesised:
+            scanned = project.normalize_layer(name)
+            scan_file = project.scan_layer(name)
+            if scanned.is_file() and scan_file.is_file():
+                inputs[NORMALIZE_LAYER] = file_sha256(scanned)
+                inputs[SCAN_LAYER] = file_sha256(scan_file)
+            else:
+                log.info("%s: no scan (%s) to conform the head to; the fit's extrapolation is kept", name, scanned)
+                scanned = None
         provenance = Provenance(NAME, config, inputs)
         if is_up_to_date(out, provenance, force):
             report.up_to_date.append(str(out))
@@ -204,6 +274,11 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
         if synthesised and model.scale == "metric":
             to_fit = float(info["sampleScale"] or 1.0)
         head_fit = fitted_head(c, face.points * to_fit)
+        conform_details = {}
+        if scanned is not None:
+            head_fit, conform_details = conform_head(c, generic, head_fit, face.points * to_fit, scanned)
+            provenance = dataclasses.replace(provenance, notes={**provenance.notes,
+                                                                "scanConform": json.dumps(conform_details)})
         generic_fit = (generic.vertices.astype(np.float64) @ c.generic_to_fit[:3, :3].T) + c.generic_to_fit[:3, 3]
         gradients = deformation_gradients(generic_fit, head_fit, generic.faces)
         aus = transfer_offsets(generic.aus, gradients, c.generic_to_fit[:3, :3])
@@ -245,5 +320,7 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
         report.details[str(out)] = {"face": str(layer), "synthesised": synthesised, "aus": len(aus),
                                     "vertices": rig.n_vertices, "texture_size": config.texture_size,
                                     "seam_percent": 100 * seam_step(baked), "to_fit": to_fit, **eye_details}
+        if conform_details:
+            report.details[str(out)]["scan_conform"] = conform_details
     report.details[str(out)]["seconds"] = report.seconds
     return report

@@ -18,8 +18,10 @@ from pipeline.errors import InputError
 from pipeline.geometry.surface import distance_to_surface
 from pipeline.model.rig import evaluate_rig
 from pipeline.project import Project
+from pipeline.provenance import recorded_inputs
 from pipeline.stages import fit, rig
 from pipeline.usd.fit_layer import read_fit_layer
+from pipeline.usd.layers import read_layer_data
 from pipeline.usd.resample_layer import read_face_layer, write_face_layer
 from pipeline.usd.rig_layer import read_rig_layer
 from pipeline.usd.validate import validation_errors
@@ -93,11 +95,16 @@ def _au12(head):
 
 
 def test_the_sample_face_keeps_its_generic_au12(project):
+    """With --no-scan-conform the sample subject's rig is the fit's own head (the off switch
+    restores the extrapolated head), and its AU12 is the generic one."""
     from pipeline.assets.expression import load_expression_model
 
     c = read_fit_layer(project.fit_layer)
-    rig.run(project, c.sample, _config(eyes=False))  # a subject id: its resample.usdc
-    head = read_rig_layer(project.rig_layer(c.sample)).head
+    report = rig.run(project, c.sample, dataclasses.replace(_config(eyes=False), scan_conform=False))
+    path = project.rig_layer(c.sample)
+    assert "scan_conform" not in report.details[str(path)]
+    assert {"scan.usdc", "normalize.usda"}.isdisjoint(recorded_inputs(read_layer_data(path)))
+    head = read_rig_layer(path).head
     np.testing.assert_allclose(head.vertices, c.head, atol=1e-3)
     generic = load_expression_model(None)
     expected = generic.aus["AU12"].astype(np.float64) @ c.generic_to_fit[:3, :3].T
@@ -105,6 +112,45 @@ def test_the_sample_face_keeps_its_generic_au12(project):
     r = np.corrcoef(expected[moved].ravel(), _au12(head)[moved].ravel())[0, 1]
     print(f"\nAU12 on the sample face: correlation {r:.4f} with the generic offsets over {moved.sum()} vertices")
     assert r > 0.95
+
+
+def test_a_scanned_subjects_head_is_conformed_to_its_scan(project, tmp_path):
+    """The default for a subject: the skin beyond the resampled region moves onto the subject's
+    normalised scan (nearer it than the fit's extrapolation), the inside vertices stay where the fit
+    put them, the scan and its normalisation become inputs of the rig (a changed scan reruns it),
+    and the figures are in the report and the layer's provenance notes."""
+    import json
+
+    from pipeline.geometry.resample import scan_triangles
+    from pipeline.usd.normalize_layer import read_normalized_scan
+
+    c = read_fit_layer(project.fit_layer)
+    report = rig.run(project, c.sample, _config(eyes=False))
+    path = project.rig_layer(c.sample)
+    d = report.details[str(path)]["scan_conform"]
+    data = read_layer_data(path)
+    assert {"scan.usdc", "normalize.usda"} <= set(recorded_inputs(data))
+    assert json.loads(recorded_inputs(data, "notes")["scanConform"])["conformed_vertices"] == d["conformed_vertices"]
+    head = read_rig_layer(path).head.vertices.astype(np.float64)
+    np.testing.assert_allclose(head[c.inside], c.head[c.inside], atol=1e-3)
+    moved = np.linalg.norm(head - c.head, axis=1) > 0.05
+    record, _ = read_normalized_scan(project.normalize_layer(c.sample))
+    tri = scan_triangles(record.scan, record.scan.points)
+    before = distance_to_surface(c.head[moved], record.scan.points, tri)
+    after = distance_to_surface(head[moved], record.scan.points, tri)
+    print(f"\nscan conform of {c.sample}: {d['conformed_vertices']} of {d['candidates']} skin vertices beyond the "
+          f"resampled region ({100 * d['conformed_share']:.0f} %), {d['before_mean_mm']:.2f} -> "
+          f"{d['residual_mean_mm']:.3f} mm from the scan; {moved.sum()} vertices moved > 0.05 mm: "
+          f"{before.mean():.2f} -> {after.mean():.2f} mm from the scan, {d['seconds']:.1f} s")
+    assert d["conformed_vertices"] > 50 and 0 < d["conformed_share"] < 1
+    assert d["residual_mean_mm"] <= 0.3 and d["residual_mean_mm"] < d["before_mean_mm"]
+    assert after.mean() < before.mean()
+    assert rig.run(project, c.sample, _config(eyes=False)).up_to_date == [str(path)]
+    copy = Project(tmp_path / "p")
+    shutil.copytree(project.root, copy.root, ignore=shutil.ignore_patterns("textures"))
+    other = next(s for s in copy.subject_ids("resample.usdc") if s != c.sample)
+    shutil.copyfile(copy.scan_layer(other), copy.scan_layer(c.sample))   # another scan: the rig is stale
+    assert rig.run(copy, c.sample, _config(eyes=False)).written == [str(copy.rig_layer(c.sample))]
 
 
 def test_a_narrower_face_smiles_narrower(project):
