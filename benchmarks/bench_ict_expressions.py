@@ -38,7 +38,9 @@ Per AU (one row; mm): the mean true displacement over the region | the SURFACE e
 the posed rig's moved vertices to the posed true skin surface, ICT face + head_and_neck
 triangles), it as % of the displacement, the neutral surface error over the same vertices | the
 surface error over those moved vertices that are the fit's inside vertices (on the resampled
-surface; the rest of the head is the fit's extrapolation) and their share | per-vertex errors
+surface; the rest of the head is the fit's extrapolation) and their share | the surface error over
+those moved vertices the subject's scan sees (their true neutral position within ``SEEN_MM`` of the
+normalised scan surface, not on its edge) and their share | per-vertex errors
 |posed rig - posed truth|: known frame, Umeyama, offset only (|rig offset - true offset|, the
 transfer's own error), and the neutral per-vertex error; pass / fail of the issue's criteria on the
 surface error (known frame): <= 20 % of the displacement AND <= 1 mm. Per-vertex errors include
@@ -65,17 +67,21 @@ from pipeline.cohort.config import RangeFinderConfig
 from pipeline.cohort.rangefinder import scan_mesh
 from pipeline.cohort.writer import write_virtual_scan
 from pipeline.geometry.normalize import normalization
+from pipeline.geometry.resample import scan_triangles
 from pipeline.geometry.surface import distance_to_surface
+from pipeline.model.conform import scan_surface
 from pipeline.model.expression import arkit_to_facs, au_sort_key
 from pipeline.model.rig import evaluate_rig
 from pipeline.project import RESAMPLE_LAYER, Project
 from pipeline.stages import fit, rig
+from pipeline.usd.normalize_layer import read_normalized_scan
 from pipeline.usd.rig_layer import read_rig_layer
 
 TITLE = "bench_ict_expressions: rig AUs of ICT identities vs ICT ground truth"
 ICT_DIR = ROOT.parent / "shared" / "data" / "ict-facekit-light"
 TARGET = "<= 20 % and <= 1 mm"
 MAX_FRACTION, MAX_MM = 0.20, 1.0
+SEEN_MM = 1.0   # a moved vertex counts as seen by the scan when its true neutral lies this near the scan surface
 
 
 def kit_truth(folder: Path):
@@ -164,7 +170,7 @@ def rows(argv: list[str] | None = None) -> list[Row]:
     out.append(Row("ict gt", f"fit of the ICT model through {sample}", f"{report.seconds:.1f} s"))
     ids = project.subject_ids(RESAMPLE_LAYER)
     rigged = [sample] + [s for s in ids if s != sample][: max(args.rigs - 1, 0)]
-    passed = total = passed_in = passed_offset = 0
+    passed = total = passed_in = passed_offset = passed_seen = 0
     for sid in rigged:
         report = rig.run(project, sid, rig.Config(model=str(ICT_DIR), texture_size=64, eyes=args.eyes,
                                                    scan_conform=args.scan_conform), force=True)
@@ -181,11 +187,15 @@ def rows(argv: list[str] | None = None) -> list[Row]:
         neutral_u = np.linalg.norm(align(rig0) - gt0, axis=1) / n.scale
         name = f"{sid}" + (" (sample)" if sid == sample else "")
         out.append(Row(name, "AU (moved vertices): disp | surface err, % of disp, neutral surface err | surface err on the fit's "
-                             "inside vertices, their share | vertex err: known, "
+                             "inside vertices, their share | surface err on the vertices the scan sees, their share | "
+                             "vertex err: known, "
                              "Umeyama, offset only, neutral (mm)", "", "surface err " + TARGET))
         out.append(Row(name, "rig stage seconds / neutral vertex error over the face part (known / Umeyama)",
                        f"{report.seconds:.1f} s / {neutral[face].mean():.2f} / {neutral_u[face].mean():.2f} mm"))
         skin_faces = head.faces[skin[head.faces].all(axis=1)]
+        record, _ = read_normalized_scan(project.normalize_layer(sid))
+        foot = scan_surface(record.scan.points, scan_triangles(record.scan, record.scan.points)).closest(gt0, 5.0)
+        seen = (foot.distance < SEEN_MM * n.scale) & ~foot.border   # the scan has the true neutral skin there
         surface0 = distance_to_surface(rig0[face], gt0, skin_faces) / n.scale
         on_face = inside[face]
         out.append(Row(name, "neutral SURFACE error over the face part: all / the fit's inside / the rest (mean, p95)",
@@ -209,6 +219,7 @@ def rows(argv: list[str] | None = None) -> list[Row]:
             surf_all = distance_to_surface(posed[moved], gt, skin_faces) / n.scale
             surf = surf_all
             on = inside[moved]
+            sees = seen[moved]
             surf0 = distance_to_surface(rig0[moved], gt0, skin_faces) / n.scale
             err = np.linalg.norm(posed - gt, axis=1)[moved] / n.scale
             err_u = np.linalg.norm(align(posed) - gt, axis=1)[moved] / n.scale
@@ -220,15 +231,21 @@ def rows(argv: list[str] | None = None) -> list[Row]:
             ok_in = bool(on.any()) and surf_all[on].mean() <= min(MAX_FRACTION * disp[on].mean(), MAX_MM)
             ok_offset = err_o.mean() <= min(MAX_FRACTION * disp.mean(), MAX_MM)
             passed_in += ok_in
+            ok_seen = bool(sees.any()) and surf_all[sees].mean() <= min(MAX_FRACTION * disp[sees].mean(), MAX_MM)
+            passed_seen += ok_seen
             passed_offset += ok_offset
             out.append(Row(name, f"{token} ({moved.sum()} v)",
                            f"{disp.mean():5.2f} | {surf.mean():.2f} {100 * fraction:3.0f}% {surf0.mean():.2f} | "
                            f"{surf_all[on].mean() if on.any() else np.nan:.2f} {100 * on.mean():3.0f}% | "
+                           f"{surf_all[sees].mean() if sees.any() else np.nan:.2f} {100 * sees.mean():3.0f}% | "
                            f"{err.mean():.2f} {err_u.mean():.2f} {err_o.mean():.2f} {neutral[moved].mean():.2f} "
                            f"{'pass' if ok else 'FAIL'}", TARGET))
     out.append(Row("ict gt", f"AUs passing (surface error, known frame), over {len(rigged)} rigs", f"{passed} / {total}", "all"))
     out.append(Row("ict gt", "AUs passing on the fit's inside moved vertices only (surface error vs their disp)",
                    f"{passed_in} / {total}", "all"))
+    out.append(Row("ict gt", f"AUs passing on the moved vertices the scan sees (true neutral within {SEEN_MM:g} mm of "
+                             "the scan surface, off its edges; surface error vs their disp)", f"{passed_seen} / {total}",
+                   "all"))
     out.append(Row("ict gt", "AUs passing by the offset-only vertex error (the transfer alone)",
                    f"{passed_offset} / {total}", "all"))
     return out

@@ -56,7 +56,7 @@ class ConformRules:
     """
 
     stiffness_mm: tuple[float, ...] = (16.0, 8.0, 4.0)
-    iterations: int = 4
+    iterations: int = 6
     capture_mm: float = 10.0
     max_normal_deg: float = 45.0
     decay_mm: float = 40.0
