@@ -151,6 +151,11 @@ def test_a_scanned_subjects_head_is_conformed_to_its_scan(project, tmp_path):
     other = next(s for s in copy.subject_ids("resample.usdc") if s != c.sample)
     shutil.copyfile(copy.scan_layer(other), copy.scan_layer(c.sample))   # another scan: the rig is stale
     assert rig.run(copy, c.sample, _config(eyes=False)).written == [str(copy.rig_layer(c.sample))]
+    copy.normalize_layer(c.sample).write_text("not a USD file")   # a broken scan input: one line naming it
+    with pytest.raises(InputError, match="normalize.usda") as info:
+        rig.run(copy, c.sample, _config(eyes=False))
+    assert "\n" not in str(info.value)
+    print(f"broken normalize.usda: {info.value}")
 
 
 def test_a_narrower_face_smiles_narrower(project):
