@@ -224,6 +224,12 @@ def test_cli_writes_the_rig(project, capsys):
                  "--force"]) == 0
     out = capsys.readouterr().out
     assert "rig.usdc" in out and "seam" in out
+    assert "scan conform" not in out                  # a synthesised face has no scan
+    sample = read_fit_layer(project.fit_layer).sample
+    for flag, conformed in (("--scan-conform", True), ("--no-scan-conform", False)):
+        assert main(["rig", "--project", str(project.root), "--face", sample, "--texture-size", "64", "--no-eyes",
+                     flag]) == 0
+        assert ("scan conform:" in capsys.readouterr().out) == conformed, flag
 
 
 def test_the_lips_do_not_pass_through_each_other_when_the_mouth_opens(project):
