@@ -2,6 +2,7 @@
 the rig's AUs of an ICT identity against that identity's true ICT expressions; prints a table per AU.
 
     .venv/bin/python benchmarks/bench_ict_expressions.py [--n 8] [--rigs 3] [--keep DIR] [--threshold 0.5]
+        [--no-eyes] [--no-scan-conform]
 
 ``n`` ICT identities (``identity(kit, seed=k)``, weights ~ N(0, 1), k = 0 .. n-1, named ictNNN) are
 scanned by the virtual range finder (default RangeFinderConfig, scan seed 7000 + k, the 68 iBUG
@@ -9,7 +10,12 @@ landmarks as annotated, jittered) and written as scan files (PLY + landmarks JSO
 scans folder; the project is built through resample (mm, metric; the pca stage is not needed), the
 fit stage fits the ICT expression model (``fit.Config(model=<ICT dir>)``, default sample: the face
 closest to the mean), and the rig stage rigs ``rigs`` subjects: the fit's sample first, then the
-first other subjects.
+first other subjects, as a user's ``facestim rig`` would: with anatomical eyes (the eyeball helpers,
+ICT region ``eyes``, are removed from the head, so the truth's vertices are taken without them;
+``--no-eyes`` keeps them) and with the head conformed to the subject's scan beyond the resampled
+region (:func:`pipeline.stages.rig.conform_head`; ``--no-scan-conform`` keeps the fit's
+extrapolation). Per rig: the neutral surface error over the face part, on the fit's inside vertices
+and the rest, and what the scan conform did.
 
 Ground truth of AU ``a`` for identity i: the kit's neutral + identity i + the AU's offsets, i.e.
 the kit's expression shapes (cm -> mm) combined by :data:`pipeline.model.expression.ARKIT_TO_FACS`
@@ -32,7 +38,9 @@ Per AU (one row; mm): the mean true displacement over the region | the SURFACE e
 the posed rig's moved vertices to the posed true skin surface, ICT face + head_and_neck
 triangles), it as % of the displacement, the neutral surface error over the same vertices | the
 surface error over those moved vertices that are the fit's inside vertices (on the resampled
-surface; the rest of the head is the fit's extrapolation) and their share | per-vertex errors
+surface; the rest of the head is the fit's extrapolation) and their share | the surface error over
+those moved vertices the subject's scan sees (their true neutral position within ``SEEN_MM`` of the
+normalised scan surface, not on its edge) and their share | per-vertex errors
 |posed rig - posed truth|: known frame, Umeyama, offset only (|rig offset - true offset|, the
 transfer's own error), and the neutral per-vertex error; pass / fail of the issue's criteria on the
 surface error (known frame): <= 20 % of the displacement AND <= 1 mm. Per-vertex errors include
@@ -59,17 +67,21 @@ from pipeline.cohort.config import RangeFinderConfig
 from pipeline.cohort.rangefinder import scan_mesh
 from pipeline.cohort.writer import write_virtual_scan
 from pipeline.geometry.normalize import normalization
+from pipeline.geometry.resample import scan_triangles
 from pipeline.geometry.surface import distance_to_surface
+from pipeline.model.conform import scan_surface
 from pipeline.model.expression import arkit_to_facs, au_sort_key
 from pipeline.model.rig import evaluate_rig
 from pipeline.project import RESAMPLE_LAYER, Project
 from pipeline.stages import fit, rig
+from pipeline.usd.normalize_layer import read_normalized_scan
 from pipeline.usd.rig_layer import read_rig_layer
 
 TITLE = "bench_ict_expressions: rig AUs of ICT identities vs ICT ground truth"
 ICT_DIR = ROOT.parent / "shared" / "data" / "ict-facekit-light"
 TARGET = "<= 20 % and <= 1 mm"
 MAX_FRACTION, MAX_MM = 0.20, 1.0
+SEEN_MM = 1.0   # a moved vertex counts as seen by the scan when its true neutral lies this near the scan surface
 
 
 def kit_truth(folder: Path):
@@ -115,12 +127,24 @@ def rows(argv: list[str] | None = None) -> list[Row]:
     parser.add_argument("--rigs", type=int, default=3, help="subjects rigged: the fit's sample + the first others")
     parser.add_argument("--threshold", type=float, default=0.5, help="moved region: true displacement > MM")
     parser.add_argument("--keep", help="folder for the scans and project (default: temporary)")
+    parser.add_argument("--no-eyes", dest="eyes", action="store_false",
+                        help="rig without anatomical eyes (keeps the eyeball helpers; default: the rig stage's eyes)")
+    parser.add_argument("--no-scan-conform", dest="scan_conform", action="store_false",
+                        help="rig without conforming the head to the subject's scan beyond the resampled region")
     args = parser.parse_args(argv)
     if not (ICT_DIR / KIT_FILE).is_file():
         return [Row("ict gt", "ICT-FaceKit Light", "skipped: ../shared/data/ict-facekit-light is absent")]
     root = Path(args.keep or tempfile.mkdtemp(prefix="bench-ict-expr-"))
     kit = load_face_kit(ICT_DIR)
     keep, face, skin, truth_aus = kit_truth(ICT_DIR)
+    if args.eyes:  # the rig stage removes the eyeball helpers (region 'eyes') from the head
+        from pipeline.assets.expression import load_expression_model
+
+        bare = ~load_expression_model(str(ICT_DIR)).regions["eyes"]
+        keep, face, skin = keep[bare], face[bare], skin[bare]
+        truth_aus = {k: v[bare] for k, v in truth_aus.items()}
+    else:
+        bare = slice(None)
     scans, truth = root / "scans", {}
     start = time.perf_counter()
     for k in range(args.n):
@@ -142,12 +166,14 @@ def rows(argv: list[str] | None = None) -> list[Row]:
     sample = fitted.sample
     inside = np.zeros(fitted.n_vertices, bool)
     inside[fitted.inside] = True
+    inside = inside[bare]
     out.append(Row("ict gt", f"fit of the ICT model through {sample}", f"{report.seconds:.1f} s"))
     ids = project.subject_ids(RESAMPLE_LAYER)
     rigged = [sample] + [s for s in ids if s != sample][: max(args.rigs - 1, 0)]
-    passed = total = passed_in = passed_offset = 0
+    passed = total = passed_in = passed_offset = passed_seen = 0
     for sid in rigged:
-        report = rig.run(project, sid, rig.Config(model=str(ICT_DIR), texture_size=64), force=True)
+        report = rig.run(project, sid, rig.Config(model=str(ICT_DIR), texture_size=64, eyes=args.eyes,
+                                                   scan_conform=args.scan_conform), force=True)
         head = read_rig_layer(project.rig_layer(sid)).head
         vertices, pose, n = truth[sid]
 
@@ -161,11 +187,26 @@ def rows(argv: list[str] | None = None) -> list[Row]:
         neutral_u = np.linalg.norm(align(rig0) - gt0, axis=1) / n.scale
         name = f"{sid}" + (" (sample)" if sid == sample else "")
         out.append(Row(name, "AU (moved vertices): disp | surface err, % of disp, neutral surface err | surface err on the fit's "
-                             "inside vertices, their share | vertex err: known, "
+                             "inside vertices, their share | surface err on the vertices the scan sees, their share | "
+                             "vertex err: known, "
                              "Umeyama, offset only, neutral (mm)", "", "surface err " + TARGET))
         out.append(Row(name, "rig stage seconds / neutral vertex error over the face part (known / Umeyama)",
                        f"{report.seconds:.1f} s / {neutral[face].mean():.2f} / {neutral_u[face].mean():.2f} mm"))
         skin_faces = head.faces[skin[head.faces].all(axis=1)]
+        record, _ = read_normalized_scan(project.normalize_layer(sid))
+        foot = scan_surface(record.scan.points, scan_triangles(record.scan, record.scan.points)).closest(gt0, 5.0)
+        seen = (foot.distance < SEEN_MM * n.scale) & ~foot.border   # the scan has the true neutral skin there
+        surface0 = distance_to_surface(rig0[face], gt0, skin_faces) / n.scale
+        on_face = inside[face]
+        out.append(Row(name, "neutral SURFACE error over the face part: all / the fit's inside / the rest (mean, p95)",
+                       f"{surface0.mean():.2f} / {surface0[on_face].mean():.2f} / {surface0[~on_face].mean():.2f} mm, "
+                       f"p95 {np.percentile(surface0[~on_face], 95):.2f}" if (~on_face).any() else "-"))
+        conform = report.details[str(project.rig_layer(sid))].get("scan_conform")
+        out.append(Row(name, "scan conform: skin vertices beyond the resampled region conformed to the scan, "
+                             "their distance to it before -> after",
+                       f"{conform['conformed_vertices']} of {conform['candidates']} ({100 * conform['conformed_share']:.0f}%), "
+                       f"{conform['before_mean_mm']:.2f} -> {conform['residual_mean_mm']:.3f} mm, {conform['seconds']:.1f} s"
+                       if conform else "off"))
         for token in sorted(set(head.aus) & set(truth_aus), key=au_sort_key):
             offset = truth_aus[token]
             moved = face & (np.linalg.norm(offset, axis=1) > args.threshold)
@@ -178,6 +219,7 @@ def rows(argv: list[str] | None = None) -> list[Row]:
             surf_all = distance_to_surface(posed[moved], gt, skin_faces) / n.scale
             surf = surf_all
             on = inside[moved]
+            sees = seen[moved]
             surf0 = distance_to_surface(rig0[moved], gt0, skin_faces) / n.scale
             err = np.linalg.norm(posed - gt, axis=1)[moved] / n.scale
             err_u = np.linalg.norm(align(posed) - gt, axis=1)[moved] / n.scale
@@ -189,15 +231,21 @@ def rows(argv: list[str] | None = None) -> list[Row]:
             ok_in = bool(on.any()) and surf_all[on].mean() <= min(MAX_FRACTION * disp[on].mean(), MAX_MM)
             ok_offset = err_o.mean() <= min(MAX_FRACTION * disp.mean(), MAX_MM)
             passed_in += ok_in
+            ok_seen = bool(sees.any()) and surf_all[sees].mean() <= min(MAX_FRACTION * disp[sees].mean(), MAX_MM)
+            passed_seen += ok_seen
             passed_offset += ok_offset
             out.append(Row(name, f"{token} ({moved.sum()} v)",
                            f"{disp.mean():5.2f} | {surf.mean():.2f} {100 * fraction:3.0f}% {surf0.mean():.2f} | "
                            f"{surf_all[on].mean() if on.any() else np.nan:.2f} {100 * on.mean():3.0f}% | "
+                           f"{surf_all[sees].mean() if sees.any() else np.nan:.2f} {100 * sees.mean():3.0f}% | "
                            f"{err.mean():.2f} {err_u.mean():.2f} {err_o.mean():.2f} {neutral[moved].mean():.2f} "
                            f"{'pass' if ok else 'FAIL'}", TARGET))
     out.append(Row("ict gt", f"AUs passing (surface error, known frame), over {len(rigged)} rigs", f"{passed} / {total}", "all"))
     out.append(Row("ict gt", "AUs passing on the fit's inside moved vertices only (surface error vs their disp)",
                    f"{passed_in} / {total}", "all"))
+    out.append(Row("ict gt", f"AUs passing on the moved vertices the scan sees (true neutral within {SEEN_MM:g} mm of "
+                             "the scan surface, off its edges; surface error vs their disp)", f"{passed_seen} / {total}",
+                   "all"))
     out.append(Row("ict gt", "AUs passing by the offset-only vertex error (the transfer alone)",
                    f"{passed_offset} / {total}", "all"))
     return out
