@@ -255,7 +255,7 @@ def refine_all(faces: list[ScannedFace], reference: ReferenceFace | None, rules=
     rules = rules or RefineRules()
     feats = [feature_images(f.resampling.points, f.resampling.colors, f.resampling.filled, rules, f.resampling.layout)
              for f in faces]
-    fields = register_group([a for a, _ in feats], [b for _, b in feats], rules)
+    fields = register_group([a for a, _ in feats], [b for _, b in feats], rules, faces[0].resampling.layout.grid_cols)
     for f, d in zip(faces, fields):
         f.resampling = resample_scan(f.scan, f.landmarks, f.resampling.layout, max_filled_fraction, f.subject_id,
                                      lattice_rules, reference, displacement=d)

@@ -24,6 +24,31 @@ on geometry and texture images, and iterates with the mean (groupwise registrati
    1.88 / 5.10 mm with weight 1, -> 1.55 / 3.96 with weight 0; cohort 1.61 / 3.67 -> 1.73 /
    4.83 and 1.45 / 3.42). After each round the fields' mean over the faces is removed, so the group's frame
    does not drift.
+
+   **The side prior** (:func:`field_prior`): on the control nodes of the outer patch columns and
+   ``side_margin`` cells beyond them into the eye columns (:func:`side_nodes`) the stiffness is
+   ``side_stiffness`` (0) and the membrane between two such nodes ``side_smoothness`` (0.1), so
+   the side columns carry the inner face's field on outward instead of falling back to the
+   landmark warp. Why: on the tuning faces the displacement that would put a side sample on its
+   group-mean anatomy (from the true correspondence) is large in the cheek and jaw rows (eyes
+   to chin: 5-7.5 cells RMS, against 1.2-1.9 in the forehead and brow rows), is the same at
+   0.5 mm as at 2 mm landmark error (so it is the warp's model error, not click noise), and
+   correlates 0.8-0.9 with the displacement needed at the eye columns' outer edge. No cue *in*
+   the side columns predicted it: the turn of the surface normal (atan2(n_x, n_z), matched as a
+   channel with weight 3-30) correlated -0.1 and made the sides worse (ICT side columns 2.30 /
+   5.29 -> 2.35-2.69 / 5.39-5.88 mm); the contour landmarks' offsets from the warped reference
+   (ICT iBUG 0-5, 11-16; cohort ``contour_*``) correlated 0.15 (ICT) and 0.4 (cohort) with it,
+   at ~15-20 x its size (clicks snap onto the grazing surface); the scan's visible extent beyond
+   the region, 0.0; 3D arc length from the eye column 0.2-0.5. Tuning faces, 2 mm, spread and
+   pairwise mean / p95 mm (side columns in brackets), former prior -> side prior: ICT 1.55 /
+   3.96 (2.30 / 5.29), 2.23 / 5.58 -> 1.48 / 3.63 (2.09 / 4.54), 2.14 / 5.07; cohort 1.45 / 3.42
+   (1.91 / 4.65), 2.12 / 5.00 -> 1.36 / 3.14 (1.65 / 4.01), 1.99 / 4.56; the inner four columns
+   no worse (ICT 1.20 / 2.65 -> 1.19 / 2.60, cohort 1.24 / 2.79 -> 1.22 / 2.73). Any side stiffness gave most of the gain back (0.03: ICT 1.52 / 3.87); so did
+   a margin of 0 (ICT 1.51 / 3.77) or keeping the full membrane across the rows; a bending term
+   along the rows (carrying the slope, not only the value) was no better on ICT (1.47 / 3.55)
+   and worse on the cohort (1.43 / 3.40); side membranes 0.03-0.1 lie within 0.07 mm, but 0.03
+   folded one more face's sample grid than the former prior (one cell, so that face's whole
+   field was halved) and 0.1 none.
 4. **Positions** (:func:`displaced_positions`): the refined sample at grid point ``q`` is the
    face's warped sample position interpolated at ``q + d(q)`` (extrapolated linearly beyond the
    layout's border), the lattice points likewise; the resampling then casts its rays there, so
@@ -52,7 +77,8 @@ from scipy import ndimage
 
 from pipeline.geometry.layout import DEFAULT_LAYOUT, GridLayout
 
-__all__ = ["RefineRules", "feature_images", "register_group", "displaced_positions", "GridDisplacement"]
+__all__ = ["RefineRules", "feature_images", "register_group", "displaced_positions", "GridDisplacement",
+           "field_prior", "side_nodes"]
 
 #: Rec. 709 luminance weights of linear RGB.
 _LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -70,7 +96,9 @@ class RefineRules:
     (feature units squared per cell squared); outer_iterations, gauss_newton_steps, subsample :
     the solver's schedule; side_weight : the data weight of the two outer patch columns, which
     reach toward the face outline (0: they carry no data and follow the inner face through the
-    smoothness term).
+    smoothness term); side_stiffness, side_smoothness : the stiffness and membrane weights on the
+    control nodes of those columns and ``side_margin`` grid cells beyond them (the side prior,
+    :func:`field_prior`; they apply where :func:`register_group` is told the side columns' width).
     """
 
     fine_sigma: float = 1.5
@@ -83,6 +111,9 @@ class RefineRules:
     gauss_newton_steps: int = 2
     subsample: int = 2
     side_weight: float = 0.0
+    side_stiffness: float = 0.0
+    side_smoothness: float = 0.1
+    side_margin: int = 15
 
     def __post_init__(self):
         if not 0 < self.fine_sigma < self.coarse_sigma:
@@ -92,6 +123,8 @@ class RefineRules:
                              "gauss_newton_steps >= 1")
         if self.colour_weight < 0 or self.smoothness < 0 or self.stiffness < 0:
             raise ValueError("RefineRules: colour_weight, smoothness and stiffness must be >= 0")
+        if self.side_stiffness < 0 or self.side_smoothness <= 0 or self.side_margin < 0:
+            raise ValueError("RefineRules: side_stiffness and side_margin must be >= 0, side_smoothness > 0")
 
 
 @dataclass(frozen=True, eq=False)
@@ -159,15 +192,34 @@ def _bilinear_basis(r: np.ndarray, c: np.ndarray, shape: tuple[int, int], spacin
     return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, nr * nc))
 
 
-def _membrane(shape: tuple[int, int], spacing: int) -> sp.csr_matrix:
-    """D^T D of the control grid's 4-neighbour differences."""
-    nr, nc = _control_grid(shape, spacing)
-    idx = np.arange(nr * nc).reshape(nr, nc)
+def side_nodes(shape: tuple[int, int], rules: RefineRules = RefineRules(), side_cols: int = 0) -> np.ndarray:
+    """(node rows, node cols) bool: the control nodes within ``side_cols`` + ``side_margin`` grid
+    columns of either border (``side_cols``: the outer patch columns' width, ``layout.grid_cols``;
+    0: no side nodes)."""
+    nr, nc = _control_grid(shape, rules.control_spacing)
+    c = np.minimum(np.arange(nc) * rules.control_spacing, shape[1] - 1)
+    reach = side_cols + rules.side_margin if side_cols > 0 else 0
+    return np.broadcast_to((c < reach) | (c > shape[1] - 1 - reach), (nr, nc)).copy()
+
+
+def field_prior(shape: tuple[int, int], rules: RefineRules = RefineRules(), side_cols: int = 0) -> sp.csr_matrix:
+    """The displacement field's prior, (2 nodes, 2 nodes), the same for the row and column
+    components: ``smoothness`` x the membrane (4-neighbour differences of the control nodes) plus
+    ``stiffness`` x the magnitude; on the side nodes (:func:`side_nodes`) ``side_smoothness`` for
+    the differences between two side nodes and ``side_stiffness`` for the magnitude, so the inner
+    face's field carries on outward instead of falling back to the landmark warp (module
+    docstring, step 3)."""
+    nr, nc = _control_grid(shape, rules.control_spacing)
+    nodes = nr * nc
+    side = side_nodes(shape, rules, side_cols).ravel()
+    idx = np.arange(nodes).reshape(nr, nc)
     a = np.concatenate([idx[:, :-1].ravel(), idx[:-1].ravel()])
     b = np.concatenate([idx[:, 1:].ravel(), idx[1:].ravel()])
+    weight = np.where(side[a] & side[b], rules.side_smoothness, rules.smoothness)
     e = np.arange(len(a))
-    d = sp.csr_matrix((np.r_[np.ones(len(a)), -np.ones(len(a))], (np.r_[e, e], np.r_[a, b])), shape=(len(a), nr * nc))
-    return (d.T @ d).tocsr()
+    d = sp.csr_matrix((np.r_[np.ones(len(a)), -np.ones(len(a))], (np.r_[e, e], np.r_[a, b])), shape=(len(a), nodes))
+    one = d.T @ sp.diags(weight) @ d + sp.diags(np.where(side, rules.side_stiffness, rules.stiffness))
+    return sp.block_diag([one, one]).tocsr()
 
 
 def _sample(image: np.ndarray, r: np.ndarray, c: np.ndarray, outside: float | None = None) -> np.ndarray:
@@ -178,10 +230,12 @@ def _sample(image: np.ndarray, r: np.ndarray, c: np.ndarray, outside: float | No
 
 
 def register_group(features: list[np.ndarray], weights: list[np.ndarray],
-                   rules: RefineRules = RefineRules()) -> list[GridDisplacement]:
+                   rules: RefineRules = RefineRules(), side_cols: int = 0) -> list[GridDisplacement]:
     """Groupwise registration of feature images (module docstring, step 3).
 
-    features : per face (c, rows, cols) float64; weights : per face (rows, cols) in [0, 1].
+    features : per face (c, rows, cols) float64; weights : per face (rows, cols) in [0, 1];
+    side_cols : the width (grid columns) of the outer patch columns, whose nodes take the side
+    prior (:func:`field_prior`; ``layout.grid_cols``); 0: none.
     Returns one :class:`GridDisplacement` per face; their mean over the faces is zero.
     """
     k = len(features)
@@ -193,8 +247,7 @@ def register_group(features: list[np.ndarray], weights: list[np.ndarray],
     R, C = rr0.ravel().astype(np.float64), cc0.ravel().astype(np.float64)
     basis = _bilinear_basis(R, C, shape, rules.control_spacing)
     nodes = basis.shape[1]
-    membrane = _membrane(shape, rules.control_spacing)
-    prior = (rules.smoothness * sp.block_diag([membrane, membrane]) + rules.stiffness * sp.eye(2 * nodes)).tocsr()
+    prior = field_prior(shape, rules, side_cols)
     gradients = [(np.gradient(f, axis=1), np.gradient(f, axis=2)) for f in features]
     fields = [np.zeros(2 * nodes) for _ in range(k)]  # [row displacements; col displacements] at the nodes
 

@@ -182,5 +182,5 @@ def _refinement(project: Project, config: Config, everyone, reference: Reference
         weights.append(w)
         grid = face.points[config.layout.global_to_index, :2]
         spacing.append(float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2))))
-    fields = register_group(feats, weights, config.refine_rules)
+    fields = register_group(feats, weights, config.refine_rules, config.layout.grid_cols)
     return {s: (d, d.rms_cells * h) for s, d, h in zip(everyone, fields, spacing)}

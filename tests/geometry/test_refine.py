@@ -34,6 +34,34 @@ def test_known_translations_are_recovered_with_zero_mean():
     assert np.abs(np.mean([d.rows for d in fields], axis=0)).max() < 1e-9
 
 
+def test_side_prior_carries_the_inner_shift_into_the_side_columns():
+    """Faces shifted by known amounts, with data only in the inner columns (the side columns carry
+    no data weight, as on real faces): the known answer is each shift less the group's mean, in
+    the side columns too. With the side prior (no stiffness, weak membrane on the side nodes) the
+    side columns follow the inner face; with the former prior (stiffness and membrane as inside)
+    they fell back toward the landmark warp (zero)."""
+    shape, side = (90, 150), 25
+    base = _texture((shape[0] + 40, shape[1] + 40))
+    shifts = np.array([[1.0, -2.5], [-1.5, 1.5], [0.5, 2.0], [0.0, -1.0]])  # rows, cols (cells)
+    R, C = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+    faces = [ndimage.map_coordinates(base, [R + 20 + t[0], C + 20 + t[1]], order=3)[None] for t in shifts]
+    w = np.ones(shape)
+    w[:, :side] = w[:, -side:] = 0.0
+    expected = -(shifts - shifts.mean(axis=0))
+    in_side = np.zeros(shape, bool)
+    in_side[10:-10, :side] = in_side[10:-10, -side:] = True
+
+    def side_error(rules):
+        fields = register_group(faces, [w] * len(faces), rules, side)
+        assert np.abs(np.mean([d.cols for d in fields], axis=0)).max() < 1e-9
+        return max(max(np.abs(d.rows - e[0])[in_side].max(), np.abs(d.cols - e[1])[in_side].max())
+                   for d, e in zip(fields, expected))
+
+    new = side_error(RefineRules(control_spacing=10))
+    former = side_error(RefineRules(control_spacing=10, side_stiffness=0.3, side_smoothness=1.0))
+    assert new < 0.5 and former > 3 * new, (new, former)  # cells; the shifts reach 2.6 cells
+
+
 def test_no_group_and_no_iterations_leave_faces_where_they_are():
     f = [_texture((60, 50))[None]]
     (d,) = register_group(f, [np.ones((60, 50))])
@@ -94,7 +122,7 @@ def test_refinement_improves_correspondence_under_2mm_landmark_error(makehuman):
 
 
 @pytest.mark.parametrize("bad", [dict(fine_sigma=0.0), dict(coarse_sigma=1.0), dict(control_spacing=1),
-                                 dict(stiffness=-1.0)])
+                                 dict(stiffness=-1.0), dict(side_smoothness=0.0), dict(side_margin=-1)])
 def test_bad_rules_are_refused(bad):
     with pytest.raises(ValueError, match="RefineRules"):
         RefineRules(**bad)
