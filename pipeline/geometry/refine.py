@@ -49,6 +49,14 @@ on geometry and texture images, and iterates with the mean (groupwise registrati
    and worse on the cohort (1.43 / 3.40); side membranes 0.03-0.1 lie within 0.07 mm, but 0.03
    folded one more face's sample grid than the former prior (one cell, so that face's whole
    field was halved) and 0.1 none.
+   Held-out faces (seeds 2 and 3, 20 per set, 2 mm; ``bench_landmarks.py --no-subsets --n 20``),
+   former prior -> side prior, spread and pairwise mean / p95 mm: cohort s2 1.57 / 3.85, 2.22 /
+   5.43 -> 1.51 / 3.65, 2.16 / 5.19; s3 1.55 / 3.90, 2.21 / 5.50 -> 1.47 / 3.56, 2.11 / 5.08; ICT
+   s2 1.61 / 4.32, 2.31 / 6.17 -> 1.50 / 3.77, 2.16 / 5.40; s3 1.68 / 4.48, 2.40 / 6.32 -> 1.60 /
+   4.07, 2.30 / 5.75 (side columns 2.20-2.66 / 5.15-7.02 -> 2.02-2.42 / 4.62-6.03; inner four
+   columns: means within 0.01 mm, p95 -0.05 to +0.01). Still short of the whole-face targets
+   (1.5 / 3.0, 2.0 / 4.0): on the tuning faces the side columns hold 56 % (cohort) and 74 % (ICT)
+   of the face pairs more than 4 mm apart.
 4. **Positions** (:func:`displaced_positions`): the refined sample at grid point ``q`` is the
    face's warped sample position interpolated at ``q + d(q)`` (extrapolated linearly beyond the
    layout's border), the lattice points likewise; the resampling then casts its rays there, so
