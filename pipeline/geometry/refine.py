@@ -177,6 +177,77 @@ def _sample(image: np.ndarray, r: np.ndarray, c: np.ndarray, outside: float | No
     return ndimage.map_coordinates(image, [r, c], order=1, mode="constant", cval=outside)
 
 
+def _sample_images(images: list[np.ndarray], r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Bilinear samples of several (rows, cols) images at (r, c), one set of corner indices and
+    weights for all: as :func:`_sample` with the edge value beyond the border, except the *last*
+    image (the weights), which is 0 outside [0, rows - 1] x [0, cols - 1] (``outside=0``).
+    Returns (len(images), len(r)) float64."""
+    n0, n1 = images[0].shape
+    rr, cc = np.clip(r, 0, n0 - 1), np.clip(c, 0, n1 - 1)
+    i = np.minimum(rr.astype(np.int64), n0 - 2)
+    j = np.minimum(cc.astype(np.int64), n1 - 2)
+    fr, fc = rr - i, cc - j
+    flat = i * n1 + j
+    out = np.empty((len(images), len(r)))
+    for k, image in enumerate(images):
+        v = image.ravel()
+        out[k] = (1 - fr) * ((1 - fc) * v[flat] + fc * v[flat + 1]) + fr * ((1 - fc) * v[flat + n1] + fc * v[flat + n1 + 1])
+    out[-1] = np.where((r >= 0) & (r <= n0 - 1) & (c >= 0) & (c <= n1 - 1), out[-1], 0.0)
+    return out
+
+
+class _NormalEquations:
+    """The Gauss-Newton steps of a bilinear control-node field sampled at fixed grid positions
+    (R, C), without sparse Jacobians: ``B^T diag(a) B`` (B: :func:`_bilinear_basis`) sums
+    ``a_s phi_k(s) phi_l(s)`` over the samples of each control cell for its four corner nodes
+    k, l; the 16 products per sample are fixed, so a step costs three small sparse products and
+    a scatter into the system's fixed sparsity pattern (then the same sparse LU as before).
+    """
+
+    def __init__(self, R: np.ndarray, C: np.ndarray, shape: tuple[int, int], spacing: int, prior: sp.spmatrix):
+        nr, nc = _control_grid(shape, spacing)
+        fr = np.clip(R, 0, shape[0] - 1) / spacing
+        fc = np.clip(C, 0, shape[1] - 1) / spacing
+        r0 = np.minimum(fr.astype(np.int64), nr - 2)
+        c0 = np.minimum(fc.astype(np.int64), nc - 2)
+        ar, ac = fr - r0, fc - c0
+        phi = np.stack([(1 - ar) * (1 - ac), (1 - ar) * ac, ar * (1 - ac), ar * ac], 1)      # (n, 4)
+        corner = np.stack([r0 * nc + c0, r0 * nc + c0 + 1, (r0 + 1) * nc + c0, (r0 + 1) * nc + c0 + 1], 1)
+        cell = r0 * (nc - 1) + c0
+        cells = (nr - 1) * (nc - 1)
+        n = self.nodes = nr * nc
+        self.products = (phi[:, :, None] * phi[:, None, :]).reshape(len(R), 16)         # (n, 16)
+        self.gather = sp.csr_matrix((np.ones(len(R)), (cell, np.arange(len(R)))), shape=(cells, len(R)))
+        self.basis_t = sp.csr_matrix((phi.ravel(), (corner.ravel(), np.repeat(np.arange(len(R)), 4))),
+                                     shape=(n, len(R)))
+        cell_corner = np.zeros((cells, 4), np.int64)
+        cell_corner[cell] = corner
+        k = np.repeat(cell_corner, 4, axis=1).ravel()                                   # (cells * 16,) node pairs
+        m = np.tile(cell_corner, (1, 4)).ravel()
+        prior = sp.coo_matrix(prior)
+        self.prior = prior.data
+        # the system's entries: the prior's, then the rr, rc, cr and cc blocks of the cells' sums,
+        # each summed into its place in a fixed CSC pattern
+        rows = np.concatenate([prior.row, k, k, k + n, k + n])
+        cols = np.concatenate([prior.col, m, m + n, m, m + n])
+        keys, self.slot = np.unique(cols * 2 * n + rows, return_inverse=True)
+        self.indices = keys % (2 * n)
+        self.indptr = np.searchsorted(keys // (2 * n), np.arange(2 * n + 1))
+
+    def _cell_sums(self, a: np.ndarray) -> np.ndarray:
+        """(cells, 16): sum over each control cell's samples of a_s phi_k(s) phi_l(s)."""
+        g = self.gather
+        return sp.csr_matrix((a[g.indices], g.indices, g.indptr), shape=g.shape) @ self.products
+
+    def solve(self, a_rr: np.ndarray, a_rc: np.ndarray, a_cc: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """The step x solving (prior + [[B^T diag(a_rr) B, B^T diag(a_rc) B], [B^T diag(a_rc) B,
+        B^T diag(a_cc) B]]) x = b."""
+        rr, rc, cc = (self._cell_sums(a).ravel() for a in (a_rr, a_rc, a_cc))
+        data = np.bincount(self.slot, weights=np.concatenate([self.prior, rr, rc, rc, cc]), minlength=len(self.indices))
+        n2 = 2 * self.nodes
+        return spla.spsolve(sp.csc_matrix((data, self.indices, self.indptr), shape=(n2, n2)), b)
+
+
 def register_group(features: list[np.ndarray], weights: list[np.ndarray],
                    rules: RefineRules = RefineRules()) -> list[GridDisplacement]:
     """Groupwise registration of feature images (module docstring, step 3).
@@ -196,6 +267,7 @@ def register_group(features: list[np.ndarray], weights: list[np.ndarray],
     membrane = _membrane(shape, rules.control_spacing)
     prior = (rules.smoothness * sp.block_diag([membrane, membrane]) + rules.stiffness * sp.eye(2 * nodes)).tocsr()
     gradients = [(np.gradient(f, axis=1), np.gradient(f, axis=2)) for f in features]
+    normal = _NormalEquations(R, C, shape, rules.control_spacing, prior)
     fields = [np.zeros(2 * nodes) for _ in range(k)]  # [row displacements; col displacements] at the nodes
 
     def at(face: int) -> tuple[np.ndarray, np.ndarray]:
@@ -204,25 +276,23 @@ def register_group(features: list[np.ndarray], weights: list[np.ndarray],
     for _ in range(rules.outer_iterations):
         total, weight = 0.0, 0.0
         for face in range(k):
-            r, c = at(face)
-            w = _sample(weights[face], r, c, outside=0.0)
-            total = total + w * np.stack([_sample(ch, r, c) for ch in features[face]])
+            sampled = _sample_images([*features[face], weights[face]], *at(face))
+            w = sampled[-1]
+            total = total + w * sampled[:-1]
             weight = weight + w
         mean = total / np.maximum(weight, 1e-9)
         for face in range(k):
+            m = features[face].shape[0]
             for _ in range(rules.gauss_newton_steps):
-                r, c = at(face)
-                w = (_sample(weights[face], r, c, outside=0.0) > 0.99).astype(np.float64)
-                lhs = prior.copy()
-                rhs = -(prior @ fields[face])
-                for ch in range(features[face].shape[0]):
-                    value = _sample(features[face][ch], r, c)
-                    jr = basis.multiply((w * _sample(gradients[face][0][ch], r, c))[:, None])
-                    jc = basis.multiply((w * _sample(gradients[face][1][ch], r, c))[:, None])
-                    jac = sp.hstack([jr, jc]).tocsr()
-                    lhs = lhs + jac.T @ jac
-                    rhs = rhs - jac.T @ (w * (value - mean[ch]))
-                fields[face] = fields[face] + spla.spsolve(lhs.tocsc(), rhs)
+                sampled = _sample_images([*features[face], *gradients[face][0], *gradients[face][1], weights[face]],
+                                         *at(face))
+                w = (sampled[-1] > 0.99).astype(np.float64)
+                value, gr, gc = sampled[:m], sampled[m:2 * m], sampled[2 * m:3 * m]
+                residual = w * (value - mean)
+                rhs = -(prior @ fields[face]) - np.concatenate([normal.basis_t @ (gr * residual).sum(axis=0),
+                                                                normal.basis_t @ (gc * residual).sum(axis=0)])
+                lhs = (w * (gr * gr).sum(axis=0), w * (gr * gc).sum(axis=0), w * (gc * gc).sum(axis=0))
+                fields[face] = fields[face] + normal.solve(*lhs, rhs)
         centre = np.mean(fields, axis=0)
         fields = [f - centre for f in fields]
     full_r, full_c = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")

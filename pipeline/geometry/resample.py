@@ -71,6 +71,7 @@ scan: then it is mirrored with the samples round it (its z is the nearest sample
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 import scipy.sparse as sp
@@ -242,6 +243,16 @@ def _grid_edges(layout: GridLayout) -> tuple[np.ndarray, np.ndarray]:
             np.concatenate([g[:, 1:].ravel(), g[1:, :].ravel()]))
 
 
+@lru_cache(maxsize=4)
+def _grid_laplacian(layout: GridLayout) -> sp.csr_matrix:
+    """The global grid's 4-neighbour graph Laplacian (n_points, n_points), built once per layout."""
+    a, b = _grid_edges(layout)
+    n = layout.n_points
+    w = sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
+    w = (w + w.T).tocsr()
+    return (sp.diags(np.asarray(w.sum(axis=1)).ravel()) - w).tocsr()
+
+
 def fill_harmonic(layout: GridLayout, values: np.ndarray, known: np.ndarray) -> np.ndarray:
     """Harmonic interpolation on the global grid: unknown entries solve Laplace's equation (the
     4-neighbour graph Laplacian) with the known ones as boundary values.
@@ -257,12 +268,7 @@ def fill_harmonic(layout: GridLayout, values: np.ndarray, known: np.ndarray) -> 
         return out
     if not known.any():
         raise ResampleError("no sample found the scan surface")
-    a, b = _grid_edges(layout)
-    n = layout.n_points
-    w = sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
-    w = (w + w.T).tocsr()
-    lap = (sp.diags(np.asarray(w.sum(axis=1)).ravel()) - w).tocsr()
-    rows = lap[unknown]
+    rows = _grid_laplacian(layout)[unknown]
     rhs = -(rows[:, np.flatnonzero(known)] @ values[known])
     # every unknown connects to a known sample through the (connected) grid: non-singular
     out[unknown] = spla.splu(rows[:, unknown].tocsc()).solve(np.ascontiguousarray(rhs))
@@ -435,7 +441,9 @@ def resample_scan(scan: ScanData, landmarks: dict[str, np.ndarray], layout: Grid
     lattice_z = z0 - ld
     off_scan = np.zeros(len(lat_xy), bool)
     if (lf < 0).any():
-        near = points[np.unique(triangles)]
+        used = np.zeros(len(points), bool)
+        used[triangles.ravel()] = True  # the points of the surface, in order (as np.unique gives them)
+        near = points[used]
         tree = cKDTree(near[:, :2])
         step = max(1, len(near) // 4000)
         spacing = float(np.median(tree.query(near[::step, :2], k=2)[0][:, 1]))

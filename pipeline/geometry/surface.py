@@ -19,28 +19,30 @@ def triangulate_grid(grid_index: np.ndarray, grid_shape: tuple[int, int], points
     grid_index : (n, 2) int (row, col) of each point; grid_shape : (rows, cols); points : (n, 3)
     Returns (m, 3) int64 indices into ``points``.
     """
-    rows, cols = grid_shape
+    grid_index = np.asarray(grid_index)
+    if len(grid_index) == 0:
+        return np.zeros((0, 3), np.int64)
+    # only the cells over the points' bounding box of pixels can hold a triangle; they are taken in
+    # the full grid's row-major order, so the triangles come out exactly as over the whole grid
+    lo = grid_index.min(axis=0)
+    rows, cols = grid_index.max(axis=0) - lo + 1
     lookup = np.full((rows + 1, cols + 1), -1, np.int64)
-    lookup[grid_index[:, 0], grid_index[:, 1]] = np.arange(len(grid_index))
+    lookup[grid_index[:, 0] - lo[0], grid_index[:, 1] - lo[1]] = np.arange(len(grid_index))
     a = lookup[:-1, :-1].ravel()
     b = lookup[:-1, 1:].ravel()
     c = lookup[1:, :-1].ravel()
     d = lookup[1:, 1:].ravel()
     # a b      split along the b-c diagonal, or (three-corner cells only) along a-d;
     # c d      a missing corner invalidates all but one of the four, so no triangle repeats
-    candidates = np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1),
-                                 np.stack([a, c, d], 1), np.stack([a, d, b], 1)])
     full = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
-    valid = (candidates >= 0).all(axis=1)
-    # where all four corners exist use the b-c diagonal only; otherwise any valid triple
-    n = len(a)
-    use = valid.copy()
-    use[2 * n:] &= ~np.tile(full, 2)
-    tris = candidates[use]
+    three = ~full & ((a >= 0).astype(np.int8) + (b >= 0) + (c >= 0) + (d >= 0) == 3)
+    corners = [(a, c, b, full | (three & (d < 0))), (b, c, d, full | (three & (a < 0))),
+               (a, c, d, three & (b < 0)), (a, d, b, three & (c < 0))]
+    tris = np.concatenate([np.stack([p[use], q[use], r[use]], 1) for p, q, r, use in corners])
     if len(tris) == 0:
         return np.zeros((0, 3), np.int64)
-    edges = np.stack([np.linalg.norm(points[tris[:, i]] - points[tris[:, (i + 1) % 3]], axis=1)
-                      for i in range(3)], axis=1)
+    corner = [points[tris[:, i]] for i in range(3)]
+    edges = np.stack([np.linalg.norm(corner[i] - corner[(i + 1) % 3], axis=1) for i in range(3)], axis=1)
     limit = max_edge_factor * np.median(edges)
     return tris[(edges < limit).all(axis=1)].astype(np.int64)
 
