@@ -23,10 +23,16 @@ from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from pipeline.errors import InputError
 
-__all__ = ["RayCaster", "first_hits"]
+__all__ = ["RayCaster", "VerticalCaster", "first_hits"]
 
 #: |det| below this (relative to |e1||e2|) means the ray is parallel to the triangle plane.
 _PARALLEL_EPS = 1e-12
+#: A vertical ray hits a triangle whose barycentrics are all >= -this (so that a ray on an edge
+#: shared by two triangles hits at least one of them despite rounding).
+_EDGE_EPS = 1e-9
+#: A mesh whose triangles' x-y boxes cover more than this many bins each on average (huge or
+#: very uneven triangles) is cast by Embree instead (:class:`VerticalCaster`).
+_MAX_BINS_PER_TRIANGLE = 16
 
 
 class RayCaster:
@@ -173,6 +179,121 @@ class RayCaster:
         face[rays] = fi
         distance[rays] = t
         bary[rays] = np.stack([1.0 - u - v, u, v], axis=1)
+        return face, distance, bary
+
+
+def _stable_order(keys: np.ndarray) -> np.ndarray:
+    """Stable argsort of non-negative integer keys below 2**32 by two 16-bit radix passes."""
+    low = np.argsort((keys & 0xFFFF).astype(np.uint16), kind="stable")
+    if keys.size == 0 or int(keys.max()) < 0x10000:
+        return low
+    return low[np.argsort((keys[low] >> 16).astype(np.uint16), kind="stable")]
+
+
+class VerticalCaster:
+    """First hits of rays cast straight down (along -Z) onto a triangle mesh, in float64, without
+    Embree: the same answer as :meth:`RayCaster.first_hits` with directions (0, 0, -1), faster to
+    build and cast for the resampling's 90,000 parallel rays.
+
+    Each triangle is binned by its x-y bounding box on a square grid of cells (the median box
+    size); a ray tests the triangles of its cell: the barycentrics of its x-y in the triangle's
+    projection (the Moeller-Trumbore ones for a vertical ray, to rounding), inside when all are
+    >= -``_EDGE_EPS``; the hit is the highest such point (the first along -Z), ties to the lowest
+    triangle index, so the result is deterministic. Triangles seen edge-on (the ray parallel to
+    their plane, as :class:`RayCaster` decides) are never hit. Against :class:`RayCaster`, which
+    finds the triangle in float32, hits agree except on a shared edge (either neighbour, the same
+    point within ~1e-6 mm) and within ~1e-6 mm of the surface's border.
+
+    vertices : (n, 3) float64; faces : (m, 3) int. Meshes whose triangles are huge or very uneven
+    in x-y (more than ``_MAX_BINS_PER_TRIANGLE`` bins per triangle, or far more cells than
+    triangles) fall back to Embree (:class:`RayCaster`).
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        v = np.asarray(vertices, dtype=np.float64)
+        f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+        self._embree = None
+        p0 = v[f[:, 0]]
+        e1 = v[f[:, 1]] - p0
+        e2 = v[f[:, 2]] - p0
+        det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        ok = np.abs(det) > _PARALLEL_EPS * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
+        self._ids = np.flatnonzero(ok)
+        if len(self._ids) < len(f):
+            p0, e1, e2, det = p0[ok], e1[ok], e2[ok], det[ok]
+        # u = a dx + b dy, w = c dx + d dy for dx, dy = ray x-y - p0 x-y; z = p0 z + u e1 z + w e2 z
+        self._p0x, self._p0y, self._p0z = p0[:, 0].copy(), p0[:, 1].copy(), p0[:, 2].copy()
+        self._a, self._b = e2[:, 1] / det, -e2[:, 0] / det
+        self._c, self._d = -e1[:, 1] / det, e1[:, 0] / det
+        self._e1z, self._e2z = e1[:, 2].copy(), e2[:, 2].copy()
+        if len(p0) == 0:
+            self._cells = np.zeros(2, np.int64)
+            self._origin, self._size = np.zeros(2), 1.0
+            self._start = np.zeros(1, np.int64)
+            self._binned = np.zeros(0, np.int64)
+            return
+        corner1, corner2 = p0[:, :2] + e1[:, :2], p0[:, :2] + e2[:, :2]
+        lo = np.minimum(np.minimum(p0[:, :2], corner1), corner2)
+        hi = np.maximum(np.maximum(p0[:, :2], corner1), corner2)
+        extent = hi - lo
+        size = float(np.median(np.maximum(extent[:, 0], extent[:, 1])))
+        self._origin = lo.min(axis=0)
+        self._size = size if size > 0 else 1.0
+        i0 = ((lo - self._origin) / self._size).astype(np.int64)
+        i1 = ((hi - self._origin) / self._size).astype(np.int64)
+        self._cells = i1.max(axis=0) + 1
+        wide = i1[:, 0] - i0[:, 0] + 1
+        count = wide * (i1[:, 1] - i0[:, 1] + 1)
+        total = int(count.sum())
+        if total > _MAX_BINS_PER_TRIANGLE * len(count) or int(np.prod(self._cells)) > 64 * len(count) + 4096:
+            self._embree = RayCaster(v, f)
+            return
+        tri = np.repeat(np.arange(len(count)), count)
+        row, col = np.divmod(np.arange(total) - np.repeat(np.cumsum(count) - count, count), np.repeat(wide, count))
+        cell = (np.repeat(i0[:, 1], count) + row) * self._cells[0] + np.repeat(i0[:, 0], count) + col
+        self._binned = tri[_stable_order(cell)]  # per cell, ascending triangle index
+        self._start = np.zeros(int(np.prod(self._cells)) + 1, np.int64)
+        np.cumsum(np.bincount(cell, minlength=len(self._start) - 1), out=self._start[1:])
+
+    def first_hits(self, xy: np.ndarray, z0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cast rays from (x, y, z0) along -Z.
+
+        xy : (r, 2) float64; z0 : the rays' start height (above the mesh).
+        Returns (face_index (r,) int64 with -1 for a miss, distance (r,) float64 = z0 - hit z with
+        inf for a miss, bary (r, 3) float64 with NaN for a miss), as :meth:`RayCaster.first_hits`.
+        """
+        q = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if self._embree is not None:
+            origins = np.column_stack([q, np.full(len(q), float(z0))])
+            return self._embree.first_hits(origins, np.broadcast_to([0.0, 0.0, -1.0], origins.shape))
+        r = len(q)
+        face = np.full(r, -1, dtype=np.int64)
+        distance = np.full(r, np.inf)
+        bary = np.full((r, 3), np.nan)
+        g = np.floor((q - self._origin) / self._size)
+        inside = np.flatnonzero(np.all((g >= 0) & (g < self._cells), axis=1))
+        cell = g[inside, 1].astype(np.int64) * self._cells[0] + g[inside, 0].astype(np.int64)
+        first, count = self._start[cell], self._start[cell + 1] - self._start[cell]
+        ray = np.repeat(np.arange(len(inside)), count)                     # candidates, grouped by ray
+        tri = self._binned[np.arange(len(ray)) + np.repeat(first - (np.cumsum(count) - count), count)]
+        dx = q[inside, 0][ray] - self._p0x[tri]
+        dy = q[inside, 1][ray] - self._p0y[tri]
+        u = self._a[tri] * dx + self._b[tri] * dy
+        w = self._c[tri] * dx + self._d[tri] * dy
+        hit = np.flatnonzero((u >= -_EDGE_EPS) & (w >= -_EDGE_EPS) & (u + w <= 1.0 + _EDGE_EPS))
+        if len(hit) == 0:
+            return face, distance, bary
+        ray, tri, u, w = ray[hit], tri[hit], u[hit], w[hit]
+        z = self._p0z[tri] + u * self._e1z[tri] + w * self._e2z[tri]
+        # per ray the highest hit; among equal heights the first candidate (the lowest index)
+        new = np.r_[True, ray[1:] != ray[:-1]]
+        group = np.cumsum(new) - 1
+        best = np.flatnonzero(z == np.maximum.reduceat(z, np.flatnonzero(new))[group])
+        best = best[np.r_[True, group[best][1:] != group[best][:-1]]]
+        rays = inside[ray[best]]
+        face[rays] = self._ids[tri[best]]
+        distance[rays] = float(z0) - z[best]
+        bary[rays] = np.stack([1.0 - u[best] - w[best], u[best], w[best]], axis=1)
         return face, distance, bary
 
 

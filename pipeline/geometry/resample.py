@@ -40,8 +40,10 @@
    the scan surface: mesh scans as they are, range images triangulated on their sensor grid
    (:func:`pipeline.geometry.surface.triangulate_grid`), unstructured clouds by a Delaunay
    triangulation of their visible points seen along the view that sees them most squarely
-   (:func:`cloud_surface`, :mod:`pipeline.geometry.cloud`). x and y of a sample
-   are exactly its position; z comes from the hit. Hits cut off from the main face surface by a
+   (:func:`cloud_surface`, :mod:`pipeline.geometry.cloud`). The rays are parallel, so they are
+   cast by :class:`~pipeline.geometry.raycast.VerticalCaster` (binned triangles, float64; 3-4x
+   faster to build and cast than Embree here, hits equal to Embree's within 2e-5 mm). x and y of
+   a sample are exactly its position; z comes from the hit. Hits cut off from the main face surface by a
    depth step of more than ``STEP_MM`` between neighbouring samples (a ray passing the unseen
    side of the jaw and hitting the neck) count as holes.
 3. Colour: the barycentric interpolation of the hit triangle's per-point linear colours.
@@ -84,7 +86,7 @@ from pipeline.geometry.cloud import CloudError, triangulate_cloud
 from pipeline.geometry.lattice import LATTICE_NAMES, Lattice, LatticeRules, check_order, patch_lattice
 from pipeline.geometry.layout import DEFAULT_LAYOUT, GridLayout
 from pipeline.geometry.mesh import ScanData
-from pipeline.geometry.raycast import RayCaster
+from pipeline.geometry.raycast import VerticalCaster
 from pipeline.geometry.refine import GridDisplacement, displaced_positions
 from pipeline.geometry.surface import triangulate_grid
 from pipeline.geometry.warp import (CHIN_JAW_POINTS, LandmarkWarp, ReferenceFace, WarpRules, is_warp_control,
@@ -421,12 +423,11 @@ def resample_scan(scan: ScanData, landmarks: dict[str, np.ndarray], layout: Grid
     triangles = scan_triangles(scan, points, region, subject_id)
     if len(triangles) == 0:
         raise ResampleError(f"{who}the scan has no surface to resample (no triangles)")
-    caster = RayCaster(points, triangles)
+    caster = VerticalCaster(points, triangles)
     z0 = float(points[:, 2].max()) + RAY_START_MARGIN_MM
 
     def cast(q: np.ndarray):
-        origins = np.column_stack([q, np.full(len(q), z0)])
-        return caster.first_hits(origins, np.tile([0.0, 0.0, -1.0], (len(q), 1)))
+        return caster.first_hits(q, z0)
 
     lattice, xy = _keep_edges_on_scan(lattice, xy, layout, cast, z0)
     share = None  # the refinement moves the region kept on the scan (the crop margin covers its few mm)

@@ -83,7 +83,7 @@ def compute(normalize_layer: Path, config: Config = Config(), reference: Referen
             displacement: GridDisplacement | None = None) -> ResampledFace:
     """Resample one subject's normalize.usda against ``reference`` (None: its own lattice),
     refined by ``displacement`` (None: not refined); nothing written."""
-    from pipeline.geometry.resample import resample_scan  # scipy and Embree: only when a face is resampled
+    from pipeline.geometry.resample import resample_scan  # scipy: only when a face is resampled
 
     if not normalize_layer.is_file():
         raise InputError("no normalisation layer (run `facestim normalize` first)", normalize_layer)
