@@ -12,7 +12,13 @@ Errors are :class:`~pipeline.errors.InputError` (one line naming the layer and t
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import logging
+import multiprocessing
+import os
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -83,11 +89,23 @@ def compute(normalize_layer: Path, config: Config = Config(), reference: Referen
             displacement: GridDisplacement | None = None) -> ResampledFace:
     """Resample one subject's normalize.usda against ``reference`` (None: its own lattice),
     refined by ``displacement`` (None: not refined); nothing written."""
-    from pipeline.geometry.resample import resample_scan  # scipy: only when a face is resampled
+    return _resample((_read(normalize_layer), normalize_layer, config, reference, displacement))
 
+
+def _read(normalize_layer: Path):
+    """The normalised scan record of a normalize.usda (USD: read in the stage's own process)."""
     if not normalize_layer.is_file():
         raise InputError("no normalisation layer (run `facestim normalize` first)", normalize_layer)
     record, _ = read_normalized_scan(normalize_layer)
+    return record
+
+
+def _resample(task) -> ResampledFace:
+    """task : (scan record, its normalize.usda path, config, reference, displacement); numpy only,
+    so it may run in a worker process."""
+    from pipeline.geometry.resample import resample_scan  # scipy: only when a face is resampled
+
+    record, normalize_layer, config, reference, displacement = task
     subject_id = record.subject_id or normalize_layer.parent.name
     try:
         res = resample_scan(record.scan, record.landmarks.points, config.layout, config.max_filled_fraction,
@@ -104,6 +122,65 @@ def compute(normalize_layer: Path, config: Config = Config(), reference: Referen
     return ResampledFace(points=res.points, colors=res.colors, filled=res.filled, layout=config.layout,
                          subject_id=subject_id, lattice_names=list(res.lattice.names),
                          lattice_points=res.lattice_points, subject=record.subject, mirrored=res.mirrored)
+
+
+def _features(task) -> tuple[np.ndarray, np.ndarray, float]:
+    """The first pass of one face for the refinement (task as :func:`_resample`'s): its feature
+    images and weights, and its median sample spacing (mm)."""
+    from pipeline.geometry.refine import feature_images
+
+    config = task[2]
+    face = _resample(task)
+    f, w = feature_images(face.points, face.colors, face.filled, config.refine_rules, config.layout)
+    grid = face.points[config.layout.global_to_index, :2]
+    return f, w, float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2)))
+
+
+def jobs(count: int) -> int:
+    """Worker processes for ``count`` faces: ``FACESTIM_JOBS`` if set, else the CPUs this process
+    may run on (at most 8), never more than ``count``; 1 resamples in this process."""
+    wanted = os.environ.get("FACESTIM_JOBS", "").strip()
+    if wanted:
+        if not wanted.isdigit() or int(wanted) < 1:
+            raise InputError(f"FACESTIM_JOBS is {wanted!r}; it must be a whole number >= 1")
+        n = int(wanted)
+    else:
+        n = min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1, 8)
+    return max(1, min(n, count))
+
+
+def _guarded(fn, task):
+    """fn(task) in a worker: ("ok", value), or ("error", type, problem, path) for an InputError (so
+    the stage raises the same one-line error as in one process)."""
+    try:
+        return ("ok", fn(task))
+    except InputError as exc:
+        return ("error", type(exc), exc.problem, exc.path)
+
+
+def _in_order(fn, tasks, workers: int):
+    """fn over ``tasks`` (an iterable, read lazily), the results in order. workers > 1: forked
+    worker processes (the tasks are numpy work only; the USD reading stays here), at most
+    2 x workers tasks in flight. Each face is resampled alone, so the results and the written
+    bytes do not depend on ``workers``."""
+    if workers <= 1:
+        yield from map(fn, tasks)
+        return
+    import pipeline.geometry.resample  # noqa: F401  (imported once here, not again in each worker)
+
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
+    try:
+        tasks = iter(tasks)
+        pending = deque(pool.submit(_guarded, fn, t) for t in itertools.islice(tasks, 2 * workers))
+        while pending:
+            out = pending.popleft().result()
+            for t in itertools.islice(tasks, 1):
+                pending.append(pool.submit(_guarded, fn, t))
+            if out[0] == "error":
+                raise out[1](out[2], out[3])
+            yield out[1]
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _recorded_reference(project: Project, subject_ids, reference_inputs: str) -> str | None:
@@ -150,13 +227,15 @@ def run(project: Project, config: Config = Config(), subjects=None, *, force: bo
         if stale and config.group_warp and reference is None:
             reference = group_reference(project, everyone, config.warp)
         fields = _refinement(project, config, everyone, reference) if stale and config.refine else {}
-        with Staging() as batch:
+        tasks = ((_read(project.normalize_layer(s)), project.normalize_layer(s), config, reference,
+                  fields[s][0] if s in fields else None) for s in stale)
+        faces = _in_order(_resample, tasks, jobs(len(stale)))
+        with Staging() as batch, contextlib.closing(faces):
             for subject_id in ids:
                 if subject_id not in stale:
                     report.up_to_date.append(subject_id)
                 else:
-                    face = compute(project.normalize_layer(subject_id), config, reference,
-                                   fields[subject_id][0] if subject_id in fields else None)
+                    face = next(faces)
                     write_face_layer(project.resample_layer(subject_id), face, provenance[subject_id], batch)
                     report.written.append(subject_id)
                     mirrored = face.mirrored_mask
@@ -172,15 +251,10 @@ def run(project: Project, config: Config = Config(), subjects=None, *, force: bo
 def _refinement(project: Project, config: Config, everyone, reference: ReferenceFace | None
                 ) -> dict[str, tuple[GridDisplacement, float]]:
     """subject id -> (dense refinement field, its RMS size in mm) for the whole group."""
-    from pipeline.geometry.refine import feature_images, register_group
+    from pipeline.geometry.refine import register_group
 
-    feats, weights, spacing = [], [], []
-    for subject_id in everyone:
-        face = compute(project.normalize_layer(subject_id), config, reference)
-        f, w = feature_images(face.points, face.colors, face.filled, config.refine_rules, config.layout)
-        feats.append(f)
-        weights.append(w)
-        grid = face.points[config.layout.global_to_index, :2]
-        spacing.append(float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2))))
-    fields = register_group(feats, weights, config.refine_rules)
+    tasks = ((_read(project.normalize_layer(s)), project.normalize_layer(s), config, reference, None)
+             for s in everyone)
+    feats, weights, spacing = zip(*_in_order(_features, tasks, jobs(len(everyone))))
+    fields = register_group(list(feats), list(weights), config.refine_rules)
     return {s: (d, d.rms_cells * h) for s, d, h in zip(everyone, fields, spacing)}

@@ -295,6 +295,35 @@ def test_stage_errors_name_the_layer(cohort_project, tmp_path):
         resample.Config(max_filled_fraction=2)
 
 
+def test_stage_worker_processes_write_the_same_bytes_and_errors(cohort_project, monkeypatch):
+    from pipeline.stages import resample
+
+    _, project = cohort_project
+    ids = project.subject_ids("normalize.usda")
+    layers = {}
+    for workers in ("1", "2"):
+        monkeypatch.setenv("FACESTIM_JOBS", workers)
+        assert resample.jobs(len(ids)) == int(workers)
+        report = resample.run(project, force=True)
+        assert report.written == ids and set(report.details) == set(ids)
+        layers[workers] = [project.resample_layer(s).read_bytes() for s in ids]
+    assert layers["1"] == layers["2"]  # refinement on: both passes ran in worker processes
+    messages = {}
+    for workers in ("1", "2"):
+        monkeypatch.setenv("FACESTIM_JOBS", workers)
+        with pytest.raises(InputError) as info:
+            resample.run(project, resample.Config(max_filled_fraction=0.0, refine=False), force=True)
+        messages[workers] = (type(info.value), str(info.value), info.value.problem, info.value.path)
+    assert messages["1"] == messages["2"] and messages["2"][3] == str(project.normalize_layer("s001"))
+    assert [project.resample_layer(s).read_bytes() for s in ids] == layers["1"]  # nothing written
+    assert not _temporary_files(project)
+    monkeypatch.setenv("FACESTIM_JOBS", "two")
+    with pytest.raises(InputError, match=r"^FACESTIM_JOBS is 'two'; it must be a whole number >= 1$"):
+        resample.jobs(3)
+    monkeypatch.delenv("FACESTIM_JOBS")
+    assert resample.jobs(1) == 1 and 1 <= resample.jobs(100) <= 8
+
+
 def test_lattice_figure(cohort_project, tmp_path):
     from PIL import Image
 
