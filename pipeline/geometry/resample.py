@@ -379,7 +379,8 @@ def resample_scan(scan: ScanData, landmarks: dict[str, np.ndarray], layout: Grid
                   max_filled_fraction: float = MAX_FILLED_FRACTION, subject_id: str = "",
                   rules: LatticeRules = LatticeRules(), reference: ReferenceFace | None = None,
                   warp: WarpRules = WarpRules(), max_mirrored_fraction: float = MAX_MIRRORED_FRACTION,
-                  mirror: bool = True, displacement: GridDisplacement | None = None) -> Resampling:
+                  mirror: bool = True, displacement: GridDisplacement | None = None,
+                  start: Resampling | None = None) -> Resampling:
     """Resample a scan that is already in the normalised frame.
 
     scan : ScanData in the normalised frame (points (n, 3) mm, colors (n, 3) linear RGB)
@@ -394,6 +395,9 @@ def resample_scan(scan: ScanData, landmarks: dict[str, np.ndarray], layout: Grid
         an error)
     displacement : the face's dense refinement (:mod:`pipeline.geometry.refine`), applied to the
         sample and lattice positions before the rays are cast; None: none
+    start : this scan's resampling with the same landmarks, reference and rules but without
+        refinement (the stage's first pass): its sample and lattice positions (kept on the scan)
+        and its surface are taken as they are instead of being built again; the result is the same
     Returns a :class:`Resampling`. Raises ResampleError (an InputError) for a lattice point off
     the scan, too many holes or mirrored points, or no surface; LatticeError for landmarks that
     give no valid lattice.
@@ -409,27 +413,33 @@ def resample_scan(scan: ScanData, landmarks: dict[str, np.ndarray], layout: Grid
     if not np.all(np.isfinite(points)):
         raise ResampleError(f"{who}the scan has {int((~np.isfinite(points)).any(axis=1).sum())} non-finite points")
     colors = np.asarray(scan.colors, np.float64)
-    try:
-        if reference is None:
-            lattice = patch_lattice(landmarks, rules)
-            xy = sample_positions(lattice.xy, layout)
-        else:
-            xy, lattice = _warped(landmarks, reference, layout, rules, warp)
-    except InputError as exc:
-        raise type(exc)(who + exc.problem) from None
-    # only the surface over the samples matters to vertical rays (and to the off-scan check)
-    inner = np.concatenate([xy, lattice.flat_xy])
-    region = (inner.min(axis=0) - CROP_MARGIN_MM, inner.max(axis=0) + CROP_MARGIN_MM)
-    triangles = scan_triangles(scan, points, region, subject_id)
-    if len(triangles) == 0:
-        raise ResampleError(f"{who}the scan has no surface to resample (no triangles)")
+    if start is not None:
+        if start.refined_share is not None or start.layout != layout:
+            raise ValueError("resample_scan: start must be an unrefined resampling in the same layout")
+        xy, lattice, triangles = start.points[:, :2].copy(), start.lattice, np.asarray(start.triangles, np.int64)
+    else:
+        try:
+            if reference is None:
+                lattice = patch_lattice(landmarks, rules)
+                xy = sample_positions(lattice.xy, layout)
+            else:
+                xy, lattice = _warped(landmarks, reference, layout, rules, warp)
+        except InputError as exc:
+            raise type(exc)(who + exc.problem) from None
+        # only the surface over the samples matters to vertical rays (and to the off-scan check)
+        inner = np.concatenate([xy, lattice.flat_xy])
+        region = (inner.min(axis=0) - CROP_MARGIN_MM, inner.max(axis=0) + CROP_MARGIN_MM)
+        triangles = scan_triangles(scan, points, region, subject_id)
+        if len(triangles) == 0:
+            raise ResampleError(f"{who}the scan has no surface to resample (no triangles)")
     caster = VerticalCaster(points, triangles)
     z0 = float(points[:, 2].max()) + RAY_START_MARGIN_MM
 
     def cast(q: np.ndarray):
         return caster.first_hits(q, z0)
 
-    lattice, xy = _keep_edges_on_scan(lattice, xy, layout, cast, z0)
+    if start is None:
+        lattice, xy = _keep_edges_on_scan(lattice, xy, layout, cast, z0)
     share = None  # the refinement moves the region kept on the scan (the crop margin covers its few mm)
     if displacement is not None:
         xy, lat_xy, share = displaced_positions(xy, lattice.xy, displacement, layout)

@@ -13,6 +13,7 @@ Errors are :class:`~pipeline.errors.InputError` (one line naming the layer and t
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import itertools
 import logging
 import multiprocessing
@@ -89,7 +90,7 @@ def compute(normalize_layer: Path, config: Config = Config(), reference: Referen
             displacement: GridDisplacement | None = None) -> ResampledFace:
     """Resample one subject's normalize.usda against ``reference`` (None: its own lattice),
     refined by ``displacement`` (None: not refined); nothing written."""
-    return _resample((_read(normalize_layer), normalize_layer, config, reference, displacement))
+    return _resample((_read(normalize_layer), normalize_layer, config, reference, displacement, None))
 
 
 def _read(normalize_layer: Path):
@@ -100,17 +101,20 @@ def _read(normalize_layer: Path):
     return record
 
 
-def _resample(task) -> ResampledFace:
-    """task : (scan record, its normalize.usda path, config, reference, displacement); numpy only,
-    so it may run in a worker process."""
+def _resample(task, keep_start: bool = False):
+    """task : (scan record, its normalize.usda path, config, reference, displacement, start: the
+    first pass's slim resampling or None); numpy only, so it may run in a worker process.
+    Returns the ResampledFace, and with ``keep_start`` also the slim resampling a second pass
+    starts from (:func:`pipeline.geometry.resample.resample_scan`'s ``start``: sample positions,
+    lattice and surface, ~2.6 MB a face)."""
     from pipeline.geometry.resample import resample_scan  # scipy: only when a face is resampled
 
-    record, normalize_layer, config, reference, displacement = task
+    record, normalize_layer, config, reference, displacement, start = task
     subject_id = record.subject_id or normalize_layer.parent.name
     try:
         res = resample_scan(record.scan, record.landmarks.points, config.layout, config.max_filled_fraction,
                             subject_id, config.lattice, reference, config.warp, config.max_mirrored_fraction,
-                            config.mirror, displacement=displacement)
+                            config.mirror, displacement=displacement, start=start)
     except InputError as exc:
         raise type(exc)(exc.problem, normalize_layer) from None
     if not (np.all(np.isfinite(res.points)) and np.all(np.isfinite(res.colors))
@@ -119,21 +123,28 @@ def _resample(task) -> ResampledFace:
     if res.filled.any():
         log.debug("%s: %.2f %% of points filled, %.2f %% mirrored", subject_id, 100 * res.filled_fraction,
                   100 * res.mirrored_fraction)
-    return ResampledFace(points=res.points, colors=res.colors, filled=res.filled, layout=config.layout,
+    face = ResampledFace(points=res.points, colors=res.colors, filled=res.filled, layout=config.layout,
                          subject_id=subject_id, lattice_names=list(res.lattice.names),
                          lattice_points=res.lattice_points, subject=record.subject, mirrored=res.mirrored)
+    if not keep_start:
+        return face
+    none = np.zeros(0)
+    return face, dataclasses.replace(res, points=res.points[:, :2].copy(), colors=none, filled=none, mirrored=none,
+                                     lattice_points=none, hit_triangle=none, hit_bary=none,
+                                     triangles=res.triangles.astype(np.int32))
 
 
-def _features(task) -> tuple[np.ndarray, np.ndarray, float]:
+def _features(task):
     """The first pass of one face for the refinement (task as :func:`_resample`'s): its feature
-    images and weights, and its median sample spacing (mm)."""
+    images and weights, its median sample spacing (mm) and the slim resampling the second pass
+    starts from."""
     from pipeline.geometry.refine import feature_images
 
     config = task[2]
-    face = _resample(task)
+    face, start = _resample(task, keep_start=True)
     f, w = feature_images(face.points, face.colors, face.filled, config.refine_rules, config.layout)
     grid = face.points[config.layout.global_to_index, :2]
-    return f, w, float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2)))
+    return f, w, float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2))), start
 
 
 def jobs(count: int) -> int:
@@ -228,7 +239,7 @@ def run(project: Project, config: Config = Config(), subjects=None, *, force: bo
             reference = group_reference(project, everyone, config.warp)
         fields = _refinement(project, config, everyone, reference) if stale and config.refine else {}
         tasks = ((_read(project.normalize_layer(s)), project.normalize_layer(s), config, reference,
-                  fields[s][0] if s in fields else None) for s in stale)
+                  *(fields[s][::2] if s in fields else (None, None))) for s in stale)
         faces = _in_order(_resample, tasks, jobs(len(stale)))
         with Staging() as batch, contextlib.closing(faces):
             for subject_id in ids:
@@ -248,13 +259,13 @@ def run(project: Project, config: Config = Config(), subjects=None, *, force: bo
     return report
 
 
-def _refinement(project: Project, config: Config, everyone, reference: ReferenceFace | None
-                ) -> dict[str, tuple[GridDisplacement, float]]:
-    """subject id -> (dense refinement field, its RMS size in mm) for the whole group."""
+def _refinement(project: Project, config: Config, everyone, reference: ReferenceFace | None) -> dict[str, tuple]:
+    """subject id -> (dense refinement field, its RMS size in mm, the face's first-pass slim
+    resampling) for the whole group."""
     from pipeline.geometry.refine import register_group
 
-    tasks = ((_read(project.normalize_layer(s)), project.normalize_layer(s), config, reference, None)
+    tasks = ((_read(project.normalize_layer(s)), project.normalize_layer(s), config, reference, None, None)
              for s in everyone)
-    feats, weights, spacing = zip(*_in_order(_features, tasks, jobs(len(everyone))))
+    feats, weights, spacing, starts = zip(*_in_order(_features, tasks, jobs(len(everyone))))
     fields = register_group(list(feats), list(weights), config.refine_rules)
-    return {s: (d, d.rms_cells * h) for s, d, h in zip(everyone, fields, spacing)}
+    return {s: (d, d.rms_cells * h, start) for s, d, h, start in zip(everyone, fields, spacing, starts)}

@@ -324,6 +324,34 @@ def test_stage_worker_processes_write_the_same_bytes_and_errors(cohort_project, 
     assert resample.jobs(1) == 1 and 1 <= resample.jobs(100) <= 8
 
 
+def test_second_pass_from_the_first_gives_the_same_resampling(cohort_project):
+    import dataclasses
+
+    from pipeline.geometry.refine import GridDisplacement
+    from pipeline.stages.resample import group_reference
+    from pipeline.usd.normalize_layer import read_normalized_scan
+
+    _, project = cohort_project
+    reference = group_reference(project, project.subject_ids("normalize.usda"))
+    record, _ = read_normalized_scan(project.normalize_layer("s002"))
+    scan, landmarks = record.scan, record.landmarks.points
+    first = resample_scan(scan, landmarks, reference=reference)
+    shape = DEFAULT_LAYOUT.global_shape
+    field = GridDisplacement(np.full(shape, 0.7), np.linspace(-1.0, 1.0, shape[1])[None, :].repeat(shape[0], 0))
+    slim = dataclasses.replace(first, points=first.points[:, :2].copy(), triangles=first.triangles.astype(np.int32),
+                               colors=np.zeros(0), hit_bary=np.zeros(0))
+    again = resample_scan(scan, landmarks, reference=reference, displacement=field)
+    started = resample_scan(scan, landmarks, reference=reference, displacement=field, start=slim)
+    assert again.refined_share == started.refined_share == 1.0
+    for name in ("points", "colors", "filled", "mirrored", "lattice_points", "hit_triangle", "triangles"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(started, name), err_msg=name)
+    np.testing.assert_array_equal(again.hit_bary, started.hit_bary)
+    assert again.lattice.derivation == started.lattice.derivation
+    assert np.abs(again.points[:, :2] - first.points[:, :2]).max() > 0.3  # the field moved the samples
+    with pytest.raises(ValueError, match="start must be an unrefined resampling"):
+        resample_scan(scan, landmarks, reference=reference, start=again)
+
+
 def test_lattice_figure(cohort_project, tmp_path):
     from PIL import Image
 
