@@ -7,6 +7,11 @@ which gives better correspondence across faces than each face's own lattice (the
 ``group_warp=False``). The reference is part of each layer's provenance, so a changed scan whose
 landmarks moved reruns the whole group, while one whose landmarks stayed reruns only itself.
 
+Each face's resampling (both passes with the dense refinement) is numpy work that runs in forked
+worker processes, ``FACESTIM_JOBS`` of them (default: the CPUs this process may use, at most 8; 1:
+in this process); the USD layers are read and written here, in subject order, so the bytes do not
+depend on the number of workers.
+
 Errors are :class:`~pipeline.errors.InputError` (one line naming the layer and the problem).
 """
 
