@@ -7,10 +7,10 @@ which gives better correspondence across faces than each face's own lattice (the
 ``group_warp=False``). The reference is part of each layer's provenance, so a changed scan whose
 landmarks moved reruns the whole group, while one whose landmarks stayed reruns only itself.
 
-Each face's resampling (both passes with the dense refinement) is numpy work that runs in forked
-worker processes, ``FACESTIM_JOBS`` of them (default: the CPUs this process may use, at most 8; 1:
-in this process); the USD layers are read and written here, in subject order, so the bytes do not
-depend on the number of workers.
+Each face's resampling (both passes with the dense refinement) is numpy work that may run in
+forked worker processes, ``FACESTIM_JOBS`` of them (default 1: in this process; see :func:`jobs`);
+the USD layers are read and written here, in subject order, so the bytes do not depend on the
+number of workers.
 
 Errors are :class:`~pipeline.errors.InputError` (one line naming the layer and the problem).
 """
@@ -115,9 +115,10 @@ def _resample(task, keep_start: bool = False):
     from pipeline.geometry.resample import resample_scan  # scipy: only when a face is resampled
 
     record, normalize_layer, config, reference, displacement, start = task
+    layout = _canonical(config.layout)
     subject_id = record.subject_id or normalize_layer.parent.name
     try:
-        res = resample_scan(record.scan, record.landmarks.points, config.layout, config.max_filled_fraction,
+        res = resample_scan(record.scan, record.landmarks.points, layout, config.max_filled_fraction,
                             subject_id, config.lattice, reference, config.warp, config.max_mirrored_fraction,
                             config.mirror, displacement=displacement, start=start)
     except InputError as exc:
@@ -128,7 +129,7 @@ def _resample(task, keep_start: bool = False):
     if res.filled.any():
         log.debug("%s: %.2f %% of points filled, %.2f %% mirrored", subject_id, 100 * res.filled_fraction,
                   100 * res.mirrored_fraction)
-    face = ResampledFace(points=res.points, colors=res.colors, filled=res.filled, layout=config.layout,
+    face = ResampledFace(points=res.points, colors=res.colors, filled=res.filled, layout=layout,
                          subject_id=subject_id, lattice_names=list(res.lattice.names),
                          lattice_points=res.lattice_points, subject=record.subject, mirrored=res.mirrored)
     if not keep_start:
@@ -147,22 +148,29 @@ def _features(task):
 
     config = task[2]
     face, start = _resample(task, keep_start=True)
-    f, w = feature_images(face.points, face.colors, face.filled, config.refine_rules, config.layout)
-    grid = face.points[config.layout.global_to_index, :2]
+    f, w = feature_images(face.points, face.colors, face.filled, config.refine_rules, face.layout)
+    grid = face.points[face.layout.global_to_index, :2]
     return f, w, float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2))), start
 
 
+#: One GridLayout instance per equal layout in this process, so that a layout that came pickled
+#: with a task (or a worker's result) shares the cached index arrays of the first one.
+_LAYOUTS = {DEFAULT_LAYOUT: DEFAULT_LAYOUT}
+
+
+def _canonical(layout: GridLayout) -> GridLayout:
+    return _LAYOUTS.setdefault(layout, layout)
+
+
 def jobs(count: int) -> int:
-    """Worker processes for ``count`` faces: ``FACESTIM_JOBS`` if set, else the CPUs this process
-    may run on (at most 8), never more than ``count``; 1 resamples in this process."""
-    wanted = os.environ.get("FACESTIM_JOBS", "").strip()
-    if wanted:
-        if not wanted.isdigit() or int(wanted) < 1:
-            raise InputError(f"FACESTIM_JOBS is {wanted!r}; it must be a whole number >= 1")
-        n = int(wanted)
-    else:
-        n = min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1, 8)
-    return max(1, min(n, count))
+    """Worker processes for ``count`` faces: ``FACESTIM_JOBS`` (default 1: in this process), never
+    more than ``count``. Workers pay off only with idle cores: on the shared 2-core machine, busy
+    with other sessions, 2 workers made the stage slower (20 faces: 1.01-1.06 against 0.80-0.85 s
+    a face in one process), as the faces' data travel to and from them."""
+    wanted = os.environ.get("FACESTIM_JOBS", "").strip() or "1"
+    if not wanted.isdigit() or int(wanted) < 1:
+        raise InputError(f"FACESTIM_JOBS is {wanted!r}; it must be a whole number >= 1")
+    return max(1, min(int(wanted), count))
 
 
 def _guarded(fn, task):
@@ -252,6 +260,7 @@ def run(project: Project, config: Config = Config(), subjects=None, *, force: bo
                     report.up_to_date.append(subject_id)
                 else:
                     face = next(faces)
+                    face.layout = _canonical(face.layout)  # a worker's copy: share the cached arrays
                     write_face_layer(project.resample_layer(subject_id), face, provenance[subject_id], batch)
                     report.written.append(subject_id)
                     mirrored = face.mirrored_mask

@@ -321,7 +321,9 @@ def test_stage_worker_processes_write_the_same_bytes_and_errors(cohort_project, 
     with pytest.raises(InputError, match=r"^FACESTIM_JOBS is 'two'; it must be a whole number >= 1$"):
         resample.jobs(3)
     monkeypatch.delenv("FACESTIM_JOBS")
-    assert resample.jobs(1) == 1 and 1 <= resample.jobs(100) <= 8
+    assert resample.jobs(1) == 1 and resample.jobs(100) == 1  # one process unless asked
+    monkeypatch.setenv("FACESTIM_JOBS", "4")
+    assert resample.jobs(100) == 4 and resample.jobs(3) == 3
 
 
 def test_second_pass_from_the_first_gives_the_same_resampling(cohort_project):
