@@ -49,11 +49,11 @@ def _child_build(project: Path, scans: Path, *extra: str, code: Path | None = No
     from wait4, so earlier children of this process do not count); ``code``: run another checkout's
     ``pipeline`` (its root first on PYTHONPATH) instead of this one."""
     env = None
-    if code is not None:
+    if code is not None:  # `python -c` puts the working directory first on sys.path: run it there
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(code), os.environ.get("PYTHONPATH", "")])}
     start = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(project), str(scans), *extra], stdout=subprocess.PIPE,
-                            text=True, env=env)
+    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(project.resolve()), str(scans.resolve()), *extra],
+                            stdout=subprocess.PIPE, text=True, env=env, cwd=code)
     out = proc.stdout.read()
     proc.stdout.close()
     _, status, usage = os.wait4(proc.pid, 0)

@@ -217,7 +217,8 @@ class VerticalCaster:
         e1 = v[f[:, 1]] - p0
         e2 = v[f[:, 2]] - p0
         det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-        ok = np.abs(det) > _PARALLEL_EPS * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
+        # |det| > eps |e1| |e2|, squared (no square roots)
+        ok = det * det > _PARALLEL_EPS**2 * np.einsum("ij,ij->i", e1, e1) * np.einsum("ij,ij->i", e2, e2)
         self._ids = np.flatnonzero(ok)
         if len(self._ids) < len(f):
             p0, e1, e2, det = p0[ok], e1[ok], e2[ok], det[ok]

@@ -187,11 +187,12 @@ def _sample_images(images: list[np.ndarray], r: np.ndarray, c: np.ndarray) -> np
     i = np.minimum(rr.astype(np.int64), n0 - 2)
     j = np.minimum(cc.astype(np.int64), n1 - 2)
     fr, fc = rr - i, cc - j
+    w00, w01, w10, w11 = (1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc
     flat = i * n1 + j
     out = np.empty((len(images), len(r)))
     for k, image in enumerate(images):
         v = image.ravel()
-        out[k] = (1 - fr) * ((1 - fc) * v[flat] + fc * v[flat + 1]) + fr * ((1 - fc) * v[flat + n1] + fc * v[flat + n1 + 1])
+        out[k] = w00 * v[flat] + w01 * v[flat + 1] + w10 * v[flat + n1] + w11 * v[flat + n1 + 1]
     out[-1] = np.where((r >= 0) & (r <= n0 - 1) & (c >= 0) & (c <= n1 - 1), out[-1], 0.0)
     return out
 

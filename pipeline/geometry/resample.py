@@ -455,13 +455,13 @@ def resample_scan(scan: ScanData, landmarks: dict[str, np.ndarray], layout: Grid
         used = np.zeros(len(points), bool)
         used[triangles.ravel()] = True  # the points of the surface, in order (as np.unique gives them)
         near = points[used]
-        tree = cKDTree(near[:, :2])
+        tree = cKDTree(near[:, :2], balanced_tree=False, compact_nodes=False)  # exact; 2x faster to build
         step = max(1, len(near) // 4000)
         spacing = float(np.median(tree.query(near[::step, :2], k=2)[0][:, 1]))
         reach = max(OFF_SCAN_DISTANCE_MM, OFF_SCAN_SPACINGS * spacing)
         if reach >= CROP_MARGIN_MM:  # a very coarse scan: search all its points
             near = points
-            tree = cKDTree(near[:, :2])
+            tree = cKDTree(near[:, :2], balanced_tree=False, compact_nodes=False)
         dist, nearest = tree.query(lat_xy)
         off_scan = (lf < 0) & (dist > reach)
         mirror_k = _lattice_mirror(lattice.xy.shape)
