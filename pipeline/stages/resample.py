@@ -7,12 +7,24 @@ which gives better correspondence across faces than each face's own lattice (the
 ``group_warp=False``). The reference is part of each layer's provenance, so a changed scan whose
 landmarks moved reruns the whole group, while one whose landmarks stayed reruns only itself.
 
+Each face's resampling (both passes with the dense refinement) is numpy work that may run in
+forked worker processes, ``FACESTIM_JOBS`` of them (default 1: in this process; see :func:`jobs`);
+the USD layers are read and written here, in subject order, so the bytes do not depend on the
+number of workers.
+
 Errors are :class:`~pipeline.errors.InputError` (one line naming the layer and the problem).
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import itertools
 import logging
+import multiprocessing
+import os
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -83,16 +95,32 @@ def compute(normalize_layer: Path, config: Config = Config(), reference: Referen
             displacement: GridDisplacement | None = None) -> ResampledFace:
     """Resample one subject's normalize.usda against ``reference`` (None: its own lattice),
     refined by ``displacement`` (None: not refined); nothing written."""
-    from pipeline.geometry.resample import resample_scan  # scipy and Embree: only when a face is resampled
+    return _resample((_read(normalize_layer), normalize_layer, config, reference, displacement, None))
 
+
+def _read(normalize_layer: Path):
+    """The normalised scan record of a normalize.usda (USD: read in the stage's own process)."""
     if not normalize_layer.is_file():
         raise InputError("no normalisation layer (run `facestim normalize` first)", normalize_layer)
     record, _ = read_normalized_scan(normalize_layer)
+    return record
+
+
+def _resample(task, keep_start: bool = False):
+    """task : (scan record, its normalize.usda path, config, reference, displacement, start: the
+    first pass's slim resampling or None); numpy only, so it may run in a worker process.
+    Returns the ResampledFace, and with ``keep_start`` also the slim resampling a second pass
+    starts from (:func:`pipeline.geometry.resample.resample_scan`'s ``start``: sample positions,
+    lattice and surface, ~2.6 MB a face)."""
+    from pipeline.geometry.resample import resample_scan  # scipy: only when a face is resampled
+
+    record, normalize_layer, config, reference, displacement, start = task
+    layout = _canonical(config.layout)
     subject_id = record.subject_id or normalize_layer.parent.name
     try:
-        res = resample_scan(record.scan, record.landmarks.points, config.layout, config.max_filled_fraction,
+        res = resample_scan(record.scan, record.landmarks.points, layout, config.max_filled_fraction,
                             subject_id, config.lattice, reference, config.warp, config.max_mirrored_fraction,
-                            config.mirror, displacement=displacement)
+                            config.mirror, displacement=displacement, start=start)
     except InputError as exc:
         raise type(exc)(exc.problem, normalize_layer) from None
     if not (np.all(np.isfinite(res.points)) and np.all(np.isfinite(res.colors))
@@ -101,9 +129,82 @@ def compute(normalize_layer: Path, config: Config = Config(), reference: Referen
     if res.filled.any():
         log.debug("%s: %.2f %% of points filled, %.2f %% mirrored", subject_id, 100 * res.filled_fraction,
                   100 * res.mirrored_fraction)
-    return ResampledFace(points=res.points, colors=res.colors, filled=res.filled, layout=config.layout,
+    face = ResampledFace(points=res.points, colors=res.colors, filled=res.filled, layout=layout,
                          subject_id=subject_id, lattice_names=list(res.lattice.names),
                          lattice_points=res.lattice_points, subject=record.subject, mirrored=res.mirrored)
+    if not keep_start:
+        return face
+    none = np.zeros(0)
+    return face, dataclasses.replace(res, points=res.points[:, :2].copy(), colors=none, filled=none, mirrored=none,
+                                     lattice_points=none, hit_triangle=none, hit_bary=none,
+                                     triangles=res.triangles.astype(np.int32))
+
+
+def _features(task):
+    """The first pass of one face for the refinement (task as :func:`_resample`'s): its feature
+    images and weights, its median sample spacing (mm) and the slim resampling the second pass
+    starts from."""
+    from pipeline.geometry.refine import feature_images
+
+    config = task[2]
+    face, start = _resample(task, keep_start=True)
+    f, w = feature_images(face.points, face.colors, face.filled, config.refine_rules, face.layout)
+    grid = face.points[face.layout.global_to_index, :2]
+    return f, w, float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2))), start
+
+
+#: One GridLayout instance per equal layout in this process, so that a layout that came pickled
+#: with a task (or a worker's result) shares the cached index arrays of the first one.
+_LAYOUTS = {DEFAULT_LAYOUT: DEFAULT_LAYOUT}
+
+
+def _canonical(layout: GridLayout) -> GridLayout:
+    return _LAYOUTS.setdefault(layout, layout)
+
+
+def jobs(count: int) -> int:
+    """Worker processes for ``count`` faces: ``FACESTIM_JOBS`` (default 1: in this process), never
+    more than ``count``. Workers pay off only with idle cores: on the shared 2-core machine, busy
+    with other sessions, 2 workers made the stage slower (20 faces: 1.01-1.06 against 0.80-0.85 s
+    a face in one process), as the faces' data travel to and from them."""
+    wanted = os.environ.get("FACESTIM_JOBS", "").strip() or "1"
+    if not wanted.isdigit() or int(wanted) < 1:
+        raise InputError(f"FACESTIM_JOBS is {wanted!r}; it must be a whole number >= 1")
+    return max(1, min(int(wanted), count))
+
+
+def _guarded(fn, task):
+    """fn(task) in a worker: ("ok", value), or ("error", type, problem, path) for an InputError (so
+    the stage raises the same one-line error as in one process)."""
+    try:
+        return ("ok", fn(task))
+    except InputError as exc:
+        return ("error", type(exc), exc.problem, exc.path)
+
+
+def _in_order(fn, tasks, workers: int):
+    """fn over ``tasks`` (an iterable, read lazily), the results in order. workers > 1: forked
+    worker processes (the tasks are numpy work only; the USD reading stays here), at most
+    2 x workers tasks in flight. Each face is resampled alone, so the results and the written
+    bytes do not depend on ``workers``."""
+    if workers <= 1:
+        yield from map(fn, tasks)
+        return
+    import pipeline.geometry.resample  # noqa: F401  (imported once here, not again in each worker)
+
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
+    try:
+        tasks = iter(tasks)
+        pending = deque(pool.submit(_guarded, fn, t) for t in itertools.islice(tasks, 2 * workers))
+        while pending:
+            out = pending.popleft().result()
+            for t in itertools.islice(tasks, 1):
+                pending.append(pool.submit(_guarded, fn, t))
+            if out[0] == "error":
+                raise out[1](out[2], out[3])
+            yield out[1]
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _recorded_reference(project: Project, subject_ids, reference_inputs: str) -> str | None:
@@ -150,13 +251,16 @@ def run(project: Project, config: Config = Config(), subjects=None, *, force: bo
         if stale and config.group_warp and reference is None:
             reference = group_reference(project, everyone, config.warp)
         fields = _refinement(project, config, everyone, reference) if stale and config.refine else {}
-        with Staging() as batch:
+        tasks = ((_read(project.normalize_layer(s)), project.normalize_layer(s), config, reference,
+                  *(fields[s][::2] if s in fields else (None, None))) for s in stale)
+        faces = _in_order(_resample, tasks, jobs(len(stale)))
+        with Staging() as batch, contextlib.closing(faces):
             for subject_id in ids:
                 if subject_id not in stale:
                     report.up_to_date.append(subject_id)
                 else:
-                    face = compute(project.normalize_layer(subject_id), config, reference,
-                                   fields[subject_id][0] if subject_id in fields else None)
+                    face = next(faces)
+                    face.layout = _canonical(face.layout)  # a worker's copy: share the cached arrays
                     write_face_layer(project.resample_layer(subject_id), face, provenance[subject_id], batch)
                     report.written.append(subject_id)
                     mirrored = face.mirrored_mask
@@ -169,18 +273,13 @@ def run(project: Project, config: Config = Config(), subjects=None, *, force: bo
     return report
 
 
-def _refinement(project: Project, config: Config, everyone, reference: ReferenceFace | None
-                ) -> dict[str, tuple[GridDisplacement, float]]:
-    """subject id -> (dense refinement field, its RMS size in mm) for the whole group."""
-    from pipeline.geometry.refine import feature_images, register_group
+def _refinement(project: Project, config: Config, everyone, reference: ReferenceFace | None) -> dict[str, tuple]:
+    """subject id -> (dense refinement field, its RMS size in mm, the face's first-pass slim
+    resampling) for the whole group."""
+    from pipeline.geometry.refine import register_group
 
-    feats, weights, spacing = [], [], []
-    for subject_id in everyone:
-        face = compute(project.normalize_layer(subject_id), config, reference)
-        f, w = feature_images(face.points, face.colors, face.filled, config.refine_rules, config.layout)
-        feats.append(f)
-        weights.append(w)
-        grid = face.points[config.layout.global_to_index, :2]
-        spacing.append(float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2))))
-    fields = register_group(feats, weights, config.refine_rules, config.layout.grid_cols)
-    return {s: (d, d.rms_cells * h) for s, d, h in zip(everyone, fields, spacing)}
+    tasks = ((_read(project.normalize_layer(s)), project.normalize_layer(s), config, reference, None, None)
+             for s in everyone)
+    feats, weights, spacing, starts = zip(*_in_order(_features, tasks, jobs(len(everyone))))
+    fields = register_group(list(feats), list(weights), config.refine_rules, config.layout.grid_cols)
+    return {s: (d, d.rms_cells * h, start) for s, d, h, start in zip(everyone, fields, spacing, starts)}

@@ -295,6 +295,65 @@ def test_stage_errors_name_the_layer(cohort_project, tmp_path):
         resample.Config(max_filled_fraction=2)
 
 
+def test_stage_worker_processes_write_the_same_bytes_and_errors(cohort_project, monkeypatch):
+    from pipeline.stages import resample
+
+    _, project = cohort_project
+    ids = project.subject_ids("normalize.usda")
+    layers = {}
+    for workers in ("1", "2"):
+        monkeypatch.setenv("FACESTIM_JOBS", workers)
+        assert resample.jobs(len(ids)) == int(workers)
+        report = resample.run(project, force=True)
+        assert report.written == ids and set(report.details) == set(ids)
+        layers[workers] = [project.resample_layer(s).read_bytes() for s in ids]
+    assert layers["1"] == layers["2"]  # refinement on: both passes ran in worker processes
+    messages = {}
+    for workers in ("1", "2"):
+        monkeypatch.setenv("FACESTIM_JOBS", workers)
+        with pytest.raises(InputError) as info:
+            resample.run(project, resample.Config(max_filled_fraction=0.0, refine=False), force=True)
+        messages[workers] = (type(info.value), str(info.value), info.value.problem, info.value.path)
+    assert messages["1"] == messages["2"] and messages["2"][3] == str(project.normalize_layer("s001"))
+    assert [project.resample_layer(s).read_bytes() for s in ids] == layers["1"]  # nothing written
+    assert not _temporary_files(project)
+    monkeypatch.setenv("FACESTIM_JOBS", "two")
+    with pytest.raises(InputError, match=r"^FACESTIM_JOBS is 'two'; it must be a whole number >= 1$"):
+        resample.jobs(3)
+    monkeypatch.delenv("FACESTIM_JOBS")
+    assert resample.jobs(1) == 1 and resample.jobs(100) == 1  # one process unless asked
+    monkeypatch.setenv("FACESTIM_JOBS", "4")
+    assert resample.jobs(100) == 4 and resample.jobs(3) == 3
+
+
+def test_second_pass_from_the_first_gives_the_same_resampling(cohort_project):
+    import dataclasses
+
+    from pipeline.geometry.refine import GridDisplacement
+    from pipeline.stages.resample import group_reference
+    from pipeline.usd.normalize_layer import read_normalized_scan
+
+    _, project = cohort_project
+    reference = group_reference(project, project.subject_ids("normalize.usda"))
+    record, _ = read_normalized_scan(project.normalize_layer("s002"))
+    scan, landmarks = record.scan, record.landmarks.points
+    first = resample_scan(scan, landmarks, reference=reference)
+    shape = DEFAULT_LAYOUT.global_shape
+    field = GridDisplacement(np.full(shape, 0.7), np.linspace(-1.0, 1.0, shape[1])[None, :].repeat(shape[0], 0))
+    slim = dataclasses.replace(first, points=first.points[:, :2].copy(), triangles=first.triangles.astype(np.int32),
+                               colors=np.zeros(0), hit_bary=np.zeros(0))
+    again = resample_scan(scan, landmarks, reference=reference, displacement=field)
+    started = resample_scan(scan, landmarks, reference=reference, displacement=field, start=slim)
+    assert again.refined_share == started.refined_share == 1.0
+    for name in ("points", "colors", "filled", "mirrored", "lattice_points", "hit_triangle", "triangles"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(started, name), err_msg=name)
+    np.testing.assert_array_equal(again.hit_bary, started.hit_bary)
+    assert again.lattice.derivation == started.lattice.derivation
+    assert np.abs(again.points[:, :2] - first.points[:, :2]).max() > 0.3  # the field moved the samples
+    with pytest.raises(ValueError, match="start must be an unrefined resampling"):
+        resample_scan(scan, landmarks, reference=reference, start=again)
+
+
 def test_lattice_figure(cohort_project, tmp_path):
     from PIL import Image
 
