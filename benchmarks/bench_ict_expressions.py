@@ -2,12 +2,17 @@
 the rig's AUs of an ICT identity against that identity's true ICT expressions; prints a table per AU.
 
     .venv/bin/python benchmarks/bench_ict_expressions.py [--n 8] [--rigs 3] [--keep DIR] [--threshold 0.5]
-        [--no-eyes] [--no-scan-conform]
+        [--no-eyes] [--no-scan-conform] [--scanner rangefinder|mesh]
 
 ``n`` ICT identities (``identity(kit, seed=k)``, weights ~ N(0, 1), k = 0 .. n-1, named ictNNN) are
 scanned by the virtual range finder (default RangeFinderConfig, scan seed 7000 + k, the 68 iBUG
 landmarks as annotated, jittered) and written as scan files (PLY + landmarks JSON + truth) into a
-scans folder; the project is built through resample (mm, metric; the pca stage is not needed), the
+scans folder; ``--scanner mesh`` scans them instead all round their front half as a photogrammetry or
+multi-view rig would (:func:`pipeline.cohort.multiview.scan_all_round`, seed 7000 + k: the ICT skin,
+face + head_and_neck parts, remeshed to edges <= 1.5 mm, the vertices seen from a ring of views, yaw
+-90..90 deg x pitch -30, 0, 30 deg, 0.25 mm normal noise, a random pose within +-20 deg, the same
+landmarks and 0.5 mm jitter) and written as coloured triangle-mesh PLYs (no eyeballs, no mouth
+interior); the project is built through resample (mm, metric; the pca stage is not needed), the
 fit stage fits the ICT expression model (``fit.Config(model=<ICT dir>)``, default sample: the face
 closest to the mean), and the rig stage rigs ``rigs`` subjects: the fit's sample first, then the
 first other subjects, as a user's ``facestim rig`` would: with anatomical eyes (the eyeball helpers,
@@ -65,7 +70,8 @@ from pipeline.assets.ict import CM_TO_MM, KIT_FILE, identity, load_face_kit
 from pipeline.build import build
 from pipeline.cohort.config import RangeFinderConfig
 from pipeline.cohort.rangefinder import scan_mesh
-from pipeline.cohort.writer import write_virtual_scan
+from pipeline.cohort.multiview import scan_all_round
+from pipeline.cohort.writer import write_mesh_scan, write_virtual_scan
 from pipeline.geometry.normalize import normalization
 from pipeline.geometry.resample import scan_triangles
 from pipeline.geometry.surface import distance_to_surface
@@ -108,6 +114,13 @@ def kit_truth(folder: Path):
     return ids, face[ids], skin[ids], {k: np.asarray(v, np.float64) for k, v in aus.items()}
 
 
+def kit_skin_ids(folder: Path) -> np.ndarray:
+    """Kit vertex ids of the ICT face and head_and_neck parts (the skin a scanner delivers)."""
+    with np.load(folder / KIT_FILE) as kit:
+        ranges = {str(p): (int(r[0]), int(r[1])) for p, r in zip(kit["part_names"], kit["part_vertex_ranges"])}
+    return np.concatenate([np.arange(ranges[p][0], ranges[p][1] + 1) for p in ("face", "head_and_neck")])
+
+
 def umeyama(source: np.ndarray, target: np.ndarray):
     """Least-squares similarity target ~ s R source + t: returns a function applying it."""
     ms, mt = source.mean(0), target.mean(0)
@@ -131,6 +144,9 @@ def rows(argv: list[str] | None = None) -> list[Row]:
                         help="rig without anatomical eyes (keeps the eyeball helpers; default: the rig stage's eyes)")
     parser.add_argument("--no-scan-conform", dest="scan_conform", action="store_false",
                         help="rig without conforming the head to the subject's scan beyond the resampled region")
+    parser.add_argument("--scanner", choices=("rangefinder", "mesh"), default="rangefinder",
+                        help="rangefinder: one frontal range image (default); mesh: a full-coverage mesh scan "
+                             "from a ring of views (photogrammetry-like)")
     args = parser.parse_args(argv)
     if not (ICT_DIR / KIT_FILE).is_file():
         return [Row("ict gt", "ICT-FaceKit Light", "skipped: ../shared/data/ict-facekit-light is absent")]
@@ -146,15 +162,22 @@ def rows(argv: list[str] | None = None) -> list[Row]:
     else:
         bare = slice(None)
     scans, truth = root / "scans", {}
+    scannable = np.zeros(len(kit.neutral), bool)   # the mesh scanner's skin: kit vertices of face + head_and_neck
+    scannable[kit_skin_ids(ICT_DIR)] = True
     start = time.perf_counter()
     for k in range(args.n):
         sid = f"ict{k:03d}"
         mesh, lm, _ = identity(kit, k, name=sid)
-        scan = scan_mesh(mesh, lm, RangeFinderConfig(), 7000 + k)
-        write_virtual_scan(scans, sid, scan, mesh)
+        if args.scanner == "mesh":
+            scan = scan_all_round(mesh, lm, 7000 + k, scannable[mesh.faces].all(axis=1))
+            write_mesh_scan(scans, sid, scan)
+        else:
+            scan = scan_mesh(mesh, lm, RangeFinderConfig(), 7000 + k)
+            write_virtual_scan(scans, sid, scan, mesh)
         n = normalization(scan.landmarks)
         truth[sid] = (np.asarray(mesh.vertices, np.float64)[keep], scan.pose, n)
-    out = [Row("ict gt", f"{args.n} ICT identities scanned (seeds 0..{args.n - 1})", f"{time.perf_counter() - start:.1f} s")]
+    out = [Row("ict gt", f"{args.n} ICT identities scanned (seeds 0..{args.n - 1}) by the {args.scanner} scanner",
+               f"{time.perf_counter() - start:.1f} s")]
     project = Project(root / "project", scans)
     start = time.perf_counter()
     build(project, until="resample")

@@ -31,6 +31,7 @@ from pipeline.assets.anny import ANNY_VERSION, default_data
 from pipeline.assets.makehuman import MakeHumanAssets
 from pipeline.atomic import atomic_write_bytes
 from pipeline.cohort.config import CohortConfig, RangeFinderConfig
+from pipeline.cohort.multiview import MeshScan
 from pipeline.cohort.rangefinder import RangeScan, save_truth, scan_mesh
 from pipeline.cohort.subjects import generate_subject
 from pipeline.geometry.mesh import TexturedMesh
@@ -65,6 +66,18 @@ def write_virtual_scan(out: Path, subject_id: str, scan: RangeScan, template: Te
                     grid_shape=scan.grid_shape, comments=comments)
     write_landmarks_json(stem.with_suffix(".json"), scan.landmarks, "virtual", units="mm")
     save_truth(Path(out) / f"{subject_id}.truth.npz", scan, template=template)
+    return ply
+
+
+def write_mesh_scan(out: Path, subject_id: str, scan: MeshScan, comments: tuple[str, ...] = ()) -> Path:
+    """Write one full-coverage scan (:func:`pipeline.cohort.multiview.scan_all_round`) as
+    ``<id>.ply`` (a coloured triangle mesh, mm) + ``<id>.json`` (landmarks, source "virtual") into
+    the scans folder ``out``; returns the PLY path. (No truth file: the scan's truth stays in ``scan``.)"""
+    Path(out).mkdir(parents=True, exist_ok=True)
+    stem = Path(out) / subject_id
+    comments = (f"device {scan.device}", f"subject {subject_id}", f"scan_seed {scan.seed}", *comments)
+    ply = write_ply(stem.with_suffix(".ply"), scan.points, scan.colors, faces=scan.faces, comments=comments)
+    write_landmarks_json(stem.with_suffix(".json"), scan.landmarks, "virtual", units="mm")
     return ply
 
 
