@@ -2,7 +2,7 @@
 the rig's AUs of an ICT identity against that identity's true ICT expressions; prints a table per AU.
 
     .venv/bin/python benchmarks/bench_ict_expressions.py [--n 8] [--rigs 3] [--keep DIR] [--threshold 0.5]
-        [--no-eyes] [--no-scan-conform] [--scanner rangefinder|mesh]
+        [--no-eyes] [--no-scan-conform] [--scanner rangefinder|mesh] [--scan-noise-mm 0.25]
 
 ``n`` ICT identities (``identity(kit, seed=k)``, weights ~ N(0, 1), k = 0 .. n-1, named ictNNN) are
 scanned by the virtual range finder (default RangeFinderConfig, scan seed 7000 + k, the 68 iBUG
@@ -10,7 +10,7 @@ landmarks as annotated, jittered) and written as scan files (PLY + landmarks JSO
 scans folder; ``--scanner mesh`` scans them instead all round their front half as a photogrammetry or
 multi-view rig would (:func:`pipeline.cohort.multiview.scan_all_round`, seed 7000 + k: the ICT skin,
 face + head_and_neck parts, remeshed to edges <= 1.5 mm, the vertices seen from a ring of views, yaw
--90..90 deg x pitch -30, 0, 30 deg, 0.25 mm normal noise, a random pose within +-20 deg, the same
+-90..90 deg x pitch -30, 0, 30 deg, 0.25 mm normal noise (``--scan-noise-mm``), a random pose within +-20 deg, the same
 landmarks and 0.5 mm jitter) and written as coloured triangle-mesh PLYs (no eyeballs, no mouth
 interior); the project is built through resample (mm, metric; the pca stage is not needed), the
 fit stage fits the ICT expression model (``fit.Config(model=<ICT dir>)``, default sample: the face
@@ -147,6 +147,8 @@ def rows(argv: list[str] | None = None) -> list[Row]:
     parser.add_argument("--scanner", choices=("rangefinder", "mesh"), default="rangefinder",
                         help="rangefinder: one frontal range image (default); mesh: a full-coverage mesh scan "
                              "from a ring of views (photogrammetry-like)")
+    parser.add_argument("--scan-noise-mm", type=float, default=0.25,
+                        help="the mesh scanner's noise along the normal (default 0.25 mm)")
     args = parser.parse_args(argv)
     if not (ICT_DIR / KIT_FILE).is_file():
         return [Row("ict gt", "ICT-FaceKit Light", "skipped: ../shared/data/ict-facekit-light is absent")]
@@ -169,7 +171,7 @@ def rows(argv: list[str] | None = None) -> list[Row]:
         sid = f"ict{k:03d}"
         mesh, lm, _ = identity(kit, k, name=sid)
         if args.scanner == "mesh":
-            scan = scan_all_round(mesh, lm, 7000 + k, scannable[mesh.faces].all(axis=1))
+            scan = scan_all_round(mesh, lm, 7000 + k, scannable[mesh.faces].all(axis=1), noise_mm=args.scan_noise_mm)
             write_mesh_scan(scans, sid, scan)
         else:
             scan = scan_mesh(mesh, lm, RangeFinderConfig(), 7000 + k)
