@@ -14,12 +14,13 @@ views see -- the kind of mesh a photogrammetry reconstruction exports -- in a ra
    ``grazing_deg`` of its normal and nothing of the whole mesh (eyeballs, lips, nose included)
    in the way; views at ``distance_mm`` from the head centre (bounding box of the skin), yaw in
    ``yaws_deg`` x pitch in ``pitches_deg`` (yaw 0, pitch 0: straight in front, +Z). Only the
-   triangles whose three corners are seen are kept;
+   triangles whose three corners are seen are kept (and not of zero area);
 3. Gaussian noise of ``noise_mm`` along each vertex normal (reconstruction noise);
 4. a rigid pose ``p = R (p_mesh - c)`` (R as :func:`pipeline.cohort.rangefinder.pose_matrix`,
    yaw, pitch, roll each uniform in +-``pose_deg``; c the skin's bounding-box centre);
 5. landmarks as an annotator clicks them: the true position, posed, jittered in the tangent plane
-   by ``landmark_jitter_mm`` per axis, then moved to the closest point of the delivered mesh.
+   by ``landmark_jitter_mm`` per axis, then moved to the closest point of the delivered mesh
+   (exact: :meth:`pipeline.geometry.raycast.RayCaster.closest_points`).
 
 Randomness: ``np.random.default_rng(seed)``, drawn in this fixed order: 3 pose angles, 3
 standard normals per landmark (sorted names) for the jitter, 3 per remeshed vertex for the
@@ -35,6 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from pipeline.cohort.rangefinder import pose_matrix
 from pipeline.errors import InputError, LandmarkError
@@ -158,6 +160,8 @@ def scan_all_round(mesh: TexturedMesh, landmarks: dict[str, np.ndarray], seed: i
         raise InputError(f"multi-view scan of {mesh.name or 'mesh'}: no triangle is seen by any view")
     # 3. reconstruction noise along the normal (drawn for every remeshed vertex: fixed order)
     noisy = p + rng.standard_normal(len(p))[:, None] * noise_mm * normals
+    corner = p[f]   # slid points can meet on a crease of the true surface: no zero-area triangles
+    keep_face &= np.linalg.norm(np.cross(corner[:, 1] - corner[:, 0], corner[:, 2] - corner[:, 0]), axis=1) > 1e-6
     f = f[keep_face]
     kept = np.unique(f)
     f = np.searchsorted(kept, f)
@@ -177,7 +181,14 @@ def scan_all_round(mesh: TexturedMesh, landmarks: dict[str, np.ndarray], seed: i
         nrm = at.normal @ rot.T
         offset = jitter - np.einsum("ij,ij->i", jitter, nrm)[:, None] * nrm
         true_s = true @ rot.T + trans
-        clicked = Surface(points, f).closest(true_s + landmark_jitter_mm * offset).point
+        wanted = true_s + landmark_jitter_mm * offset
+        # the exact closest point of the delivered mesh, among the triangles near the wanted points
+        tree = cKDTree(points)
+        nearest, _ = tree.query(wanted)
+        near = np.zeros(len(points), bool)
+        for hits in tree.query_ball_point(wanted, nearest + 3.0):
+            near[hits] = True
+        clicked, _, _ = RayCaster(points, f[near[f].any(axis=1)]).closest_points(wanted)
         for i, name in enumerate(names):
             landmarks_true[name] = true_s[i].copy()
             landmarks_out[name] = clicked[i].copy()

@@ -55,6 +55,8 @@ def test_the_front_half_is_remeshed_on_the_true_surface_and_the_back_is_not_seen
     q = scan.points[scan.faces]
     normal = np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0])
     assert (np.einsum("ij,ij->i", normal, q.mean(axis=1)) > 0).all()    # no triangle folded over by the slide
+    assert np.linalg.norm(normal, axis=1).min() > 1e-6                 # no zero-area triangle
+    assert all(np.isfinite(p).all() for p in scan.landmarks.values())
     # colour sampled from the template where each vertex lies
     np.testing.assert_allclose(scan.colors, (direction + 1) / 2, atol=0.03)
 
