@@ -139,6 +139,8 @@ def closest_on_triangles(a: np.ndarray, b: np.ndarray, c: np.ndarray, p: np.ndar
     def take(mask, values):
         nonlocal todo
         m = mask & todo
+        if np.ndim(values) == 2:  # 0/0 on a degenerate edge (two corners coincide): a later case answers
+            m &= np.isfinite(values).all(axis=1)
         bary[m] = values[m] if np.ndim(values) == 2 else values
         todo &= ~m
 

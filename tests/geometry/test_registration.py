@@ -73,6 +73,20 @@ def test_closest_on_triangles_covers_every_region():
     np.testing.assert_allclose(got, expected, atol=1e-12)
 
 
+def test_closest_on_triangles_of_zero_area_gives_the_closest_edge_point():
+    """Two corners in one place (scans have such triangles): the closest point of the remaining
+    edge, never NaN (0/0 in the edge case of the coincident corners)."""
+    p0, p1, q = np.zeros(3), np.array([10.0, 0, 0]), np.array([4.0, 3, 0])
+    for a, b, c in ((p0, p0, p1), (p0, p1, p0), (p1, p0, p0)):
+        got = closest_on_triangles(a[None], b[None], c[None], q[None])
+        np.testing.assert_allclose(got @ np.array([a, b, c]), [[4.0, 0, 0]], atol=1e-12)
+    layout = GridLayout(1, 1, 6, 6)
+    points = bumpy_grid(layout)
+    faces = np.vstack([layout.faces, [[0, 0, 7]]])   # a zero-area sliver where queries land
+    foot = Surface(points, faces).closest(points[[0, 7]] + [0.1, 0.1, 0.5])
+    assert np.isfinite(foot.point).all() and np.isfinite(foot.distance).all()   # NaN before the fix
+
+
 def test_surface_closest_points_match_the_exact_ones():
     layout = GridLayout(2, 2, 30, 30)
     points = bumpy_grid(layout)
