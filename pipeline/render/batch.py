@@ -237,7 +237,7 @@ def plan(design: Design, project: Project | str | os.PathLike, force: bool = Fal
         camera = sl.camera_matrix(design, view, rigs)
         inside = sphere_lights_around(lighting.lights, camera[3, :3])
         if inside:
-            light = next(x for x in lighting.lights if x.name == inside[0])
+            light = inside[0]
             raise DesignError(f"views.{row.view} with lighting.{row.lighting}: the camera at "
                               f"({', '.join(f'{v:.0f}' for v in camera[3, :3])}) mm is inside the sphere light "
                               f"{light.name!r} (radius {light.radius:g} mm), which renders black; change the "

@@ -186,11 +186,11 @@ class Lighting:
     lights: tuple[Light, ...]
 
 
-def sphere_lights_around(lights, position) -> list[str]:
-    """Names of the SphereLights among ``lights`` (Light objects, stage space, mm) whose sphere holds
-    ``position`` (3,) mm: a camera there sees only the light's back-facing inside and renders black."""
+def sphere_lights_around(lights, position) -> list[Light]:
+    """The SphereLights among ``lights`` (stage space, mm) whose sphere holds ``position`` (3,) mm:
+    a camera there sees only the light's back-facing inside and renders black."""
     p = [float(v) for v in position]
-    return [light.name for light in lights if light.type == "SphereLight" and light.position is not None
+    return [light for light in lights if light.type == "SphereLight" and light.position is not None
             and math.dist(p, light.position) <= light.radius]
 
 

@@ -632,7 +632,7 @@ def render_frames(spec: MorphSpec, project, on_frame=None,
     for r in frame_recipes:
         inside = sphere_lights_around(lights, orbit_position(centre, *r.view))
         if inside:
-            raise MorphSpecError(f"view at frame {r.frame}: the camera is inside the sphere light {inside[0]!r}, "
+            raise MorphSpecError(f"view at frame {r.frame}: the camera is inside the sphere light {inside[0].name!r}, "
                                  "which renders black; change the view's azimuth or distance", spec.path)
     stimulus_path = project.renders_dir / spec.folder / "stimulus.usda"
     stage = sl.build_stimulus_stage(spec.design, rigs, stimulus_path)

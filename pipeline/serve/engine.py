@@ -522,7 +522,7 @@ class Engine:
         inside = sphere_lights_around([light for level in design.lighting.values() for light in level.lights],
                                       camera[3, :3])
         if inside:  # the default studio fill sits on the 700 mm orbit near azimuth 35-40 degrees
-            info["warning"] = (f"the camera is inside the {inside[0]!r} sphere light: the image is black; "
+            info["warning"] = (f"the camera is inside the {inside[0].name!r} sphere light: the image is black; "
                                "change the view azimuth or distance")
         eyes = {}
         if request.gaze is not None:

@@ -129,7 +129,10 @@ def test_sphere_lights_around_names_the_spheres_holding_a_point():
     from pipeline.render.design import DEFAULT_LIGHTS, Light, sphere_lights_around
 
     lights = (*DEFAULT_LIGHTS, Light("bulb", "SphereLight", position=(0.0, 0.0, 700.0), radius=10.0))
-    assert sphere_lights_around(lights, (0.0, 0.0, 0.0)) == []
-    assert sphere_lights_around(lights, (0.0, 5.0, 708.0)) == ["bulb"]       # 9.4 mm from its centre
-    assert sphere_lights_around(lights, (0.0, 0.0, 710.5)) == []             # just outside
-    assert sphere_lights_around(lights, (590.0, 50.0, 660.0)) == ["fill"]    # the studio fill, 80 of 100 mm
+    def names(position):
+        return [light.name for light in sphere_lights_around(lights, position)]
+
+    assert names((0.0, 0.0, 0.0)) == []
+    assert names((0.0, 5.0, 708.0)) == ["bulb"]       # 9.4 mm from its centre
+    assert names((0.0, 0.0, 710.5)) == []             # just outside
+    assert names((590.0, 50.0, 660.0)) == ["fill"]    # the studio fill, 80 of 100 mm
