@@ -521,7 +521,7 @@ class Engine:
         camera = sl.camera_matrix(design, View("request", *request.view), rigs)
         inside = sphere_lights_around([light for level in design.lighting.values() for light in level.lights],
                                       camera[3, :3])
-        if inside:  # the default studio fill sits on the 700 mm orbit near azimuth 35-40 degrees
+        if inside:  # e.g. a view far out toward the studio fill (1 m from the head)
             info["warning"] = (f"the camera is inside the {inside[0].name!r} sphere light: the image is black; "
                                "change the view azimuth or distance")
         eyes = {}
