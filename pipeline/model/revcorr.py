@@ -145,8 +145,25 @@ def draw_noise(n_trials: int, k: int, sigma: float, seed: int) -> np.ndarray:
     return _check_positive(sigma, "sigma") * np.random.default_rng(seed).standard_normal((n_trials, k))
 
 
+class _Trials:
+    """What both kinds of study derive from ``noise`` (first axis: trials) and ``pairs``."""
+
+    @property
+    def n_trials(self) -> int:
+        return len(self.noise)
+
+    @property
+    def trials(self) -> np.ndarray:
+        """(n,) int64 trial numbers 1 ... n."""
+        return np.arange(1, self.n_trials + 1, dtype=np.int64)
+
+    @property
+    def sides(self) -> tuple[str, ...]:
+        return SIDES if self.pairs else (SINGLE,)
+
+
 @dataclass(frozen=True, eq=False)
-class StimulusSet:
+class StimulusSet(_Trials):
     """A static study.
 
     space : one of :data:`SPACES`; labels : (k,) str dimension names; base : (k,) float64 the base
@@ -167,19 +184,6 @@ class StimulusSet:
     images: np.ndarray
     bounds: tuple[float, float] = (-math.inf, math.inf)
     meta: dict = field(default_factory=dict)
-
-    @property
-    def n_trials(self) -> int:
-        return len(self.noise)
-
-    @property
-    def trials(self) -> np.ndarray:
-        """(n,) int64 trial numbers 1 ... n."""
-        return np.arange(1, self.n_trials + 1, dtype=np.int64)
-
-    @property
-    def sides(self) -> tuple[str, ...]:
-        return SIDES if self.pairs else (SINGLE,)
 
     def vectors(self, side: int = 0) -> np.ndarray:
         """(n, k) float64 the stimuli in the space: ``clip(base + noise)`` (side 0) or
@@ -241,7 +245,7 @@ PULSE_MIN_PEAK = 0.25
 
 
 @dataclass(frozen=True, eq=False)
-class DynamicStimulusSet:
+class DynamicStimulusSet(_Trials):
     """A study on AU time curves (module conventions, "Dynamic variant" and "Pulses").
 
     tokens : (m,) str AU tokens; base_curves : (f, m) float64 base weights per frame in [0, 1];
@@ -270,24 +274,12 @@ class DynamicStimulusSet:
         return "bins" if self.pulses is None else "pulses"
 
     @property
-    def n_trials(self) -> int:
-        return len(self.noise)
-
-    @property
     def n_frames(self) -> int:
         return len(self.base_curves)
 
     @property
     def n_bins(self) -> int:
         return int(self.bins[-1]) + 1
-
-    @property
-    def trials(self) -> np.ndarray:
-        return np.arange(1, self.n_trials + 1, dtype=np.int64)
-
-    @property
-    def sides(self) -> tuple[str, ...]:
-        return SIDES if self.pairs else (SINGLE,)
 
     @property
     def labels(self) -> np.ndarray:
