@@ -277,8 +277,8 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
         conform_details = {}
         if scanned is not None:
             head_fit, conform_details = conform_head(c, generic, head_fit, face.points * to_fit, scanned)
-            provenance = dataclasses.replace(provenance, notes={**provenance.notes,
-                                                                "scanConform": json.dumps(conform_details)})
+            recorded = {k: v for k, v in conform_details.items() if k != "seconds"}   # the layer's bytes: no timing
+            provenance = dataclasses.replace(provenance, notes={**provenance.notes, "scanConform": json.dumps(recorded)})
         generic_fit = (generic.vertices.astype(np.float64) @ c.generic_to_fit[:3, :3].T) + c.generic_to_fit[:3, 3]
         gradients = deformation_gradients(generic_fit, head_fit, generic.faces)
         aus = transfer_offsets(generic.aus, gradients, c.generic_to_fit[:3, :3])

@@ -146,6 +146,9 @@ def test_a_scanned_subjects_head_is_conformed_to_its_scan(project, tmp_path):
     assert d["residual_mean_mm"] <= 0.3 and d["residual_mean_mm"] < d["before_mean_mm"]
     assert after.mean() < before.mean()
     assert rig.run(project, c.sample, _config(eyes=False)).up_to_date == [str(path)]
+    first = path.read_bytes()
+    rig.run(project, c.sample, _config(eyes=False), force=True)
+    assert path.read_bytes() == first   # the same layer again: the notes hold no timing
     copy = Project(tmp_path / "p")
     shutil.copytree(project.root, copy.root, ignore=shutil.ignore_patterns("textures"))
     other = next(s for s in copy.subject_ids("resample.usdc") if s != c.sample)
