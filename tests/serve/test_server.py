@@ -255,3 +255,29 @@ def test_psychopy_example_compiles(tmp_path):
     source = REPO / "examples" / "psychopy_online.py"
     py_compile.compile(str(source), cfile=str(tmp_path / "example.pyc"), doraise=True)
     assert "FaceStimClient" in source.read_text()
+
+
+def test_a_view_inside_the_fill_light_answers_with_a_warning(server, project):
+    """A camera orbit that ends inside the studio's fill SphereLight renders black: the answer
+    still comes (the explorer lets a user drag there) but carries the one-line warning, in the
+    result's info and in the X-FaceStim-Warning header; the same direction 300 mm nearer carries none."""
+    from pipeline.geometry.viewpoint import direction
+    from pipeline.render.design import DEFAULT_LIGHTS
+
+    fill = next(light for light in DEFAULT_LIGHTS if light.name == "fill")
+    position = np.asarray(fill.position, np.float64)
+    distance = float(np.linalg.norm(position))
+    elevation = float(np.degrees(np.arcsin(position[1] / distance)))
+    azimuth = max((sign * float(np.degrees(np.arctan2(abs(position[0]), position[2]))) for sign in (1, -1)),
+                  key=lambda a: float(direction(a, elevation) @ position))   # the side the light is on
+    engine = Engine(project)
+    warnings = {}
+    for d in (distance, distance - 3 * fill.radius):
+        view = {"azimuth": azimuth, "elevation": elevation, "distance": d}
+        warnings[d] = engine.render({"face": "face_a", "view": view, **TINY}).info.get("warning")
+    assert warnings[distance] == ("the camera is inside the 'fill' sphere light: the image is black; "
+                                  "change the view azimuth or distance")
+    assert warnings[distance - 3 * fill.radius] is None
+    view = {"azimuth": azimuth, "elevation": elevation, "distance": distance}
+    status, headers, _ = _post(server.url + "/api/render", {"face": "face_a", "view": view, **TINY})
+    assert status == 200 and headers["X-FaceStim-Warning"] == warnings[distance]
