@@ -1,6 +1,8 @@
 """Fit stage: seconds and residual of the generic model fitted through sample faces; prints a table.
 
     .venv/bin/python benchmarks/bench_fit.py [--count 10] [--samples 3] [--keep DIR]
+    .venv/bin/python benchmarks/bench_fit.py --lips [--project DIR] [--models default PATH ...]
+        [--faces average_female average_male]
 
 A default-cohort project of ``count`` subjects (half women, half men, cohort seed 0) is built
 (scan -> pca, not timed), then the fit stage is run (forced) through the default sample (the
@@ -12,6 +14,16 @@ to the fitted head mesh: the generic mesh's chord error included), the coverage,
 other face of the project, how long :func:`pipeline.model.fit.fitted_head` takes and how far
 its inside vertices lie from that face (both rules). A known answer first: the generic model
 fitted through its own resampled head moved by a similarity (residual, transform error).
+
+``--lips`` (issue 8's lip check, instead of the above): for each generic model (``default``: the
+CC0 one; else a FACSHuman targets or ICT-FaceKit Light folder), the fit stage (forced) through the
+project's default sample -- its seconds and face-region residual -- then the rig stage (forced, no
+eyes, 64^2 texture) of each named face (``facestim face`` faces of ``--project``, a built project,
+or ``average_female`` / ``average_male`` made in the cohort built as above): its seconds and, per
+pose (neutral and each of AU25, AU26, AU27, AU25+AU26 and each with AU12, those the model has, at
+weight 1), the triangle pairs of the mouth region that pierce each other
+(:func:`pipeline.geometry.mesh.self_intersections` over the triangles within 0.8 mouth widths of
+the mouth corners' midpoint, as tests/stages/test_rig.py checks).
 
 Target (issue 8 item 2): the sample's fitted head matches its resampled surface, mean distance
 <= 0.5 mm over the face region. ``rows(argv)`` returns the figures (benchmarks/_table.py).
@@ -91,19 +103,71 @@ def reverse_distance(c, points) -> float:
     return float(foot.distance[over].mean())
 
 
+LIP_POSES = (("AU25",), ("AU26",), ("AU27",), ("AU25", "AU26"), ("AU25", "AU12"), ("AU26", "AU12"),
+             ("AU27", "AU12"))
+
+
+def lip_rows(project: Project, models: list[str], faces: list[str]) -> list[Row]:
+    """Fit residual, rig seconds and piercing mouth triangle pairs per pose (module docstring, --lips)."""
+    from pipeline.assets.expression import load_expression_model
+    from pipeline.geometry.mesh import self_intersections
+    from pipeline.model.rig import evaluate_rig
+    from pipeline.stages import rig
+    from pipeline.usd.rig_layer import read_rig_layer
+
+    out = []
+    for spec in models:
+        path = None if spec == "default" else spec
+        label = "CC0" if path is None else Path(path).name
+        report = fit.run(project, fit.Config(model=path), force=True)
+        c = read_fit_layer(project.fit_layer)
+        out.append(Row(f"lips {label}", f"fit through {c.sample}: seconds / residual mean / p95 (face region)",
+                       f"{report.seconds:.1f} s / {c.residual.mean_mm:.3f} / {c.residual.p95_mm:.3f} mm", TARGET))
+        ids = load_expression_model(path).landmark_ids
+        for name in faces:
+            done = rig.run(project, name, rig.Config(model=path, eyes=False, texture_size=64), force=True)
+            head = read_rig_layer(project.rig_layer(name)).head
+            corners = head.vertices[[ids["mouth_corner_r"], ids["mouth_corner_l"]]].astype(np.float64)
+            centre, width = corners.mean(axis=0), float(np.linalg.norm(corners[1] - corners[0]))
+            near = np.linalg.norm(head.vertices - centre, axis=1) < 0.8 * width
+            mouth = np.flatnonzero(near[head.faces].all(axis=1))
+            counts = []
+            for pose in [()] + [p for p in LIP_POSES if all(t in head.tokens for t in p)]:
+                posed = evaluate_rig(head, {t: 1.0 for t in pose})
+                counts.append(f"{'+'.join(pose) or 'neutral'} {len(self_intersections(posed, head.faces, mouth))}")
+            out += [Row(f"lips {label}", f"{name}: rig seconds (no eyes, 64^2 texture)", f"{done.seconds:.1f} s"),
+                    Row(f"lips {label}", f"{name}: piercing mouth triangle pairs ({len(mouth)} triangles)",
+                        ", ".join(counts), "0 at AU25/26/27")]
+    return out
+
+
 def rows(argv: list[str] | None = None) -> list[Row]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--count", type=int, default=10, help="cohort size (default 10)")
     parser.add_argument("--samples", type=int, default=3, help="sample faces to fit through (default 3)")
     parser.add_argument("--keep", help="folder to keep the scans and project in (default: temporary)")
     parser.add_argument("--no-known", action="store_true", help="skip the known-answer fit")
+    parser.add_argument("--lips", action="store_true", help="the lip check instead (module docstring)")
+    parser.add_argument("--project", help="--lips: a built project to use instead of a new cohort")
+    parser.add_argument("--models", nargs="+", default=["default"],
+                        help="--lips: generic models (default: the CC0 one; or model folders)")
+    parser.add_argument("--faces", nargs="+", default=["average_female", "average_male"],
+                        help="--lips: faces to rig (default: the averages)")
     args = parser.parse_args(argv)
-    out = [] if args.no_known else known_answer()
+    if args.lips and args.project:
+        return lip_rows(Project(args.project), args.models, args.faces)
+    out = [] if args.no_known or args.lips else known_answer()
     root = Path(args.keep or tempfile.mkdtemp(prefix="bench-fit-"))
     half = args.count // 2
     write_cohort(root / "scans", CohortConfig(groups=(("female", args.count - half), ("male", half)), texture_size=256))
     project = Project(root / "project", root / "scans")
     build(project)
+    if args.lips:
+        from pipeline.stages import face
+
+        for name in args.faces:
+            face.average(project, name, sex=name.removeprefix("average_"))
+        return lip_rows(project, args.models, args.faces)
     ids = project.subject_ids("resample.usdc")
     faces = {s: read_face_layer(project.resample_layer(s)).points for s in ids}
     samples: list[str | None] = [None]

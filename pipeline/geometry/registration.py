@@ -197,11 +197,15 @@ class Surface:
         self.triangles = np.asarray(triangles, np.int64)
         n = len(self.points)
         self.neighbours = int(neighbours)
-        self.tree = cKDTree(self.points)
         self.normals = vertex_normals(self.points, self.triangles)
         flat = self.triangles.ravel()
         order = np.argsort(flat, kind="stable")
         counts = np.bincount(flat, minlength=n)
+        # only corners of some triangle can lead to a closest point: a vertex no triangle uses
+        # (the rest of a head when the surface is one part of its mesh) has no candidates, and
+        # a query whose nearest vertices are all such would find no foot at all
+        self._tree_vertices = np.flatnonzero(counts)
+        self.tree = cKDTree(self.points[self._tree_vertices])
         start = np.concatenate([[0], np.cumsum(counts)[:-1]])
         width = max(int(counts.max()), 1)
         incident = np.full((n, width), -1, np.int64)
@@ -233,7 +237,8 @@ class Surface:
         twice the 99th percentile edge are misses: triangle -1, distance inf, point, bary and
         normal NaN, border True (bounding the search makes far queries cheap)."""
         q = np.asarray(queries, np.float64).reshape(-1, 3)
-        k = min(self.neighbours, len(self.points))
+        used = self._tree_vertices
+        k = max(min(self.neighbours, len(used)), 1)
         bound = max_distance + 2.0 * self.typical_edge if np.isfinite(max_distance) else np.inf
         dist, near = self.tree.query(q, k, distance_upper_bound=bound)
         dist, near = dist.reshape(len(q), -1), near.reshape(len(q), -1)
@@ -243,7 +248,7 @@ class Surface:
             return Foot(nan, np.full(len(q), -1, np.int64), nan.copy(), np.full(len(q), np.inf), nan.copy(),
                         np.ones(len(q), bool))
         near = near[rows]
-        near = np.where(near < len(self.points), near, near[:, :1])
+        near = used[np.where(near < len(used), near, near[:, :1])]
         ring = np.sort(self.incident[near].reshape(len(rows), -1), axis=1)
         ring[:, 1:][ring[:, 1:] == ring[:, :-1]] = -1     # neighbouring vertices share triangles
         qr, p = q[rows], self.points

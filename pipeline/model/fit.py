@@ -105,7 +105,11 @@ class FitRules:
         shell_mm, shell_full_mm, shell_weight : a vertex under the skin (module docstring, step 4)
         within ``shell_full_mm`` of it follows the skin point in front of it with weight
         ``shell_weight`` (mm^-4, against the thin-plate energy: 1 ties it to within ~1 %), the
-        weight falling linearly to 0 at ``shell_mm``.
+        weight falling linearly to 0 at ``shell_mm``. 14 / 6 mm: the whole mouth socket behind the
+        lips and the nasal cavity are tied; with 20 / 8 mm the deeper interior (teeth, tongue
+        side) also followed the skin and changed the transferred AU26 near the mouth corners
+        (a 4-subject cohort's average face: 3 piercing pairs at AU26, 0 with 14 / 6); on 10-subject
+        cohorts of seeds 0-2 the two gave the same counts within a few pairs.
         poke_mm, poke_depth_mm, poke_iterations : an outside vertex of the sample's head that a
         frontal view sees (:func:`frontal`) more than ``poke_mm`` in front of the resampled
         surface (over its interior) becomes an inside vertex ``poke_depth_mm`` behind it (its
@@ -125,8 +129,8 @@ class FitRules:
     anchor_gap_mm: float = 4.0
     min_anchors: int = 12
     max_stretch: float = 3.0
-    shell_mm: float = 20.0
-    shell_full_mm: float = 8.0
+    shell_mm: float = 14.0
+    shell_full_mm: float = 6.0
     shell_weight: float = 1.0
     poke_mm: float = 1.0
     poke_depth_mm: float = 0.5

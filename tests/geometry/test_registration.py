@@ -102,6 +102,24 @@ def test_surface_closest_points_match_the_exact_ones():
     assert (far.triangle == -1).all() and np.isinf(far.distance).all() and far.border.all()
 
 
+
+
+def test_surface_over_part_of_a_mesh_ignores_the_vertices_no_triangle_uses():
+    """A surface made of some of a mesh's triangles (the fit's skin of a whole head) gives the
+    exact closest point of that part even for queries among the other vertices: the mouth
+    socket behind the lips found no foot, or another query's, when its nearest vertices were its
+    own and not the skin's."""
+    layout = GridLayout(2, 2, 30, 30)
+    points = bumpy_grid(layout)
+    rng = np.random.default_rng(5)
+    behind = points[rng.choice(len(points), 300)] + [0.0, 0.0, -6.0] + rng.normal(0, 0.3, (300, 3))
+    queries = behind[:40] + rng.normal(0, 0.1, (40, 3))       # in the middle of the unused vertices
+    whole = np.vstack([points, behind])
+    foot = Surface(whole, layout.faces).closest(queries, max_distance=20.0)
+    _, face, distance = RayCaster(points, layout.faces).closest_points(queries)
+    assert np.isfinite(foot.distance).all()                   # misses, or IndexError, before the fix
+    assert np.abs(foot.distance - distance).max() < 0.02
+    assert (foot.triangle == face).mean() > 0.95
 def test_thin_plate_operator_is_positive_definite_and_kills_constants_but_for_the_decay():
     layout = GridLayout(1, 1, 12, 12)
     points = bumpy_grid(layout)

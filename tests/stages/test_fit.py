@@ -190,3 +190,30 @@ def test_reading_a_missing_or_foreign_layer_gives_one_line(project, tmp_path):
         read_fit_layer(tmp_path / "fit.usdc")
     with pytest.raises(InputError, match=r"no /Fit/Head mesh with FaceStimFitAPI \(not a fit layer\)$"):
         read_fit_layer(project[0].model_layer)
+
+
+def test_the_mouth_socket_follows_lips_that_sit_back_on_the_sample(tmp_path):
+    """Default cohort seed 0, s010 (the sample a 10-subject demo picks): the registered generic
+    lips stay 2-4.5 mm in front of its resampled surface, so the fit moves them back onto it;
+    the mouth socket behind them must follow the lip skin back (the fit ties it to the skin in
+    front of it) -- it had moved 4-9 mm forward, through the lips (94 piercing triangle pairs in
+    the sample's head), because the skin surface's closest-point search started from the
+    socket's own vertices, which no skin triangle uses, and found no foot."""
+    from pipeline.assets.expression import load_expression_model
+    from pipeline.cohort.config import CohortConfig
+    from pipeline.cohort.writer import write_cohort
+    from pipeline.geometry.mesh import self_intersections
+    from pipeline.stages import normalize, resample, scan
+
+    write_cohort(tmp_path / "scans", CohortConfig(groups=(("female", 5), ("male", 5)), texture_size=64))
+    project = Project(tmp_path / "p", tmp_path / "scans")
+    for stage in (scan, normalize, resample):
+        stage.run(project, stage.Config(), ["s010"])
+    fit.run(project, fit.Config(), ["s010"])
+    c = read_fit_layer(project.fit_layer)
+    ids = load_expression_model(None).landmark_ids
+    corners = c.head[[ids["mouth_corner_r"], ids["mouth_corner_l"]]]
+    centre, width = corners.mean(axis=0), float(np.linalg.norm(corners[1] - corners[0]))
+    mouth = np.flatnonzero((np.linalg.norm(c.head - centre, axis=1) < 0.8 * width)[c.faces].all(axis=1))
+    assert c.sample == "s010" and len(mouth) > 200
+    assert len(self_intersections(c.head, c.faces, mouth)) == 0
