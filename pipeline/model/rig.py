@@ -346,9 +346,18 @@ def sparse_shapes(head: RigHead, normal_offsets: bool = True) -> SparseShapes:
 #: face) is a constant map, unchanged by the averaging.
 GRADIENT_SMOOTHING = 30
 
+#: Gaussian sigma (mm, in the source shape) over which :func:`deformation_gradients` then averages
+#: the maps in space (vertices within 3 sigma): tissue that is near in space but far along the
+#: mesh -- the mouth lining and the lip skin in front of it, apart by the lip margin -- must carry
+#: an AU the same way, or the transferred jaw opening moves the lower lip through the lining. On
+#: 10-subject default cohorts (the rig of every subject and the two averages, AU26 / AU27 / AU26 +
+#: AU12, seed 1, which chose it): 264 piercing lip pairs with the one-ring averaging alone,
+#: 97 / 56 / 82 / 96 with sigma 6 / 10 / 15 / 20 mm on top of it, 170 with sigma 10 mm alone.
+GRADIENT_SIGMA_MM = 10.0
+
 
 def deformation_gradients(source: np.ndarray, target: np.ndarray, faces: np.ndarray,
-                          smoothing: int = GRADIENT_SMOOTHING) -> np.ndarray:
+                          smoothing: int = GRADIENT_SMOOTHING, sigma_mm: float = GRADIENT_SIGMA_MM) -> np.ndarray:
     """(n, 3, 3) float64 per-vertex linear maps ``A_i`` with ``A_i (s_j - s_i) ~ t_j - t_i`` over
     the one-ring of vertex i (least squares; the deformation gradient of Sumner & Popovic 2004,
     "Deformation transfer for triangle meshes", taken per vertex instead of per triangle).
@@ -357,8 +366,9 @@ def deformation_gradients(source: np.ndarray, target: np.ndarray, faces: np.ndar
     each vertex also contributes its unit vertex normal scaled by its mean one-ring edge length
     (in each shape), as Sumner's fourth vertex does per triangle: the map then carries the normal
     direction with the local scale. The maps are then averaged ``smoothing`` times with their
-    one-ring neighbours (less noise where a ring is degenerate). A vertex on no triangle gets the
-    identity."""
+    one-ring neighbours (less noise where a ring is degenerate), then with Gaussian weights
+    (``sigma_mm``, 0: not) over the vertices near in the source shape (:data:`GRADIENT_SIGMA_MM`).
+    A vertex on no triangle gets the identity (and takes no part in the averaging)."""
     from pipeline.geometry.mesh import vertex_normals
 
     s = np.asarray(source, np.float64)
@@ -389,7 +399,39 @@ def deformation_gradients(source: np.ndarray, target: np.ndarray, faces: np.ndar
     adjacency = sp.diags(1.0 / np.asarray(adjacency.sum(axis=1)).ravel()) @ adjacency
     for _ in range(smoothing):
         a = (adjacency @ a.reshape(n, 9)).reshape(n, 3, 3)
+    if sigma_mm > 0:
+        used = np.flatnonzero(np.bincount(faces.ravel(), minlength=n))
+        a[used] = _smoothed_in_space(s[used], a[used].reshape(len(used), 9), sigma_mm).reshape(-1, 3, 3)
     return a
+
+
+def _smoothed_in_space(points: np.ndarray, values: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian-weighted means (sigma, the points' unit) of per-point ``values`` (n, k) over the
+    points near each, (n, k): the values and their weights splatted trilinearly onto a grid of
+    sigma / 2 cells, both blurred (:func:`scipy.ndimage.gaussian_filter`, 3 sigma) and read back
+    trilinearly -- O(n + cells), where pairs within 3 sigma are ~10^7 on a 17k-vertex head."""
+    from scipy import ndimage
+
+    cell = sigma / 2.0
+    margin = 3.0 * sigma
+    low = points.min(axis=0) - margin
+    g = (points - low) / cell
+    shape = tuple(int(x) for x in np.ceil(g.max(axis=0) + margin / cell) + 2)
+    base = np.floor(g).astype(np.int64)
+    frac = g - base
+    channels = np.concatenate([values, np.ones((len(points), 1))], axis=1)
+    grid = np.zeros((channels.shape[1], int(np.prod(shape))))
+    for corner in np.ndindex(2, 2, 2):
+        offset = np.array(corner)
+        weight = np.prod(np.where(offset, frac, 1.0 - frac), axis=1)
+        flat = np.ravel_multi_index((base + offset).T, shape)
+        for c in range(channels.shape[1]):
+            grid[c] += np.bincount(flat, weight * channels[:, c], minlength=grid.shape[1])
+    out = np.empty_like(channels)
+    for c in range(channels.shape[1]):
+        blurred = ndimage.gaussian_filter(grid[c].reshape(shape), sigma / cell, mode="constant", truncate=3.0)
+        out[:, c] = ndimage.map_coordinates(blurred, g.T, order=1)
+    return out[:, :-1] / out[:, -1:]
 
 
 def transfer_offsets(offsets: Mapping[str, np.ndarray], gradients: np.ndarray,

@@ -144,3 +144,27 @@ def test_deformation_gradients_recover_an_affine_map_and_transfer_offsets_throug
         assert moved[token].dtype == np.float32 and moved[token].shape == model.aus[token].shape
     np.testing.assert_allclose(transfer_offsets(model.aus, deformation_gradients(source, source, model.faces))[token],
                                model.aus[token], atol=1e-5)
+
+
+def test_deformation_gradients_are_shared_by_tissue_near_in_space_but_far_along_the_mesh():
+    """Two sheets 3 mm apart with no edge between them (the lip skin and the mouth lining behind
+    it, joined only far away at the lip margin): one is stretched by 1.2 in x, the other not. Along
+    the mesh each keeps its own map; averaged in space (GRADIENT_SIGMA_MM) the two take nearly the
+    same map, so an AU moving both carries them alike and cannot push one through the other."""
+    from pipeline.geometry.layout import GridLayout
+    from pipeline.model.rig import deformation_gradients
+
+    layout = GridLayout(1, 1, 21, 21)
+    r, c = np.divmod(np.arange(layout.n_points), 21)
+    sheet = np.c_[c * 2.0, r * 2.0, np.zeros(layout.n_points)]            # 40 x 40 mm, 2 mm spacing
+    source = np.vstack([sheet, sheet - [0.0, 0.0, 3.0]])
+    faces = np.vstack([layout.faces, layout.faces + layout.n_points])
+    target = source.copy()
+    target[: layout.n_points, 0] *= 1.2
+    middle = np.array([10 * 21 + 10, layout.n_points + 10 * 21 + 10])
+    apart = deformation_gradients(source, target, faces, sigma_mm=0.0)[middle]
+    np.testing.assert_allclose(apart[0][0, 0], 1.2, atol=1e-6)
+    np.testing.assert_allclose(apart[1][0, 0], 1.0, atol=1e-6)
+    shared = deformation_gradients(source, target, faces)[middle]
+    assert abs(shared[0][0, 0] - shared[1][0, 0]) < 0.02
+    np.testing.assert_allclose(shared[:, 0, 0], 1.1, atol=0.02)

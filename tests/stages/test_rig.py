@@ -257,6 +257,42 @@ def test_the_lips_do_not_pass_through_each_other_when_the_mouth_opens(project):
         assert len(self_intersections(posed, head.faces, mouth)) == 0, weights
 
 
+def _lip_triangles(head, generic):
+    """The head's triangles within 0.8 mouth widths of the mouth corners' midpoint (the lip check)
+    and, in the generic model, below its subnasale (not the nostrils: the nose is not the lips)."""
+    ids = generic.landmark_ids
+    corners = head.vertices[[ids["mouth_corner_r"], ids["mouth_corner_l"]]].astype(np.float64)
+    centre, width = corners.mean(axis=0), float(np.linalg.norm(corners[1] - corners[0]))
+    keep = (np.linalg.norm(head.vertices - centre, axis=1) < 0.8 * width)
+    keep &= generic.vertices[:, 1] < generic.vertices[ids["subnasale"], 1]
+    return np.flatnonzero(keep[head.faces].all(axis=1))
+
+
+def test_the_lips_stay_apart_on_a_subject_of_another_cohort(tmp_path):
+    """The lip check on a subject's own rig from a 10-subject cohort of seed 1: s010 through the
+    fit of s006 (the sample the whole cohort picks), scan conform on. Its AU26 piercing pairs
+    below the nose: 20 with the deformation maps averaged along the mesh only (the lower lip
+    pierced the lining behind it), 0 with them also averaged in space. (Its nostrils pierce each
+    other, neutral: a known defect, not checked here.)"""
+    from pipeline.assets.expression import load_expression_model
+    from pipeline.cohort.config import CohortConfig
+    from pipeline.cohort.writer import write_cohort
+    from pipeline.geometry.mesh import self_intersections
+    from pipeline.stages import normalize, resample, scan
+
+    write_cohort(tmp_path / "scans", CohortConfig(groups=(("female", 5), ("male", 5)), texture_size=64, seed=1))
+    project = Project(tmp_path / "p", tmp_path / "scans")
+    for stage in (scan, normalize, resample):
+        stage.run(project, stage.Config(), ["s006", "s010"])
+    fit.run(project, fit.Config(sample="s006"))
+    rig.run(project, "s010", rig.Config(texture_size=64, eyes=False))
+    head = read_rig_layer(project.rig_layer("s010")).head
+    mouth = _lip_triangles(head, load_expression_model(None))
+    assert len(mouth) > 200
+    for weights in ({}, {"AU26": 1.0}, {"AU27": 1.0}, {"AU26": 1.0, "AU12": 1.0}):
+        assert len(self_intersections(evaluate_rig(head, weights), head.faces, mouth)) == 0, weights
+
+
 def test_the_generic_models_lips_stay_apart_when_the_mouth_opens(anny):
     """The control for the lip check above: the CC0 generic model itself has no piercing edge in
     its mouth region, neutral or at AU26/27, so what the rig's check finds comes from the fit."""
