@@ -23,7 +23,8 @@ or ``average_female`` / ``average_male`` made in the cohort built as above): its
 pose (neutral and each of AU25, AU26, AU27, AU25+AU26 and each with AU12, those the model has, at
 weight 1), the triangle pairs of the mouth region that pierce each other
 (:func:`pipeline.geometry.mesh.self_intersections` over the triangles within 0.8 mouth widths of
-the mouth corners' midpoint, as tests/stages/test_rig.py checks).
+the mouth corners' midpoint, as tests/stages/test_rig.py checks), split into pairs of the lips (both
+triangles below the generic model's subnasale) and the rest (the nostrils).
 
 Target (issue 8 item 2): the sample's fitted head matches its resampled surface, mean distance
 <= 0.5 mm over the face region. ``rows(argv)`` returns the figures (benchmarks/_table.py).
@@ -123,7 +124,9 @@ def lip_rows(project: Project, models: list[str], faces: list[str]) -> list[Row]
         c = read_fit_layer(project.fit_layer)
         out.append(Row(f"lips {label}", f"fit through {c.sample}: seconds / residual mean / p95 (face region)",
                        f"{report.seconds:.1f} s / {c.residual.mean_mm:.3f} / {c.residual.p95_mm:.3f} mm", TARGET))
-        ids = load_expression_model(path).landmark_ids
+        generic = load_expression_model(path)
+        ids = generic.landmark_ids
+        below_nose = generic.vertices[:, 1] < generic.vertices[ids["subnasale"], 1]
         for name in faces:
             done = rig.run(project, name, rig.Config(model=path, eyes=False, texture_size=64), force=True)
             head = read_rig_layer(project.rig_layer(name)).head
@@ -131,13 +134,15 @@ def lip_rows(project: Project, models: list[str], faces: list[str]) -> list[Row]
             centre, width = corners.mean(axis=0), float(np.linalg.norm(corners[1] - corners[0]))
             near = np.linalg.norm(head.vertices - centre, axis=1) < 0.8 * width
             mouth = np.flatnonzero(near[head.faces].all(axis=1))
+            lips = below_nose[head.faces[mouth]].all(axis=1)
             counts = []
             for pose in [()] + [p for p in LIP_POSES if all(t in head.tokens for t in p)]:
-                posed = evaluate_rig(head, {t: 1.0 for t in pose})
-                counts.append(f"{'+'.join(pose) or 'neutral'} {len(self_intersections(posed, head.faces, mouth))}")
+                pairs = self_intersections(evaluate_rig(head, {t: 1.0 for t in pose}), head.faces, mouth)
+                at_lips = np.isin(pairs, mouth[lips]).all(axis=1).sum()
+                counts.append(f"{'+'.join(pose) or 'neutral'} {at_lips}+{len(pairs) - at_lips}")
             out += [Row(f"lips {label}", f"{name}: rig seconds (no eyes, 64^2 texture)", f"{done.seconds:.1f} s"),
-                    Row(f"lips {label}", f"{name}: piercing mouth triangle pairs ({len(mouth)} triangles)",
-                        ", ".join(counts), "0 at AU25/26/27")]
+                    Row(f"lips {label}", f"{name}: piercing pairs, lips (below the subnasale) + the rest of the "
+                        f"{len(mouth)} mouth-region triangles", ", ".join(counts), "0 at AU25/26/27")]
     return out
 
 
