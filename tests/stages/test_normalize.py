@@ -34,7 +34,7 @@ def test_normalize_layer_composes_and_validates(cohort_project):
         record, params = read_normalized_scan(layer)
         lm = record.landmarks
         assert record.subject_id == sid and record.scan.units == "mm" and params["method"] == "paper"
-        np.testing.assert_allclose(read_normalized_landmarks(layer).array(), lm.array())
+        np.testing.assert_allclose(read_normalized_landmarks(layer).array(), lm.array(), atol=1e-9)   # mm; a midline z is 0 or 2e-13
         assert np.linalg.norm(lm["mouth_corner_l"] - lm["mouth_corner_r"]) == pytest.approx(GENERIC_MOUTH_WIDTH_MM)
         assert lm["eye_outer_l"][0] > 0 > lm["eye_outer_r"][0]
         assert abs(lm["eye_outer_l"][2] - lm["eye_outer_r"][2]) < 1e-3
