@@ -315,8 +315,14 @@ class _Follower:
         return out
 
 
-#: Narrowest patch of skin (Gaussian sigma, mm) a shell vertex follows.
-SHELL_SIGMA_MM = 2.0
+#: Narrowest patch of skin (Gaussian sigma, mm) a shell vertex follows. The shallow shell under
+#: the nose (0.1-1.6 mm behind the sample's surface, on the stretched triangles kept out of the
+#: inside set) followed patches too narrow to agree between neighbours on other faces, and the
+#: nostrils crossed: neutral piercing pairs above the subnasale over the 12 faces of a 10-subject
+#: cohort (seed 3, which chose it) 567 / 140 / 121 / 87 with sigma 2 / 4 / 6 / 8 mm; seeds 0-2 with
+#: 2 -> 6 mm: 66 -> 59, 16 -> 5, 13 -> 3 (lip pairs 4 -> 9, 48 -> 52, 60 -> 33). Following the surface
+#: at the foot instead made it worse (869).
+SHELL_SIGMA_MM = 6.0
 
 
 def _skin_weights(inside: np.ndarray, shell: np.ndarray, feet: np.ndarray) -> sp.csr_matrix:
