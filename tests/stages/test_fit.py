@@ -192,13 +192,19 @@ def test_reading_a_missing_or_foreign_layer_gives_one_line(project, tmp_path):
         read_fit_layer(project[0].model_layer)
 
 
-def test_the_mouth_socket_follows_lips_that_sit_back_on_the_sample(tmp_path):
-    """Default cohort seed 0, s010 (the sample a 10-subject demo picks): the registered generic
-    lips stay 2-4.5 mm in front of its resampled surface, so the fit moves them back onto it;
-    the mouth socket behind them must follow the lip skin back (the fit ties it to the skin in
-    front of it) -- it had moved 4-9 mm forward, through the lips (94 piercing triangle pairs in
-    the sample's head), because the skin surface's closest-point search started from the
-    socket's own vertices, which no skin triangle uses, and found no foot."""
+def test_the_mouth_socket_and_the_nostrils_stay_apart_on_a_cohort_of_ten(tmp_path):
+    """Default cohort seed 0 (10 subjects), fitted through s010 (the sample the whole cohort picks).
+
+    The sample's head: the registered generic lips stay 2-4.5 mm in front of its resampled
+    surface, so the fit moves them back onto it; the mouth socket behind them must follow the lip
+    skin back (the fit ties it to the skin in front of it) -- it had moved 4-9 mm forward, through
+    the lips (94 piercing triangle pairs in its mouth region), because the skin surface's
+    closest-point search started from the socket's own vertices, which no skin triangle uses, and
+    found no foot.
+
+    s003's head (fitted_head through that correspondence): the shallow shell under the nose follows
+    skin patches broad enough to agree between neighbours (SHELL_SIGMA_MM), so its nostrils do not
+    cross (41 piercing pairs above the subnasale with the former 2 mm patches)."""
     from pipeline.assets.expression import load_expression_model
     from pipeline.cohort.config import CohortConfig
     from pipeline.cohort.writer import write_cohort
@@ -208,12 +214,23 @@ def test_the_mouth_socket_follows_lips_that_sit_back_on_the_sample(tmp_path):
     write_cohort(tmp_path / "scans", CohortConfig(groups=(("female", 5), ("male", 5)), texture_size=64))
     project = Project(tmp_path / "p", tmp_path / "scans")
     for stage in (scan, normalize, resample):
-        stage.run(project, stage.Config(), ["s010"])
-    fit.run(project, fit.Config(), ["s010"])
+        stage.run(project, stage.Config(), ["s003", "s010"])
+    fit.run(project, fit.Config(sample="s010"))
     c = read_fit_layer(project.fit_layer)
-    ids = load_expression_model(None).landmark_ids
-    corners = c.head[[ids["mouth_corner_r"], ids["mouth_corner_l"]]]
-    centre, width = corners.mean(axis=0), float(np.linalg.norm(corners[1] - corners[0]))
-    mouth = np.flatnonzero((np.linalg.norm(c.head - centre, axis=1) < 0.8 * width)[c.faces].all(axis=1))
+    generic = load_expression_model(None)
+    ids = generic.landmark_ids
+    above_nose_base = generic.vertices[:, 1] > generic.vertices[ids["subnasale"], 1]
+
+    def mouth_region(head):
+        corners = head[[ids["mouth_corner_r"], ids["mouth_corner_l"]]]
+        centre, width = corners.mean(axis=0), float(np.linalg.norm(corners[1] - corners[0]))
+        return np.flatnonzero((np.linalg.norm(head - centre, axis=1) < 0.8 * width)[c.faces].all(axis=1))
+
+    mouth = mouth_region(c.head)
     assert c.sample == "s010" and len(mouth) > 200
     assert len(self_intersections(c.head, c.faces, mouth)) == 0
+    other = fitted_head(c, read_face_layer(project.resample_layer("s003")).points)
+    region = mouth_region(other)
+    nose = region[above_nose_base[c.faces[region]].all(axis=1)]
+    assert len(nose) > 100
+    assert len(self_intersections(other, c.faces, nose)) == 0
