@@ -22,9 +22,9 @@ eyes, 64^2 texture) of each named face (``facestim face`` faces of ``--project``
 or ``average_female`` / ``average_male`` made in the cohort built as above): its seconds and, per
 pose (neutral and each of AU25, AU26, AU27, AU25+AU26 and each with AU12, those the model has, at
 weight 1), the triangle pairs of the mouth region that pierce each other
-(:func:`pipeline.geometry.mesh.self_intersections` over the triangles within 0.8 mouth widths of
-the mouth corners' midpoint, as tests/stages/test_rig.py checks), split into pairs of the lips (both
-triangles below the generic model's subnasale) and the rest (the nostrils).
+(:func:`pipeline.geometry.mesh.self_intersections` over :func:`pipeline.model.rig.mouth_triangles`,
+as tests/stages/test_rig.py checks), split into pairs of the lips (both triangles below the generic
+model's subnasale, ``lips_only``) and the rest (the nostrils).
 
 Target (issue 8 item 2): the sample's fitted head matches its resampled surface, mean distance
 <= 0.5 mm over the face region. ``rows(argv)`` returns the figures (benchmarks/_table.py).
@@ -112,7 +112,7 @@ def lip_rows(project: Project, models: list[str], faces: list[str]) -> list[Row]
     """Fit residual, rig seconds and piercing mouth triangle pairs per pose (module docstring, --lips)."""
     from pipeline.assets.expression import load_expression_model
     from pipeline.geometry.mesh import self_intersections
-    from pipeline.model.rig import evaluate_rig
+    from pipeline.model.rig import evaluate_rig, mouth_triangles
     from pipeline.stages import rig
     from pipeline.usd.rig_layer import read_rig_layer
 
@@ -125,20 +125,15 @@ def lip_rows(project: Project, models: list[str], faces: list[str]) -> list[Row]
         out.append(Row(f"lips {label}", f"fit through {c.sample}: seconds / residual mean / p95 (face region)",
                        f"{report.seconds:.1f} s / {c.residual.mean_mm:.3f} / {c.residual.p95_mm:.3f} mm", TARGET))
         generic = load_expression_model(path)
-        ids = generic.landmark_ids
-        below_nose = generic.vertices[:, 1] < generic.vertices[ids["subnasale"], 1]
         for name in faces:
             done = rig.run(project, name, rig.Config(model=path, eyes=False, texture_size=64), force=True)
             head = read_rig_layer(project.rig_layer(name)).head
-            corners = head.vertices[[ids["mouth_corner_r"], ids["mouth_corner_l"]]].astype(np.float64)
-            centre, width = corners.mean(axis=0), float(np.linalg.norm(corners[1] - corners[0]))
-            near = np.linalg.norm(head.vertices - centre, axis=1) < 0.8 * width
-            mouth = np.flatnonzero(near[head.faces].all(axis=1))
-            lips = below_nose[head.faces[mouth]].all(axis=1)
+            mouth = mouth_triangles(head.vertices, head.faces, generic)
+            lips = mouth_triangles(head.vertices, head.faces, generic, lips_only=True)
             counts = []
             for pose in [()] + [p for p in LIP_POSES if all(t in head.tokens for t in p)]:
                 pairs = self_intersections(evaluate_rig(head, {t: 1.0 for t in pose}), head.faces, mouth)
-                at_lips = np.isin(pairs, mouth[lips]).all(axis=1).sum()
+                at_lips = np.isin(pairs, lips).all(axis=1).sum()
                 counts.append(f"{'+'.join(pose) or 'neutral'} {at_lips}+{len(pairs) - at_lips}")
             out += [Row(f"lips {label}", f"{name}: rig seconds (no eyes, 64^2 texture)", f"{done.seconds:.1f} s"),
                     Row(f"lips {label}", f"{name}: piercing pairs, lips (below the subnasale) + the rest of the "

@@ -227,6 +227,22 @@ def weight_vector(head: RigHead, weights, where: str = "weights") -> np.ndarray:
     return out
 
 
+def mouth_triangles(vertices: np.ndarray, faces: np.ndarray, model: GenericExpressionModel,
+                    lips_only: bool = False) -> np.ndarray:
+    """(t,) int64 ids of the triangles of a head in ``model``'s topology (``vertices`` (n, 3),
+    ``faces`` (m, 3)) whose corners all lie within 0.8 mouth widths of its mouth corners'
+    midpoint: the region of the lip check (issue 8; tests and benchmarks/bench_fit.py --lips).
+    lips_only : only those whose corners all lie below the model's subnasale in the model's own
+    shape (the lips, not the nostrils)."""
+    ids = model.landmark_ids
+    v = np.asarray(vertices, np.float64)
+    corners = v[[ids["mouth_corner_r"], ids["mouth_corner_l"]]]
+    near = np.linalg.norm(v - corners.mean(axis=0), axis=1) < 0.8 * np.linalg.norm(corners[1] - corners[0])
+    if lips_only:
+        near &= model.vertices[:, 1] < model.vertices[ids["subnasale"], 1]
+    return np.flatnonzero(near[np.asarray(faces)].all(axis=1))
+
+
 def evaluate_rig(head: RigHead, weights) -> np.ndarray:
     """The posed head ``vertices + sum_au w_au * aus[au]``: (n, 3) float64, mm, normalised frame.
 
@@ -351,8 +367,9 @@ GRADIENT_SMOOTHING = 30
 #: mesh -- the mouth lining and the lip skin in front of it, apart by the lip margin -- must carry
 #: an AU the same way, or the transferred jaw opening moves the lower lip through the lining. On
 #: 10-subject default cohorts (the rig of every subject and the two averages, AU26 / AU27 / AU26 +
-#: AU12, seed 1, which chose it): 264 piercing lip pairs with the one-ring averaging alone,
-#: 97 / 56 / 82 / 96 with sigma 6 / 10 / 15 / 20 mm on top of it, 170 with sigma 10 mm alone.
+#: AU12, seed 1, which chose it): 264 piercing lip pairs with the one-ring averaging alone; with
+#: an exact Gaussian over vertex pairs on top of it 97 / 56 / 82 / 96 at sigma 6 / 10 / 15 / 20 mm,
+#: 170 at 10 mm without the one-ring rounds; the grid version used here, 10 mm: 48.
 GRADIENT_SIGMA_MM = 10.0
 
 

@@ -102,8 +102,6 @@ def test_surface_closest_points_match_the_exact_ones():
     assert (far.triangle == -1).all() and np.isinf(far.distance).all() and far.border.all()
 
 
-
-
 def test_surface_over_part_of_a_mesh_ignores_the_vertices_no_triangle_uses():
     """A surface made of some of a mesh's triangles (the fit's skin of a whole head) gives the
     exact closest point of that part even for queries among the other vertices: the mouth
@@ -120,6 +118,8 @@ def test_surface_over_part_of_a_mesh_ignores_the_vertices_no_triangle_uses():
     assert np.isfinite(foot.distance).all()                   # misses, or IndexError, before the fix
     assert np.abs(foot.distance - distance).max() < 0.02
     assert (foot.triangle == face).mean() > 0.95
+
+
 def test_thin_plate_operator_is_positive_definite_and_kills_constants_but_for_the_decay():
     layout = GridLayout(1, 1, 12, 12)
     points = bumpy_grid(layout)

@@ -209,6 +209,7 @@ def test_the_mouth_socket_and_the_nostrils_stay_apart_on_a_cohort_of_ten(tmp_pat
     from pipeline.cohort.config import CohortConfig
     from pipeline.cohort.writer import write_cohort
     from pipeline.geometry.mesh import self_intersections
+    from pipeline.model.rig import mouth_triangles
     from pipeline.stages import normalize, resample, scan
 
     write_cohort(tmp_path / "scans", CohortConfig(groups=(("female", 5), ("male", 5)), texture_size=64))
@@ -218,19 +219,12 @@ def test_the_mouth_socket_and_the_nostrils_stay_apart_on_a_cohort_of_ten(tmp_pat
     fit.run(project, fit.Config(sample="s010"))
     c = read_fit_layer(project.fit_layer)
     generic = load_expression_model(None)
-    ids = generic.landmark_ids
-    above_nose_base = generic.vertices[:, 1] > generic.vertices[ids["subnasale"], 1]
-
-    def mouth_region(head):
-        corners = head[[ids["mouth_corner_r"], ids["mouth_corner_l"]]]
-        centre, width = corners.mean(axis=0), float(np.linalg.norm(corners[1] - corners[0]))
-        return np.flatnonzero((np.linalg.norm(head - centre, axis=1) < 0.8 * width)[c.faces].all(axis=1))
-
-    mouth = mouth_region(c.head)
+    above_nose_base = generic.vertices[:, 1] > generic.vertices[generic.landmark_ids["subnasale"], 1]
+    mouth = mouth_triangles(c.head, c.faces, generic)
     assert c.sample == "s010" and len(mouth) > 200
     assert len(self_intersections(c.head, c.faces, mouth)) == 0
     other = fitted_head(c, read_face_layer(project.resample_layer("s003")).points)
-    region = mouth_region(other)
+    region = mouth_triangles(other, c.faces, generic)
     nose = region[above_nose_base[c.faces[region]].all(axis=1)]
     assert len(nose) > 100
     assert len(self_intersections(other, c.faces, nose)) == 0

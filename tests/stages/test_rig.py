@@ -16,7 +16,7 @@ from pipeline.build import build
 from pipeline.cli import main
 from pipeline.errors import InputError
 from pipeline.geometry.surface import distance_to_surface
-from pipeline.model.rig import evaluate_rig
+from pipeline.model.rig import evaluate_rig, mouth_triangles
 from pipeline.project import Project
 from pipeline.provenance import recorded_inputs
 from pipeline.stages import fit, rig
@@ -243,11 +243,7 @@ def test_the_lips_do_not_pass_through_each_other_when_the_mouth_opens(project):
 
     rig.run(project, "avg", _config(eyes=False))
     head = read_rig_layer(project.rig_layer("avg")).head
-    ids = load_expression_model(None).landmark_ids
-    corners = head.vertices[[ids["mouth_corner_r"], ids["mouth_corner_l"]]].astype(np.float64)
-    centre, width = corners.mean(axis=0), float(np.linalg.norm(corners[1] - corners[0]))
-    near = np.linalg.norm(head.vertices - centre, axis=1) < 0.8 * width
-    mouth = np.flatnonzero(near[head.faces].all(axis=1))
+    mouth = mouth_triangles(head.vertices, head.faces, load_expression_model(None))
     assert len(mouth) > 200
     opening = [t for t in ("AU25", "AU26", "AU27") if t in head.tokens]
     assert opening
@@ -255,17 +251,6 @@ def test_the_lips_do_not_pass_through_each_other_when_the_mouth_opens(project):
     for weights in poses:
         posed = evaluate_rig(head, weights)
         assert len(self_intersections(posed, head.faces, mouth)) == 0, weights
-
-
-def _lip_triangles(head, generic):
-    """The head's triangles within 0.8 mouth widths of the mouth corners' midpoint (the lip check)
-    and, in the generic model, below its subnasale (not the nostrils: the nose is not the lips)."""
-    ids = generic.landmark_ids
-    corners = head.vertices[[ids["mouth_corner_r"], ids["mouth_corner_l"]]].astype(np.float64)
-    centre, width = corners.mean(axis=0), float(np.linalg.norm(corners[1] - corners[0]))
-    keep = (np.linalg.norm(head.vertices - centre, axis=1) < 0.8 * width)
-    keep &= generic.vertices[:, 1] < generic.vertices[ids["subnasale"], 1]
-    return np.flatnonzero(keep[head.faces].all(axis=1))
 
 
 def test_the_lips_stay_apart_on_a_subject_of_another_cohort(tmp_path):
@@ -287,7 +272,7 @@ def test_the_lips_stay_apart_on_a_subject_of_another_cohort(tmp_path):
     fit.run(project, fit.Config(sample="s006"))
     rig.run(project, "s010", rig.Config(texture_size=64, eyes=False))
     head = read_rig_layer(project.rig_layer("s010")).head
-    mouth = _lip_triangles(head, load_expression_model(None))
+    mouth = mouth_triangles(head.vertices, head.faces, load_expression_model(None), lips_only=True)
     assert len(mouth) > 200
     for weights in ({}, {"AU26": 1.0}, {"AU27": 1.0}, {"AU26": 1.0, "AU12": 1.0}):
         assert len(self_intersections(evaluate_rig(head, weights), head.faces, mouth)) == 0, weights
@@ -300,8 +285,6 @@ def test_the_generic_models_lips_stay_apart_when_the_mouth_opens(anny):
     from pipeline.geometry.mesh import self_intersections
 
     m = load_expression_model(None)
-    corners = m.vertices[[m.landmark_ids["mouth_corner_r"], m.landmark_ids["mouth_corner_l"]]].astype(np.float64)
-    near = np.linalg.norm(m.vertices - corners.mean(axis=0), axis=1) < 0.8 * np.linalg.norm(corners[1] - corners[0])
-    mouth = np.flatnonzero(near[m.faces].all(axis=1))
+    mouth = mouth_triangles(m.vertices, m.faces, m)
     for weights in ({}, {"AU26": 1.0}, {"AU27": 1.0}, {"AU26": 1.0, "AU12": 1.0}):
         assert len(self_intersections(m.evaluate(weights), m.faces, mouth)) == 0, weights
