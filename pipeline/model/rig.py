@@ -462,6 +462,95 @@ def transfer_offsets(offsets: Mapping[str, np.ndarray], gradients: np.ndarray,
             for token, d in offsets.items()}
 
 
+#: An AU whose largest generic offset exceeds this many mouth widths of the generic model is a
+#: large motion (:func:`large_motion_aus`), carried by :func:`transfer_by_triangles`: the jaw
+#: opening (AU26 / AU27: 0.79 on the CC0 head, 0.83 on ICT-FaceKit's); the next largest AUs are
+#: AU12 (0.37) and AU12 / AU28 (0.31 / 0.28). A per-vertex map that is off by a few per cent moves
+#: a 40 mm offset by more than the lower lip's small triangles are wide, and they fold.
+LARGE_MOTION_MOUTH_WIDTHS = 0.5
+
+#: Weight (dimensionless, per unit vertex area against the triangles' edge energy) of the
+#: per-vertex transfer as the positional prior of :func:`transfer_by_triangles`: the triangles'
+#: shape follows the generic's motion over a few edge lengths, the placement beyond follows the
+#: per-vertex maps (which keep the lower lip and the lining behind it moving alike,
+#: GRADIENT_SIGMA_MM). Piercing lip pairs at AU26 / AU27 / AU26 + AU12 summed over the 12 faces of
+#: 10-subject default cohorts, seed 3 (which chose it): 61 per-vertex only, 46 with 0.05, 38 with
+#: 0.2 on those seven faces that pierced.
+TRIANGLE_PRIOR_WEIGHT = 0.2
+
+
+def large_motion_aus(model: GenericExpressionModel) -> list[str]:
+    """The tokens of the model's AUs whose largest offset exceeds :data:`LARGE_MOTION_MOUTH_WIDTHS`
+    of its mouth width (the corners' distance), in the model's order."""
+    ids = model.landmark_ids
+    v = np.asarray(model.vertices, np.float64)
+    width = float(np.linalg.norm(v[ids["mouth_corner_l"]] - v[ids["mouth_corner_r"]]))
+    return [token for token, d in model.aus.items()
+            if float(np.linalg.norm(np.asarray(d, np.float64), axis=1).max()) > LARGE_MOTION_MOUTH_WIDTHS * width]
+
+
+def _triangle_frames(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(m, 3, 3) columns e1, e2 and the normal scaled by sqrt(|e1 x e2|) (Sumner & Popovic's fourth
+    vertex) of each triangle, and (m,) areas."""
+    e1 = points[faces[:, 1]] - points[faces[:, 0]]
+    e2 = points[faces[:, 2]] - points[faces[:, 0]]
+    cross = np.cross(e1, e2)
+    length = np.linalg.norm(cross, axis=1)
+    normal = cross / np.sqrt(np.maximum(length, 1e-12))[:, None]
+    return np.stack([e1, e2, normal], axis=2), 0.5 * length
+
+
+def transfer_by_triangles(source: np.ndarray, target: np.ndarray, faces: np.ndarray,
+                          offsets: Mapping[str, np.ndarray], prior: Mapping[str, np.ndarray],
+                          weight: float = TRIANGLE_PRIOR_WEIGHT) -> dict[str, np.ndarray]:
+    """AUs carried onto another identity by deformation transfer (Sumner & Popovic 2004) with a
+    positional prior: each triangle's deformation gradient S_t of the generic pose (its frame of
+    two edges and the scaled normal, posed times neutral^-1) is applied to the identity's own
+    edges, and the posed vertices x minimise ``sum_t a_t |E_t(x) - S_t E_t| ^2 + weight *
+    sum_i m_i |x_i - (target_i + prior_i)| ^2`` (a_t, m_i: the identity's triangle and vertex
+    areas): a rotating patch (the lower lip as the jaw opens) rotates the identity's shape
+    rather than a mapped copy of the generic offsets.
+
+    source : (n, 3) float64 the generic neutral in the target's frame; target : (n, 3) the
+    identity's neutral; faces : (m, 3); offsets : token -> (n, 3) the generic offsets in the same
+    frame; prior : token -> (n, 3) their per-vertex transfer (:func:`transfer_offsets`). Returns
+    token -> (n, 3) float32 offsets. One sparse factorisation for all tokens. Triangles degenerate
+    in the source take no part; vertices on no triangle keep the prior."""
+    from scipy.sparse.linalg import splu
+
+    src = np.asarray(source, np.float64)
+    tgt = np.asarray(target, np.float64)
+    f = np.asarray(faces, np.int64)
+    n, m = len(tgt), len(f)
+    frames, source_area = _triangle_frames(src, f)
+    sound = source_area > 1e-10 * max(float(np.median(source_area)), 1e-300)
+    inverse = np.zeros_like(frames)
+    inverse[sound] = np.linalg.inv(frames[sound])
+    edges, area = _triangle_frames(tgt, f)
+    edges = edges[:, :, :2]
+    rows = np.arange(2 * m)
+    ones = np.ones(m)
+    gradient = sp.csr_matrix((np.concatenate([-ones, ones, -ones, ones]),
+                              (np.concatenate([rows[:m], rows[:m], rows[m:], rows[m:]]),
+                               np.concatenate([f[:, 0], f[:, 1], f[:, 0], f[:, 2]]))), shape=(2 * m, n))
+    w = np.where(sound, area, 0.0)
+    edge_weight = sp.diags(np.concatenate([w, w]))
+    mass = np.zeros(n)
+    np.add.at(mass, f.ravel(), np.repeat(w / 3.0, 3))
+    lone = mass <= 0
+    mass_matrix = sp.diags(np.where(lone, 1.0, weight * mass))
+    lu = splu((gradient.T @ edge_weight @ gradient + mass_matrix).tocsc())
+    out = {}
+    for token, d in offsets.items():
+        posed, _ = _triangle_frames(src + np.asarray(d, np.float64), f)
+        wanted = (posed @ inverse) @ edges                                   # (m, 3, 2) posed edges
+        rhs = gradient.T @ (edge_weight @ np.concatenate([wanted[:, :, 0], wanted[:, :, 1]]))
+        rhs += mass_matrix @ (tgt + np.asarray(prior[token], np.float64))
+        x = np.column_stack([lu.solve(np.ascontiguousarray(rhs[:, k])) for k in range(3)])
+        out[token] = (x - tgt).astype(np.float32)
+    return out
+
+
 def remove_vertices(head: RigHead, remove: np.ndarray) -> tuple[RigHead, np.ndarray]:
     """The head without the vertices under the (n,) bool mask ``remove`` and every triangle that
     uses one (e.g. the generic model's eyeball helpers, region ``eyes``, before the anatomical

@@ -17,7 +17,11 @@ the generic AU offsets are taken into the fit's frame by the linear part of the 
 ``generic_to_fit``, then each vertex's offset is mapped by the least-squares linear map of its
 one-ring from the similarity-aligned generic neutral to this identity's fitted head (smoothed over
 neighbours). A wider mouth stretches the mouth-corner pull of AU12 with it; the sample face gets
-its generic offsets back up to the registration's local distortion.
+its generic offsets back up to the registration's local distortion. The jaw opening (AUs moving
+more than half a mouth width, :func:`pipeline.model.rig.large_motion_aus`) is then carried by its
+triangles instead (:func:`pipeline.model.rig.transfer_by_triangles`: each triangle of the
+identity turns as the generic's does, the per-vertex result as a soft positional prior), so the
+lower lip's small triangles rotate with the jaw instead of folding.
 
 **Texture**: each inside vertex of the fit (on the resampled surface) gets the (row, col) of its
 barycentric point on the layout's global grid, the others NaN; the face's colours are baked at
@@ -217,7 +221,8 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
     from pipeline.assets.expression import load_expression_model
     from pipeline.model.fit import fitted_head
     from pipeline.model.pca import eye_region_mask
-    from pipeline.model.rig import RigHead, deformation_gradients, transfer_offsets
+    from pipeline.model.rig import (RigHead, deformation_gradients, large_motion_aus, transfer_by_triangles,
+                                    transfer_offsets)
     from pipeline.render.bake import bake_albedo, seam_step, to_png
     from pipeline.stages.face import projected_face
     from pipeline.stages.fit import model_digest
@@ -281,7 +286,13 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
             provenance = dataclasses.replace(provenance, notes={**provenance.notes, "scanConform": json.dumps(recorded)})
         generic_fit = (generic.vertices.astype(np.float64) @ c.generic_to_fit[:3, :3].T) + c.generic_to_fit[:3, 3]
         gradients = deformation_gradients(generic_fit, head_fit, generic.faces)
-        aus = transfer_offsets(generic.aus, gradients, c.generic_to_fit[:3, :3])
+        linear = c.generic_to_fit[:3, :3]
+        aus = transfer_offsets(generic.aus, gradients, linear)
+        large = large_motion_aus(generic)   # the jaw opening: its triangles' rotation, not mapped offsets
+        if large:
+            aus.update(transfer_by_triangles(generic_fit, head_fit, generic.faces,
+                                             {k: generic.aus[k].astype(np.float64) @ linear.T for k in large},
+                                             {k: aus[k] for k in large}))
         head = head_fit / to_fit
         aus = {k: (v / np.float32(to_fit)).astype(np.float32) for k, v in aus.items()}
 

@@ -168,3 +168,54 @@ def test_deformation_gradients_are_shared_by_tissue_near_in_space_but_far_along_
     shared = deformation_gradients(source, target, faces)[middle]
     assert abs(shared[0][0, 0] - shared[1][0, 0]) < 0.02
     np.testing.assert_allclose(shared[:, 0, 0], 1.1, atol=0.02)
+
+
+def _sheet(n: int = 21, spacing: float = 2.0):
+    """(points (n*n, 3) mm, triangles) of a flat square sheet in the x-y plane."""
+    from pipeline.geometry.layout import GridLayout
+
+    layout = GridLayout(1, 1, n, n)
+    r, c = np.divmod(np.arange(layout.n_points), n)
+    return np.c_[c * spacing, r * spacing, np.zeros(layout.n_points)], layout.faces
+
+
+def test_transfer_by_triangles_gives_the_offsets_back_on_the_same_shape():
+    from pipeline.model.rig import transfer_by_triangles
+
+    model = toy_expression_model()
+    source = model.vertices.astype(np.float64)
+    offsets = {k: v.astype(np.float64) for k, v in model.aus.items()}
+    out = transfer_by_triangles(source, source, model.faces, offsets, offsets)
+    for token, d in offsets.items():
+        assert out[token].dtype == np.float32
+        np.testing.assert_allclose(out[token], d, atol=1e-4)
+
+
+def test_transfer_by_triangles_turns_the_identitys_own_shape_where_the_generic_patch_rotates():
+    """The generic sheet swings 40 deg about the x axis (the jaw opening in small); the identity's
+    sheet carries a 6 mm bump. Mapped per vertex (deformation_gradients + transfer_offsets) the
+    bump's triangles come out sheared (edges off by 28 % of their length, p95); carried by the
+    triangles each edge turns with the generic's, within 0.04 % with a weak prior (p95 13 % with
+    the default weight, whose prior is the mapped result), and a vertex on no triangle keeps its
+    prior."""
+    from pipeline.model.rig import deformation_gradients, transfer_by_triangles, transfer_offsets
+
+    flat, faces = _sheet()
+    source = np.vstack([flat, [[100.0, 0.0, 0.0]]])                     # + one vertex on no triangle
+    angle = np.radians(40.0)
+    turn = np.array([[1, 0, 0], [0, np.cos(angle), -np.sin(angle)], [0, np.sin(angle), np.cos(angle)]])
+    offsets = {"AU26": source @ turn.T - source}
+    target = source.copy()
+    centre = np.array([20.0, 20.0])
+    target[:-1, 2] = 6.0 * np.exp(-((flat[:, :2] - centre) ** 2).sum(axis=1) / (2 * 6.0 ** 2))
+    mapped = transfer_offsets(offsets, deformation_gradients(source, target, faces))
+    out = transfer_by_triangles(source, target, faces, offsets, mapped, weight=1e-4)["AU26"].astype(np.float64)
+
+    def edge_error(posed):
+        edges = lambda p: np.concatenate([p[faces[:, 1]] - p[faces[:, 0]], p[faces[:, 2]] - p[faces[:, 0]]])
+        wanted = edges(target) @ turn.T
+        return np.linalg.norm(edges(posed) - wanted, axis=1) / np.linalg.norm(wanted, axis=1)
+
+    assert np.percentile(edge_error(target + mapped["AU26"]), 95) > 0.2
+    assert edge_error(target + out).max() < 0.005
+    np.testing.assert_allclose(out[-1], mapped["AU26"][-1], atol=1e-5)
