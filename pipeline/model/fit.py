@@ -276,14 +276,11 @@ class _Follower:
     :func:`~pipeline.geometry.registration.smoothness_operator`, M vertex areas), inside residuals
     held. A shell vertex's target t_s is the Gaussian-weighted mean residual of the inside vertices
     around the surface point in front of it (``feet``), sigma = half its depth, at least
-    ``SHELL_SIGMA_MM``: the deeper the vertex, the broader the patch of skin it follows.
-    With ``under_skin`` the solved head then keeps every vertex that lies under the reference's
-    inside skin under it (:class:`_UnderSkin`; :func:`fitted_head`, not the fit's own first head,
-    whose reference is the generic model)."""
+    ``SHELL_SIGMA_MM``: the deeper the vertex, the broader the patch of skin it follows."""
 
     def __init__(self, reference: np.ndarray, faces: np.ndarray, inside: np.ndarray, groups: np.ndarray,
                  anchors: tuple[np.ndarray, ...], decay_mm: float, shell: np.ndarray, shell_weights: np.ndarray,
-                 feet: np.ndarray, under_skin: bool = True):
+                 feet: np.ndarray):
         self.reference = ref = np.asarray(reference, np.float64)
         n = len(ref)
         self.inside, self.anchors, self.shell = inside, anchors, shell
@@ -301,7 +298,6 @@ class _Follower:
         self.lu = splu((operator[self.free][:, self.free] + diagonal).tocsc()) if len(self.free) else None
         self.coupling = (tie @ _skin_weights(ref[inside], ref[shell], feet) - operator[self.free][:, inside]).tocsr()
         self.parts = [np.flatnonzero(groups == g) for g in range(len(anchors))]
-        self.under_skin = _UnderSkin(ref, faces, inside, self.free) if under_skin else None
 
     def __call__(self, targets: np.ndarray) -> np.ndarray:
         """New positions of the inside vertices (k, 3) -> (n, 3) float64 head."""
@@ -312,78 +308,10 @@ class _Follower:
         out[self.inside] = targets
         if self.lu is not None:
             out[self.free] += self.lu.solve(np.asarray(self.coupling @ residual))
-        if self.under_skin is not None:
-            out = self.under_skin(out, sim.scale)
         for part, anchor in zip(self.parts, self.anchors):
             local = similarity(ref[anchor], out[anchor])
             centre = ref[part].mean(axis=0)
             out[part] = local.apply(centre[None])[0] + local.scale * (ref[part] - centre) @ sim.rotation.T
-        return out
-
-
-#: A vertex under the inside skin (:class:`_UnderSkin`) keeps at least this share of its depth
-#: behind it on every face. 0.5, the only value tried: on 10-subject default cohorts (12 faces
-#: each, the rig's AU transfer at neutral, AU26, AU27, AU26+AU12) piercing lip pairs went
-#: 9 / 52 / 32 / 61 -> 9 / 52 / 15 / 61 on seeds 0-3 (seed 2's s003: the lining behind the upper
-#: lip's midline, 6.6 mm deep on the sample, came through the lip); neutral nostril pairs
-#: 59 / 5 / 3 / 121 -> 64 / 5 / 5 / 109 (holding only vertices deeper than 3 mm: 57 / - / 5 / 121).
-UNDER_SKIN_SHARE = 0.5
-
-#: Vertices deeper than this (mm) behind the inside skin are not held under it (the depth of the
-#: fit's skin shell, ``FitRules.shell_mm``).
-UNDER_SKIN_MM = 14.0
-
-
-class _UnderSkin:
-    """Keeps the vertices under a reference head's inside skin under it on a deformed head.
-
-    On the reference: every free vertex behind the skin (the triangles whose corners are all
-    inside vertices; its closest point there within 60 deg of the inward normal, nearer than
-    :data:`UNDER_SKIN_MM`) -- the mouth lining behind the lips, the nasal cavity, the socket
-    behind the lids -- with its foot (triangle, barycentric) and depth d0 on that skin (set up
-    once, 45 ms on the CC0 head; 1.8 ms per face after). On a
-    deformed head (:meth:`__call__`) the same foot, the skin's interpolated normal there and the
-    vertex's depth d along it: a vertex with d < :data:`UNDER_SKIN_SHARE` x d0 x ``scale`` (the
-    head's similarity scale from the reference) is moved straight back along the normal to that
-    depth. The smooth field that places the free vertices lets a deep vertex follow a broad patch
-    of skin; where the face's skin over it lies farther back than that patch (a thin upper lip),
-    the vertex would otherwise come through. The reference itself is unchanged (d = d0)."""
-
-    def __init__(self, reference: np.ndarray, faces: np.ndarray, inside: np.ndarray, free: np.ndarray):
-        is_inside = np.zeros(len(reference), bool)
-        is_inside[inside] = True
-        self.skin = faces[is_inside[faces].all(axis=1)]
-        self.ids = np.zeros(0, np.int64)
-        if not len(self.skin) or not len(free):
-            return
-        foot = Surface(reference, self.skin).closest(reference[free], UNDER_SKIN_MM)
-        with np.errstate(invalid="ignore"):
-            along = np.einsum("ij,ij->i", reference[free] - foot.point, foot.normal)
-            keep = (along < -0.5 * foot.distance) & (foot.distance < UNDER_SKIN_MM)
-        self.ids = free[keep]
-        self.corners = self.skin[foot.triangle[keep]]
-        self.bary = foot.bary[keep]
-        self.depth = -along[keep]
-
-    def depths(self, head: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(depth (u,) mm behind the skin along its normal at each foot, that normal (u, 3))."""
-        normals = vertex_normals(head, self.skin)
-        foot = np.einsum("kj,kjd->kd", self.bary, head[self.corners])
-        normal = np.einsum("kj,kjd->kd", self.bary, normals[self.corners])
-        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-        return -np.einsum("ij,ij->i", head[self.ids] - foot, normal), normal
-
-    def __call__(self, head: np.ndarray, scale: float = 1.0) -> np.ndarray:
-        """The head (n, 3) with the vertices that came too near the skin moved back (a new array
-        only when one moved)."""
-        if not len(self.ids):
-            return head
-        depth, normal = self.depths(head)
-        short = np.maximum(UNDER_SKIN_SHARE * scale * self.depth - depth, 0.0)
-        if not short.any():
-            return head
-        out = head.copy()
-        out[self.ids] -= short[:, None] * normal
         return out
 
 
@@ -776,8 +704,7 @@ def fit_generic_model(model: GenericExpressionModel, face_points: np.ndarray, la
     # the resampled surface (the scan shows nothing there) are put just behind it and held there
     for attempt in range(rules.poke_iterations + 1):
         shell, feet, weights = _skin_shell(x, faces, inside, groups, rules)
-        follower = _Follower(x, faces, inside, groups, anchors, rules.registration.decay_mm, shell, weights, feet,
-                             under_skin=False)
+        follower = _Follower(x, faces, inside, groups, anchors, rules.registration.decay_mm, shell, weights, feet)
         empty = np.zeros(0, np.int64)
         provisional = FitCorrespondence(
             head=x, faces=faces, layout=layout, inside=inside, triangles=triangles, barycentric=bary, offsets=offsets,

@@ -228,33 +228,3 @@ def test_the_mouth_socket_and_the_nostrils_stay_apart_on_a_cohort_of_ten(tmp_pat
     nose = region[above_nose_base[c.faces[region]].all(axis=1)]
     assert len(nose) > 100
     assert len(self_intersections(other, c.faces, nose)) == 0
-
-
-def test_the_lining_behind_a_thin_upper_lip_stays_behind_it(tmp_path):
-    """Default cohort seed 2, fitted through s010 (the sample the whole cohort picks); s003's head.
-
-    The lining behind the upper lip's midline lies 6.6 mm under the sample's skin and follows a
-    broad patch of it; s003's upper lip lies farther back at the midline than that patch, and the
-    lining came through it (5 piercing triangle pairs below the subnasale). Every vertex under the
-    sample's inside skin now keeps at least half its depth behind it (pipeline.model.fit
-    UNDER_SKIN_SHARE), so s003's lips are clean, and the sample's own head is unchanged. The
-    texture is 256 texels as in the benchmark cohorts: with 64 the resampled s003 differs and its
-    lips are clean without the rule too."""
-    from pipeline.assets.expression import load_expression_model
-    from pipeline.cohort.config import CohortConfig
-    from pipeline.cohort.writer import write_cohort
-    from pipeline.geometry.mesh import self_intersections
-    from pipeline.model.rig import mouth_triangles
-
-    write_cohort(tmp_path / "scans", CohortConfig(groups=(("female", 5), ("male", 5)), texture_size=256, seed=2))
-    project = Project(tmp_path / "p", tmp_path / "scans")
-    build(project, until="resample")   # the group refinement (geometry and texture) shapes each face
-    fit.run(project, fit.Config(sample="s010"))
-    c = read_fit_layer(project.fit_layer)
-    generic = load_expression_model(None)
-    sample = fitted_head(c, read_face_layer(project.resample_layer("s010")).points)
-    np.testing.assert_allclose(sample, c.head, atol=1e-4)   # the layer stores float32
-    other = fitted_head(c, read_face_layer(project.resample_layer("s003")).points)
-    lips = mouth_triangles(other, c.faces, generic, lips_only=True)
-    assert len(lips) > 200
-    assert len(self_intersections(other, c.faces, lips)) == 0
