@@ -473,10 +473,14 @@ LARGE_MOTION_MOUTH_WIDTHS = 0.5
 #: per-vertex transfer as the positional prior of :func:`transfer_by_triangles`: the triangles'
 #: shape follows the generic's motion over a few edge lengths, the placement beyond follows the
 #: per-vertex maps (which keep the lower lip and the lining behind it moving alike,
-#: GRADIENT_SIGMA_MM). Piercing lip pairs at AU26 / AU27 / AU26 + AU12 summed over the 12 faces of
-#: 10-subject default cohorts, seed 3 (which chose it): 61 per-vertex only, 46 with 0.05, 38 with
-#: 0.2 on those seven faces that pierced.
-TRIANGLE_PRIOR_WEIGHT = 0.2
+#: GRADIENT_SIGMA_MM). Piercing lip pairs at neutral, AU26, AU27 and AU26 + AU12 summed over the
+#: 12 faces (every subject's fitted head and the two averages) of 10-subject default cohorts,
+#: seeds 0-6: per-vertex only 9 / 52 / 32 / 61 / 0 / 18 / 28 (200; at AU26 and AU27 alone 86),
+#: with 1.0 4 / 9 / 44 / 62 / 2 / 5 / 11 (137; 72). Worse on seeds 2-4: on seed 2's s003 the lining
+#: already pierces the upper lip at neutral, and its AU26 pairs go 8 -> 16. 0.2, tried first on
+#: seed 3, did worse on seeds 4-6 (24 / 47 / 42 against 4 / 20 / 16 with 1.0, both with an under-skin
+#: guard since reverted); 1.0 was chosen after seeing seeds 0-5, seed 6 was new to it.
+TRIANGLE_PRIOR_WEIGHT = 1.0
 
 
 def large_motion_aus(model: GenericExpressionModel) -> list[str]:

@@ -195,7 +195,7 @@ def test_transfer_by_triangles_turns_the_identitys_own_shape_where_the_generic_p
     """The generic sheet swings 40 deg about the x axis (the jaw opening in small); the identity's
     sheet carries a 6 mm bump. Mapped per vertex (deformation_gradients + transfer_offsets) the
     bump's triangles come out sheared (edges off by 28 % of their length, p95); carried by the
-    triangles each edge turns with the generic's, within 0.04 % with a weak prior (p95 13 % with
+    triangles each edge turns with the generic's, within 0.04 % with a weak prior (p95 21 % with
     the default weight, whose prior is the mapped result), and a vertex on no triangle keeps its
     prior."""
     from pipeline.model.rig import deformation_gradients, transfer_by_triangles, transfer_offsets

@@ -291,24 +291,25 @@ def test_the_generic_models_lips_stay_apart_when_the_mouth_opens(anny):
 
 
 def test_the_lower_lip_turns_with_the_opening_jaw_without_folding(tmp_path):
-    """The lip check on s003's rig from a 10-subject cohort of seed 1 (all resampled together,
-    256-texel textures as the benchmark cohorts), fitted through s006. The generic jaw opening
-    moves the lower lip 35-40 mm; mapped per vertex, the small triangles at the lower lip's lower
-    border fold (12 piercing pairs at AU26 and at AU27). Carried by its triangles
-    (pipeline.model.rig.transfer_by_triangles) the lip turns with the jaw: none."""
+    """The lip check on s004's rig from a 10-subject default cohort (seed 0, all resampled together,
+    256-texel textures as the benchmark cohorts), fitted through s010 (the sample the cohort
+    picks). The generic jaw opening moves the lower lip 35-40 mm; mapped per vertex, the small
+    triangles at the lower lip's lower border fold (2 piercing pairs at AU26 and at AU27, 5 at
+    AU26 + AU12). Carried by its triangles (pipeline.model.rig.transfer_by_triangles) the lip
+    turns with the jaw: none."""
     from pipeline.assets.expression import load_expression_model
     from pipeline.build import build
     from pipeline.cohort.config import CohortConfig
     from pipeline.cohort.writer import write_cohort
     from pipeline.geometry.mesh import self_intersections
 
-    write_cohort(tmp_path / "scans", CohortConfig(groups=(("female", 5), ("male", 5)), texture_size=256, seed=1))
+    write_cohort(tmp_path / "scans", CohortConfig(groups=(("female", 5), ("male", 5)), texture_size=256))
     project = Project(tmp_path / "p", tmp_path / "scans")
     build(project, until="resample")
-    fit.run(project, fit.Config(sample="s006"))
-    rig.run(project, "s003", rig.Config(texture_size=64, eyes=False))
-    head = read_rig_layer(project.rig_layer("s003")).head
+    fit.run(project, fit.Config(sample="s010"))
+    rig.run(project, "s004", rig.Config(texture_size=64, eyes=False))
+    head = read_rig_layer(project.rig_layer("s004")).head
     mouth = mouth_triangles(head.vertices, head.faces, load_expression_model(None), lips_only=True)
     assert len(mouth) > 200
-    for weights in ({}, {"AU26": 1.0}, {"AU27": 1.0}):
+    for weights in ({}, {"AU26": 1.0}, {"AU27": 1.0}, {"AU26": 1.0, "AU12": 1.0}):
         assert len(self_intersections(evaluate_rig(head, weights), head.faces, mouth)) == 0, weights
