@@ -485,12 +485,10 @@ TRIANGLE_PRIOR_WEIGHT = 1.0
 
 def large_motion_aus(model: GenericExpressionModel) -> list[str]:
     """The tokens of the model's AUs whose largest offset exceeds :data:`LARGE_MOTION_MOUTH_WIDTHS`
-    of its mouth width (the corners' distance), in the model's order."""
-    ids = model.landmark_ids
-    v = np.asarray(model.vertices, np.float64)
-    width = float(np.linalg.norm(v[ids["mouth_corner_l"]] - v[ids["mouth_corner_r"]]))
+    of its mouth width (:attr:`GenericExpressionModel.mouth_width`), in the model's order."""
+    limit = LARGE_MOTION_MOUTH_WIDTHS * model.mouth_width
     return [token for token, d in model.aus.items()
-            if float(np.linalg.norm(np.asarray(d, np.float64), axis=1).max()) > LARGE_MOTION_MOUTH_WIDTHS * width]
+            if float(np.linalg.norm(np.asarray(d, np.float64), axis=1).max()) > limit]
 
 
 def _triangle_frames(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

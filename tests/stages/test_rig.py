@@ -253,29 +253,44 @@ def test_the_lips_do_not_pass_through_each_other_when_the_mouth_opens(project):
         assert len(self_intersections(posed, head.faces, mouth)) == 0, weights
 
 
+def _lip_pairs_of_a_cohort_rig(tmp_path, seed: int, texture_size: int, sample: str, subject: str,
+                               together: bool) -> tuple[int, list[int]]:
+    """The lip check on one subject's own rig from a 10-subject default cohort of ``seed``
+    (``texture_size`` texels), fitted through ``sample``, no eyes: (how many lip triangles,
+    piercing pairs at neutral, AU26, AU27 and AU26 + AU12). together: the whole cohort resampled
+    (build through resample: the group refinement shapes each face), else only the two."""
+    from pipeline.assets.expression import load_expression_model
+    from pipeline.build import build
+    from pipeline.cohort.config import CohortConfig
+    from pipeline.cohort.writer import write_cohort
+    from pipeline.geometry.mesh import self_intersections
+    from pipeline.stages import normalize, resample, scan
+
+    write_cohort(tmp_path / "scans", CohortConfig(groups=(("female", 5), ("male", 5)), texture_size=texture_size,
+                                                  seed=seed))
+    project = Project(tmp_path / "p", tmp_path / "scans")
+    if together:
+        build(project, until="resample")
+    else:
+        for stage in (scan, normalize, resample):
+            stage.run(project, stage.Config(), [sample, subject])
+    fit.run(project, fit.Config(sample=sample))
+    rig.run(project, subject, rig.Config(texture_size=64, eyes=False))
+    head = read_rig_layer(project.rig_layer(subject)).head
+    mouth = mouth_triangles(head.vertices, head.faces, load_expression_model(None), lips_only=True)
+    poses = ({}, {"AU26": 1.0}, {"AU27": 1.0}, {"AU26": 1.0, "AU12": 1.0})
+    return len(mouth), [len(self_intersections(evaluate_rig(head, w), head.faces, mouth)) for w in poses]
+
+
 def test_the_lips_stay_apart_on_a_subject_of_another_cohort(tmp_path):
     """The lip check on a subject's own rig from a 10-subject cohort of seed 1: s010 through the
     fit of s006 (the sample the whole cohort picks), scan conform on. Its AU26 piercing pairs
     below the nose: 20 with the deformation maps averaged along the mesh only (the lower lip
     pierced the lining behind it), 0 with them also averaged in space. (Its nostrils pierce each
     other, neutral: a known defect, not checked here.)"""
-    from pipeline.assets.expression import load_expression_model
-    from pipeline.cohort.config import CohortConfig
-    from pipeline.cohort.writer import write_cohort
-    from pipeline.geometry.mesh import self_intersections
-    from pipeline.stages import normalize, resample, scan
-
-    write_cohort(tmp_path / "scans", CohortConfig(groups=(("female", 5), ("male", 5)), texture_size=64, seed=1))
-    project = Project(tmp_path / "p", tmp_path / "scans")
-    for stage in (scan, normalize, resample):
-        stage.run(project, stage.Config(), ["s006", "s010"])
-    fit.run(project, fit.Config(sample="s006"))
-    rig.run(project, "s010", rig.Config(texture_size=64, eyes=False))
-    head = read_rig_layer(project.rig_layer("s010")).head
-    mouth = mouth_triangles(head.vertices, head.faces, load_expression_model(None), lips_only=True)
-    assert len(mouth) > 200
-    for weights in ({}, {"AU26": 1.0}, {"AU27": 1.0}, {"AU26": 1.0, "AU12": 1.0}):
-        assert len(self_intersections(evaluate_rig(head, weights), head.faces, mouth)) == 0, weights
+    triangles, pairs = _lip_pairs_of_a_cohort_rig(tmp_path, 1, 64, "s006", "s010", together=False)
+    assert triangles > 200
+    assert pairs == [0, 0, 0, 0], pairs
 
 
 def test_the_generic_models_lips_stay_apart_when_the_mouth_opens(anny):
@@ -297,19 +312,6 @@ def test_the_lower_lip_turns_with_the_opening_jaw_without_folding(tmp_path):
     triangles at the lower lip's lower border fold (2 piercing pairs at AU26 and at AU27, 5 at
     AU26 + AU12). Carried by its triangles (pipeline.model.rig.transfer_by_triangles) the lip
     turns with the jaw: none."""
-    from pipeline.assets.expression import load_expression_model
-    from pipeline.build import build
-    from pipeline.cohort.config import CohortConfig
-    from pipeline.cohort.writer import write_cohort
-    from pipeline.geometry.mesh import self_intersections
-
-    write_cohort(tmp_path / "scans", CohortConfig(groups=(("female", 5), ("male", 5)), texture_size=256))
-    project = Project(tmp_path / "p", tmp_path / "scans")
-    build(project, until="resample")
-    fit.run(project, fit.Config(sample="s010"))
-    rig.run(project, "s004", rig.Config(texture_size=64, eyes=False))
-    head = read_rig_layer(project.rig_layer("s004")).head
-    mouth = mouth_triangles(head.vertices, head.faces, load_expression_model(None), lips_only=True)
-    assert len(mouth) > 200
-    for weights in ({}, {"AU26": 1.0}, {"AU27": 1.0}, {"AU26": 1.0, "AU12": 1.0}):
-        assert len(self_intersections(evaluate_rig(head, weights), head.faces, mouth)) == 0, weights
+    triangles, pairs = _lip_pairs_of_a_cohort_rig(tmp_path, 0, 256, "s010", "s004", together=True)
+    assert triangles > 200
+    assert pairs == [0, 0, 0, 0], pairs
