@@ -227,6 +227,11 @@ def to_normalised_frame(vertices: np.ndarray, aus: Mapping[str, np.ndarray],
     return moved, rotated, n
 
 
+#: The subnasale's height above the mouth corners' midpoint, in mouth widths, for a model that has no
+#: ``subnasale`` landmark (:meth:`GenericExpressionModel.below_nose`): CC0 and FACSHuman 0.28, ICT 0.39.
+SUBNASALE_MOUTH_WIDTHS = 0.3
+
+
 @dataclass(frozen=True)
 class GenericExpressionModel:
     """A neutral head with FACS AU blend shapes (conventions: module docstring).
@@ -334,3 +339,15 @@ class GenericExpressionModel:
         """|M_R M_L| of the neutral head, mm (the normalisation's reference mouth width)."""
         lm = self.landmarks()
         return float(np.linalg.norm(lm["mouth_corner_l"] - lm["mouth_corner_r"]))
+
+    def below_nose(self) -> np.ndarray:
+        """(n,) bool: the vertices below the subnasale in the neutral head (the lips, the chin,
+        the mouth socket; not the nostrils). A model without a ``subnasale`` landmark takes the
+        height SUBNASALE_MOUTH_WIDTHS mouth widths above its mouth corners' midpoint instead."""
+        lm = self.landmarks()
+        if "subnasale" in lm:
+            height = float(lm["subnasale"][1])
+        else:
+            height = float((lm["mouth_corner_l"][1] + lm["mouth_corner_r"][1]) / 2) + \
+                SUBNASALE_MOUTH_WIDTHS * self.mouth_width
+        return self.vertices[:, 1] < height

@@ -110,6 +110,19 @@ class FitRules:
         side) also followed the skin and changed the transferred AU26 near the mouth corners
         (a 4-subject cohort's average face: 3 piercing pairs at AU26, 0 with 14 / 6); on 10-subject
         cohorts of seeds 0-2 the two gave the same counts within a few pairs.
+        lip_shell_rise_mm : under the lips (below the model's subnasale,
+        :meth:`~pipeline.model.expression.GenericExpressionModel.below_nose`) the correspondence's
+        shell tie rises linearly from 0 at the sample's skin to full at this depth (0: full at
+        every depth, as above the nose). The shallow shell there is skin on the underside of the
+        sample's lip (its overhang over the chin groove, the vermilion's roll into the mouth line):
+        on a face whose lip does not overhang, a broad skin patch dragged it above its inside
+        neighbours and folded the lower lip's border (normals 95 deg off the generic's), and the
+        jaw opening pierced there. With a weak tie it bends with those neighbours (the thin-plate
+        field). Lip pairs (neutral, AU26, AU27, AU26+AU12) over the 12 faces of 10-subject CC0
+        cohorts, seeds 0-6 (seen) -> 7, 8 (held out), 0 -> 6 mm: 137 -> 103 and 34 -> 17; at
+        AU26/AU27 alone 72 -> 54 and 22 -> 4 (3 / 1.5 mm: 105 / 129 on seeds 0-6). The nostrils are
+        left as they were: the same rise above the nose moved their neutral pairs 564 -> 555 with
+        seed 5 180 -> 237.
         poke_mm, poke_depth_mm, poke_iterations : an outside vertex of the sample's head that a
         frontal view sees (:func:`frontal`) more than ``poke_mm`` in front of the resampled
         surface (over its interior) becomes an inside vertex ``poke_depth_mm`` behind it (its
@@ -132,6 +145,7 @@ class FitRules:
     shell_mm: float = 14.0
     shell_full_mm: float = 6.0
     shell_weight: float = 1.0
+    lip_shell_rise_mm: float = 6.0
     poke_mm: float = 1.0
     poke_depth_mm: float = 0.5
     poke_iterations: int = 3
@@ -141,6 +155,8 @@ class FitRules:
         if not 0 <= self.shell_full_mm <= self.shell_mm or not self.shell_weight >= 0:
             raise ValueError(f"shell lengths must satisfy 0 <= shell_full_mm <= shell_mm, and shell_weight >= 0, got "
                              f"{self.shell_full_mm}, {self.shell_mm}, {self.shell_weight}")
+        if not self.lip_shell_rise_mm >= 0:
+            raise ValueError(f"lip_shell_rise_mm must be >= 0, got {self.lip_shell_rise_mm}")
         if not self.eye_opening_margin_mm >= 0:
             raise ValueError(f"eye_opening_margin_mm must be >= 0, got {self.eye_opening_margin_mm}")
         if not self.anchor_gap_mm > 0 or self.min_anchors < 4:
@@ -729,10 +745,14 @@ def fit_generic_model(model: GenericExpressionModel, face_points: np.ndarray, la
         offsets = np.concatenate([offsets, np.full(int(poking.sum()), -rules.poke_depth_mm)])[order]
         nearest = np.concatenate([nearest, tree.query(out.point[poking])[1].astype(np.int64)])[order]
     # 2. the correspondence's shell: vertices under the sample's resampled surface keep their
-    # offset from the surface point in front of them on every face
+    # offset from the surface point in front of them on every face (under the lips, the shallower
+    # the looser: FitRules.lip_shell_rise_mm)
     candidates = np.flatnonzero((groups < 0) & ~np.isin(np.arange(n), inside))
     keep, under, weight = _under(surface, head[candidates], rules)
     shell = candidates[keep]
+    if rules.lip_shell_rise_mm > 0:
+        rise = np.clip(under.distance[keep] / rules.lip_shell_rise_mm, 0.0, 1.0)
+        weight = np.where(model.below_nose()[shell], weight * rise, weight)
     return FitCorrespondence(**{**_fields(provisional), "head": head, "shell": shell,
                                 "shell_triangles": under.triangle[keep].astype(np.int64),
                                 "shell_barycentric": under.bary[keep], "shell_offsets": head[shell] - under.point[keep],

@@ -239,7 +239,7 @@ def mouth_triangles(vertices: np.ndarray, faces: np.ndarray, model: GenericExpre
     corners = v[[ids["mouth_corner_r"], ids["mouth_corner_l"]]]
     near = np.linalg.norm(v - corners.mean(axis=0), axis=1) < 0.8 * np.linalg.norm(corners[1] - corners[0])
     if lips_only:
-        near &= model.vertices[:, 1] < model.vertices[ids["subnasale"], 1]
+        near &= model.below_nose()
     return np.flatnonzero(near[np.asarray(faces)].all(axis=1))
 
 

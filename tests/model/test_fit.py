@@ -225,6 +225,40 @@ def test_the_lips_stay_apart_on_a_changed_face(generic, resampled):
         assert len(self_intersections(posed, c.faces, mouth)) == 0, pose
 
 
+def test_the_shell_under_the_lips_is_tied_the_more_loosely_the_shallower_it_lies(generic, known):
+    """FitRules.lip_shell_rise_mm: below the nose the correspondence's shell tie rises from 0 at
+    the sample's skin to full at that depth (then falls to 0 at shell_mm as everywhere); above it
+    (the nostrils) it is full from the skin on. The rule off gives the full tie below too."""
+    from pipeline.model.fit import FitRules
+
+    points, c = known
+    rules = FitRules()
+    below = generic.below_nose()[c.shell]
+    depth = np.linalg.norm(c.shell_offsets, axis=1)
+    assert below.sum() > 100 and (below & (depth < 3)).sum() > 20 and (~below).sum() > 100
+    full = rules.shell_weight * np.clip((rules.shell_mm - depth) / (rules.shell_mm - rules.shell_full_mm), 0, 1)
+    np.testing.assert_allclose(c.shell_weights[~below], full[~below])
+    np.testing.assert_allclose(c.shell_weights[below], full[below] * np.clip(depth[below] / 6.0, 0, 1))
+    off = fit_generic_model(generic, points, c.layout, {n: TRUTH.apply(p[None])[0] for n, p in generic.landmarks().items()},
+                            rules=FitRules(lip_shell_rise_mm=0.0), sample="generic")
+    np.testing.assert_array_equal(off.shell, c.shell)
+    np.testing.assert_allclose(off.shell_weights, full)
+    with pytest.raises(ValueError, match="lip_shell_rise_mm must be >= 0, got -1"):
+        FitRules(lip_shell_rise_mm=-1.0)
+
+
+def test_a_model_without_a_subnasale_finds_the_parts_below_the_nose_from_its_mouth(generic):
+    """GenericExpressionModel.below_nose without a subnasale landmark: the height 0.3 mouth widths
+    above the mouth corners (CC0's subnasale lies 0.28 above) splits the head almost as the
+    landmark does, the mouth corners below and the nose tip above."""
+    ids = dict(generic.landmark_ids)
+    del ids["subnasale"]
+    bare = dataclasses.replace(generic, landmark_ids=ids)
+    mask = bare.below_nose()
+    assert (mask == generic.below_nose()).mean() > 0.99
+    assert mask[[ids["mouth_corner_r"], ids["mouth_corner_l"]]].all() and not mask[ids["nose_tip"]]
+
+
 def test_the_eye_openings_give_no_targets_and_their_vertices_follow(generic, resampled, known):
     """Issue 9 item 3: with the sample's eye openings (pca.eye_region_mask of its lattice) left out,
     no inside vertex lands on a triangle touching them (grown by the margin), vertices that sat on

@@ -315,3 +315,15 @@ def test_the_lower_lip_turns_with_the_opening_jaw_without_folding(tmp_path):
     triangles, pairs = _lip_pairs_of_a_cohort_rig(tmp_path, 0, 256, "s010", "s004", together=True)
     assert triangles > 200
     assert pairs == [0, 0, 0, 0], pairs
+
+
+def test_the_lower_lip_border_keeps_its_shape_on_a_face_whose_lip_does_not_overhang(tmp_path):
+    """The lip check on s008's rig from a 10-subject default cohort of seed 8 (all resampled
+    together, 256 texels), fitted through s007 (the sample the cohort picks). The skin on the
+    underside of the sample's lower lip lies under its resampled surface (the fit's shell); tied
+    at full weight to a broad patch of the skin in front, it rode above its neighbours on s008,
+    whose lip hardly overhangs, and the lips pierced: 3 pairs at neutral, 8 at AU26 and at AU27.
+    With the tie rising from 0 at the skin (FitRules.lip_shell_rise_mm) it bends with them: none."""
+    triangles, pairs = _lip_pairs_of_a_cohort_rig(tmp_path, 8, 256, "s007", "s008", together=True)
+    assert triangles > 200
+    assert pairs == [0, 0, 0, 0], pairs
