@@ -227,9 +227,18 @@ def cmd_demo(args) -> int:
     rigs = demo_rigs(project)
     lap("rigs")
     if rigs:
+        from dataclasses import replace
+
         from pipeline.render.batch import demo_design
 
-        report = render_with_progress(demo_design(project), project, args.jobs, None, args.force, args.quiet)
+        design = demo_design(project)
+        settings = design.render
+        if args.size is not None:
+            settings = replace(settings, width=args.size, height=args.size)
+        if args.spp is not None:
+            settings = replace(settings, spp=args.spp)
+        report = render_with_progress(replace(design, render=settings), project, args.jobs, None, args.force,
+                                      args.quiet)
         log.info("%s", report.summary())
         lap("renders")
     log.info("demo finished in %.1f s (%s): project %s", time.perf_counter() - start,
@@ -901,6 +910,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--project", default=DEFAULT_PROJECT, help=f"project directory (default ./{DEFAULT_PROJECT})")
     demo.add_argument("--jobs", type=_positive_int, default=1, metavar="N",
                       help="render processes (default 1: Mitsuba's LLVM backend already uses every core)")
+    demo.add_argument("--size", type=_positive_int, metavar="PX",
+                      help="render the demo design at PX x PX pixels (default: the design's 512)")
+    demo.add_argument("--spp", type=_positive_int, help="samples per pixel of the demo renders (default: the design's 32)")
     _add_cohort_options(demo)
     with_build_options(demo)
     demo.set_defaults(func=cmd_demo)

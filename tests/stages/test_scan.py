@@ -152,9 +152,19 @@ def test_same_seed_gives_byte_identical_scan_layers(tmp_path):
 
 
 def test_demo_builds_a_model_and_its_scan_landmarks_lie_on_the_surface(tmp_path):
-    """The README's main command, on a 3-subject cohort: every stage's layer validates."""
-    assert run_cli("demo", "--project", tmp_path / "p", "--women", 2, "--men", 1) == 0
+    """The README's main command, on a 3-subject cohort and at 48 px, 2 spp (the design's 512 px,
+    32 spp took 2/3 of this test's 4.5 min): every stage's layer validates, and the demo design's
+    84 images (2 faces x 7 expressions x 3 gazes x 2 views) come out at that size, as EXR and PNG,
+    with the manifest and the contact sheet."""
+    from PIL import Image
+
+    assert run_cli("demo", "--project", tmp_path / "p", "--women", 2, "--men", 1, "--size", 48, "--spp", 2) == 0
     project = tmp_path / "p"
+    renders = project / "renders" / "demo"
+    exr, png = sorted(renders.glob("*_studio.exr")), sorted(renders.glob("*_studio.png"))
+    assert len(exr) == len(png) == 84 and {p.stem for p in exr} == {p.stem for p in png}
+    assert Image.open(png[0]).size == (48, 48)
+    assert (renders / "manifest.csv").read_text().count("\n") == 85 and (renders / "contact_sheet.png").is_file()
     for name in ("normalize.usda", "resample.usdc"):
         layers = sorted(project.glob(f"subjects/*/{name}"))
         assert len(layers) == 3 and all(validation_errors(p) == [] for p in layers)
