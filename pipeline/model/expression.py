@@ -341,8 +341,8 @@ class GenericExpressionModel:
         return float(np.linalg.norm(lm["mouth_corner_l"] - lm["mouth_corner_r"]))
 
     def below_nose(self) -> np.ndarray:
-        """(n,) bool: the vertices below the subnasale in the neutral head (the lips, the chin,
-        the mouth socket; not the nostrils). A model without a ``subnasale`` landmark takes the
+        """(n,) bool: the vertices below the subnasale in the neutral head, along the model's +y
+        (the lips, the chin, the mouth socket; not the nostrils). A model without a ``subnasale`` landmark takes the
         height SUBNASALE_MOUTH_WIDTHS mouth widths above its mouth corners' midpoint instead."""
         lm = self.landmarks()
         if "subnasale" in lm:

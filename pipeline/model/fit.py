@@ -119,10 +119,11 @@ class FitRules:
         neighbours and folded the lower lip's border (normals 95 deg off the generic's), and the
         jaw opening pierced there. With a weak tie it bends with those neighbours (the thin-plate
         field). Lip pairs (neutral, AU26, AU27, AU26+AU12) over the 12 faces of 10-subject CC0
-        cohorts, seeds 0-6 (seen) -> 7, 8 (held out), 0 -> 6 mm: 137 -> 103 and 34 -> 17; at
-        AU26/AU27 alone 72 -> 54 and 22 -> 4 (3 / 1.5 mm: 105 / 129 on seeds 0-6). The nostrils are
-        left as they were: the same rise above the nose moved their neutral pairs 564 -> 555 with
-        seed 5 180 -> 237.
+        cohorts, seeds 0-6 (seen) -> 7, 8 (held out) -> 9, 10 (built after it landed), 0 -> 6 mm:
+        137 -> 103, 34 -> 17 and 41 -> 19; at AU26/AU27 alone 72 -> 54, 22 -> 4 and 16 -> 12 (3 /
+        1.5 mm: 105 / 129 on seeds 0-6). The nostrils are left as they were: the same rise above
+        the nose moved their neutral pairs 564 -> 555 with seed 5 180 -> 237. The sample's own head
+        keeps the full tie (the rise there too: no change on seeds 9, 10 nor the ICT ground truth).
         poke_mm, poke_depth_mm, poke_iterations : an outside vertex of the sample's head that a
         frontal view sees (:func:`frontal`) more than ``poke_mm`` in front of the resampled
         surface (over its interior) becomes an inside vertex ``poke_depth_mm`` behind it (its
