@@ -43,7 +43,8 @@ layout (a subject, an average, a caricature) yields a fitted wireframe. Here:
    *anchors* (the deformable vertices just in front of it: an eyeball's eyelids). For the sample
    itself, outside vertices that a frontal view would see in front of its scanned surface (a
    generic nose larger than the sample's) are held just behind it, as inside vertices with a
-   small negative offset (:class:`FitRules`).
+   small negative offset, in the sample's head only: the correspondence leaves them to follow on
+   other faces (:class:`FitRules`).
 
 :func:`fitted_head` repeats steps 3-4 for any face in the layout: inside vertices are placed on
 that face by the stored rule (their displacement from the sample's head, beyond the best affine
@@ -129,7 +130,14 @@ class FitRules:
         surface (over its interior) becomes an inside vertex ``poke_depth_mm`` behind it (its
         normal offset), for up to ``poke_iterations`` rounds: the scan shows no surface there, so
         nothing of the head may stand in front of it (the underside of a nose larger than the
-        sample's).
+        sample's). That hold is the sample's own head's: the correspondence does not carry those
+        vertices as inside (nor shell) vertices, so on other faces they follow the thin-plate field
+        instead of being laid onto the sample's stretched triangles under the nose (each of them is
+        on one), which on those faces bridge other anatomy. Neutral nostril pairs over the 12 faces
+        of 10-subject CC0 cohorts, seeds 0-10 (seen), carried -> not: 59 / 5 / 0 / 121 / 147 / 180 /
+        52 / 73 / 41 / 1333 / 86 -> 59 / 0 / 0 / 38 / 7 / 44 / 54 / 73 / 3 / 501 / 23 (2,097 -> 802;
+        seeds 0, 2 and 7 hold none; seeds 11 and 12, built afterwards, hold none either: 73 / 57);
+        lip pairs unchanged.
         eye_opening_margin_mm : the eye openings given to :func:`fit_generic_model` (the scanned
         eyeball surface and the lid margins over it) grow by this much (in the x-y plane of the
         sample's frame) before they are left out of the data term: the openings of the other faces
@@ -716,6 +724,7 @@ def fit_generic_model(model: GenericExpressionModel, face_points: np.ndarray, la
     anchors = _anchors(x, groups, rules)
     triangles, bary, nearest = foot.triangle[inside].astype(np.int64), foot.bary[inside], nearest.astype(np.int64)
     tree = cKDTree(points)
+    paired = inside.copy()
     # 1. the sample's head: the aligned generic model deformed onto the sample, with the vertices
     # under its own skin following the skin in front of them; vertices that then poke out through
     # the resampled surface (the scan shows nothing there) are put just behind it and held there
@@ -747,14 +756,19 @@ def fit_generic_model(model: GenericExpressionModel, face_points: np.ndarray, la
         nearest = np.concatenate([nearest, tree.query(out.point[poking])[1].astype(np.int64)])[order]
     # 2. the correspondence's shell: vertices under the sample's resampled surface keep their
     # offset from the surface point in front of them on every face (under the lips, the shallower
-    # the looser: FitRules.lip_shell_rise_mm)
+    # the looser: FitRules.lip_shell_rise_mm). The vertices held behind the sample's surface are
+    # neither inside nor shell: that hold is the sample's alone (FitRules.poke_mm), and on other
+    # faces they follow the rest of the outside.
     candidates = np.flatnonzero((groups < 0) & ~np.isin(np.arange(n), inside))
     keep, under, weight = _under(surface, head[candidates], rules)
     shell = candidates[keep]
     if rules.lip_shell_rise_mm > 0:
         rise = np.clip(under.distance[keep] / rules.lip_shell_rise_mm, 0.0, 1.0)
         weight = np.where(model.below_nose()[shell], weight * rise, weight)
-    return FitCorrespondence(**{**_fields(provisional), "head": head, "shell": shell,
+    carried = np.isin(inside, paired)
+    return FitCorrespondence(**{**_fields(provisional), "head": head, "inside": inside[carried],
+                                "triangles": triangles[carried], "barycentric": bary[carried],
+                                "offsets": offsets[carried], "nearest": nearest[carried], "shell": shell,
                                 "shell_triangles": under.triangle[keep].astype(np.int64),
                                 "shell_barycentric": under.bary[keep], "shell_offsets": head[shell] - under.point[keep],
                                 "shell_weights": weight})

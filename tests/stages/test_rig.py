@@ -253,17 +253,13 @@ def test_the_lips_do_not_pass_through_each_other_when_the_mouth_opens(project):
         assert len(self_intersections(posed, head.faces, mouth)) == 0, weights
 
 
-def _lip_pairs_of_a_cohort_rig(tmp_path, seed: int, texture_size: int, sample: str, subject: str,
-                               together: bool) -> tuple[int, list[int]]:
-    """The lip check on one subject's own rig from a 10-subject default cohort of ``seed``
-    (``texture_size`` texels), fitted through ``sample``, no eyes: (how many lip triangles,
-    piercing pairs at neutral, AU26, AU27 and AU26 + AU12). together: the whole cohort resampled
-    (build through resample: the group refinement shapes each face), else only the two."""
-    from pipeline.assets.expression import load_expression_model
+def _cohort_rig(tmp_path, seed: int, texture_size: int, sample: str, subject: str, together: bool):
+    """One subject's own rig head from a 10-subject default cohort of ``seed`` (``texture_size``
+    texels), fitted through ``sample``, no eyes. together: the whole cohort resampled (build
+    through resample: the group refinement shapes each face), else only the two."""
     from pipeline.build import build
     from pipeline.cohort.config import CohortConfig
     from pipeline.cohort.writer import write_cohort
-    from pipeline.geometry.mesh import self_intersections
     from pipeline.stages import normalize, resample, scan
 
     write_cohort(tmp_path / "scans", CohortConfig(groups=(("female", 5), ("male", 5)), texture_size=texture_size,
@@ -276,10 +272,39 @@ def _lip_pairs_of_a_cohort_rig(tmp_path, seed: int, texture_size: int, sample: s
             stage.run(project, stage.Config(), [sample, subject])
     fit.run(project, fit.Config(sample=sample))
     rig.run(project, subject, rig.Config(texture_size=64, eyes=False))
-    head = read_rig_layer(project.rig_layer(subject)).head
+    return read_rig_layer(project.rig_layer(subject)).head
+
+
+def _lip_pairs_of_a_cohort_rig(tmp_path, seed: int, texture_size: int, sample: str, subject: str,
+                               together: bool) -> tuple[int, list[int]]:
+    """The lip check on :func:`_cohort_rig`: (how many lip triangles, piercing pairs at neutral,
+    AU26, AU27 and AU26 + AU12)."""
+    from pipeline.assets.expression import load_expression_model
+    from pipeline.geometry.mesh import self_intersections
+
+    head = _cohort_rig(tmp_path, seed, texture_size, sample, subject, together)
     mouth = mouth_triangles(head.vertices, head.faces, load_expression_model(None), lips_only=True)
     poses = ({}, {"AU26": 1.0}, {"AU27": 1.0}, {"AU26": 1.0, "AU12": 1.0})
     return len(mouth), [len(self_intersections(evaluate_rig(head, w), head.faces, mouth)) for w in poses]
+
+
+def test_the_nostrils_stay_apart_where_the_sample_held_a_larger_generic_nose_behind_its_own(tmp_path):
+    """Neutral nostril pairs (mouth-region triangles above the subnasale piercing each other) on
+    s005's rig from a 10-subject default cohort of seed 4 (all resampled together, 256 texels),
+    fitted through s004 (the sample the cohort picks). The fit held 17 vertices under the generic
+    nose behind s004's scanned surface, each on one of s004's stretched triangles under the nose;
+    carried to s005 as inside vertices on those triangles they pierced its nostrils (51 pairs).
+    Left to follow on other faces: none."""
+    from pipeline.assets.expression import load_expression_model
+    from pipeline.geometry.mesh import self_intersections
+
+    head = _cohort_rig(tmp_path, 4, 256, "s004", "s005", together=True)
+    model = load_expression_model(None)
+    lips = mouth_triangles(head.vertices, head.faces, model, lips_only=True)
+    nose = np.setdiff1d(mouth_triangles(head.vertices, head.faces, model), lips)
+    assert len(nose) > 100
+    pairs = self_intersections(head.vertices, head.faces, nose)
+    assert len(pairs) == 0, f"{len(pairs)} piercing pairs"
 
 
 def test_the_lips_stay_apart_on_a_subject_of_another_cohort(tmp_path):
