@@ -132,12 +132,12 @@ class FitRules:
         nothing of the head may stand in front of it (the underside of a nose larger than the
         sample's). That hold is the sample's own head's: the correspondence does not carry those
         vertices as inside (nor shell) vertices, so on other faces they follow the thin-plate field
-        instead of being laid onto the sample's stretched triangles under the nose (each of them is
-        on one), which on those faces bridge other anatomy. Neutral nostril pairs over the 12 faces
-        of 10-subject CC0 cohorts, seeds 0-10 (seen), carried -> not: 59 / 5 / 0 / 121 / 147 / 180 /
-        52 / 73 / 41 / 1333 / 86 -> 59 / 0 / 0 / 38 / 7 / 44 / 54 / 73 / 3 / 501 / 23 (2,097 -> 802;
-        seeds 0, 2 and 7 hold none; seeds 11 and 12, built afterwards, hold none either: 73 / 57);
-        lip pairs unchanged.
+        instead of being laid onto the sample's stretched triangles under the nose (109 of the 113
+        held on seeds 0-10 sit on one), which on those faces bridge other anatomy. Neutral nostril
+        pairs over the 12 faces of 10-subject CC0 cohorts, seeds 0-10 (seen), carried -> not: 59 /
+        5 / 0 / 121 / 147 / 180 / 52 / 73 / 41 / 1333 / 86 -> 59 / 0 / 0 / 38 / 7 / 44 / 54 / 73 /
+        3 / 501 / 23 (2,097 -> 802; seeds 0, 2 and 7 hold none; seeds 11 and 12, built afterwards,
+        hold none either: 73 / 57); lip pairs unchanged.
         eye_opening_margin_mm : the eye openings given to :func:`fit_generic_model` (the scanned
         eyeball surface and the lid margins over it) grow by this much (in the x-y plane of the
         sample's frame) before they are left out of the data term: the openings of the other faces
