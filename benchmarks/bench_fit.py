@@ -18,8 +18,9 @@ fitted through its own resampled head moved by a similarity (residual, transform
 ``--lips`` (issue 8's lip check, instead of the above): for each generic model (``default``: the
 CC0 one; else a FACSHuman targets or ICT-FaceKit Light folder), the fit stage (forced) through the
 project's default sample -- its seconds and face-region residual -- then the rig stage (forced, no
-eyes, 64^2 texture) of each named face (``facestim face`` faces of ``--project``, a built project,
-or ``average_female`` / ``average_male`` made in the cohort built as above): its seconds and, per
+eyes, 64^2 texture) of each named face (``facestim face`` faces or subject ids of ``--project``, a
+built project, or ``average_female`` / ``average_male`` made in the cohort built as above): its
+seconds and, per
 pose (neutral and each of AU25, AU26, AU27, AU25+AU26 and each with AU12, those the model has, at
 weight 1), the triangle pairs of the mouth region that pierce each other
 (:func:`pipeline.geometry.mesh.self_intersections` over :func:`pipeline.model.rig.mouth_triangles`,

@@ -219,7 +219,7 @@ def test_the_mouth_socket_and_the_nostrils_stay_apart_on_a_cohort_of_ten(tmp_pat
     fit.run(project, fit.Config(sample="s010"))
     c = read_fit_layer(project.fit_layer)
     generic = load_expression_model(None)
-    above_nose_base = generic.vertices[:, 1] > generic.vertices[generic.landmark_ids["subnasale"], 1]
+    above_nose_base = ~generic.below_nose()
     mouth = mouth_triangles(c.head, c.faces, generic)
     assert c.sample == "s010" and len(mouth) > 200
     assert len(self_intersections(c.head, c.faces, mouth)) == 0
