@@ -138,41 +138,55 @@ class ScanData:
 
 def self_intersections(vertices: np.ndarray, faces: np.ndarray, subset: np.ndarray | None = None,
                        eps: float = 1e-9) -> np.ndarray:
-    """Edges of a triangle mesh that pierce one of its triangles (a self-intersection), pure numpy
-    (Moeller-Trumbore segment tests, every edge against every triangle not sharing a vertex with it).
+    """Edges of a triangle mesh that pierce one of its triangles (a self-intersection), numpy/scipy
+    (Moeller-Trumbore segment tests of every edge against every triangle not sharing a vertex with
+    it whose bounding sphere it reaches).
 
     vertices : (n, 3) float64; faces : (m, 3) int; subset : optional (k,) triangle ids to test among
-    themselves (a region such as the lips: the test is O(edges x triangles)). Returns (p, 2) int64
-    rows [a triangle owning the piercing edge, the pierced triangle]; empty when none.
+    themselves (a region such as the lips). Returns (p, 2) int64 rows [a triangle owning the
+    piercing edge, the pierced triangle], ordered by edge then triangle; empty when none.
     """
+    from scipy.spatial import cKDTree
+
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     tri_ids = np.arange(len(f)) if subset is None else np.asarray(subset, np.int64)
     tris = f[tri_ids]
+    if not len(tris):
+        return np.zeros((0, 2), np.int64)
     edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
     owner = np.tile(tri_ids, 3)
     edges, first = np.unique(np.sort(edges, axis=1), axis=0, return_index=True)
     owner = owner[first]
-    out = []
-    a, b, c = v[tris[:, 0]], v[tris[:, 1]], v[tris[:, 2]]
-    e1, e2 = b - a, c - a
-    for s in range(0, len(edges), 256):
-        ed = edges[s:s + 256]
-        p0, d = v[ed[:, 0]][:, None], (v[ed[:, 1]] - v[ed[:, 0]])[:, None]          # (k, 1, 3)
-        h = np.cross(d, e2[None])
-        det = np.einsum("kmi,mi->km", h, e1)
-        ok = np.abs(det) > eps
-        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        t0 = p0 - a[None]
-        u = np.einsum("kmi,kmi->km", t0, h) * inv
-        q = np.cross(t0, e1[None])
-        w = np.einsum("kmi,kmi->km", np.broadcast_to(d, q.shape), q) * inv
-        t = np.einsum("kmi,mi->km", q, e2) * inv
-        hit = ok & (u > eps) & (w > eps) & (u + w < 1 - eps) & (t > eps) & (t < 1 - eps)
-        shares = (tris[None, :, :, None] == ed[:, None, None, :]).any(axis=(2, 3))
-        k, m = np.nonzero(hit & ~shares)
-        out.append(np.column_stack([owner[s + k], tri_ids[m]]))
-    return np.concatenate(out) if out else np.zeros((0, 2), np.int64)
+    corners = v[tris]                                                          # (k, 3, 3)
+    centre = corners.mean(axis=1)
+    reach = np.linalg.norm(corners - centre[:, None], axis=2).max(axis=1)
+    middle = (v[edges[:, 0]] + v[edges[:, 1]]) / 2
+    half = np.linalg.norm(v[edges[:, 1]] - v[edges[:, 0]], axis=1) / 2
+    near = cKDTree(centre).query_ball_point(middle, half + reach.max() + eps)
+    ei = np.repeat(np.arange(len(edges)), [len(h) for h in near])
+    ti = np.concatenate([np.asarray(h, np.int64) for h in near]) if len(ei) else np.zeros(0, np.int64)
+    close = np.linalg.norm(middle[ei] - centre[ti], axis=1) <= half[ei] + reach[ti] + eps
+    ei, ti = ei[close], ti[close]
+    shares = (tris[ti] == edges[ei, 0:1]).any(axis=1) | (tris[ti] == edges[ei, 1:2]).any(axis=1)
+    ei, ti = ei[~shares], ti[~shares]
+    a = corners[ti, 0]
+    e1, e2 = corners[ti, 1] - a, corners[ti, 2] - a
+    p0 = v[edges[ei, 0]]
+    d = v[edges[ei, 1]] - p0
+    h = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", h, e1)
+    ok = np.abs(det) > eps
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    t0 = p0 - a
+    u = np.einsum("ij,ij->i", t0, h) * inv
+    q = np.cross(t0, e1)
+    w = np.einsum("ij,ij->i", d, q) * inv
+    t = np.einsum("ij,ij->i", q, e2) * inv
+    hit = ok & (u > eps) & (w > eps) & (u + w < 1 - eps) & (t > eps) & (t < 1 - eps)
+    ei, ti = ei[hit], ti[hit]
+    order = np.lexsort((ti, ei))
+    return np.column_stack([owner[ei[order]], tri_ids[ti[order]]]).astype(np.int64)
 
 
 def vertex_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:

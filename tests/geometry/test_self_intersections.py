@@ -29,3 +29,36 @@ def test_a_sheet_folded_through_another_is_found():
     assert set(np.unique(hits)) & set(range(len(f))) and set(np.unique(hits)) & set(range(len(f), 2 * len(f)))
     # only the triangles asked about are tested
     assert len(self_intersections(np.vstack([v, v2]), np.vstack([f, f2 + len(v)]), subset=np.arange(len(f)))) == 0
+
+
+def _brute_force(v, f):
+    """Every edge against every triangle (the definition), one pair at a time."""
+    edges = {}
+    for t, tri in enumerate(f):
+        for a, b in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])):
+            edges.setdefault(tuple(sorted((a, b))), t)
+    out = []
+    for (a, b), owner in sorted(edges.items()):
+        p, d = v[a], v[b] - v[a]
+        for t, tri in enumerate(f):
+            if a in tri or b in tri:
+                continue
+            q0, e1, e2 = v[tri[0]], v[tri[1]] - v[tri[0]], v[tri[2]] - v[tri[0]]
+            m = np.column_stack([-d, e1, e2])
+            if abs(np.linalg.det(m)) < 1e-12:
+                continue
+            s, u, w = np.linalg.solve(m, p - q0)
+            if 1e-9 < s < 1 - 1e-9 and u > 1e-9 and w > 1e-9 and u + w < 1 - 1e-9:
+                out.append((owner, t))
+    return out
+
+
+def test_the_bounding_sphere_search_finds_exactly_the_pairs_every_edge_against_every_triangle_finds():
+    v, f = _grid(8)
+    found = 0
+    for seed in range(5):
+        crumpled = v + np.random.default_rng(seed).normal(0, [0.3, 0.3, 1.5], v.shape)   # folds through itself
+        expected = _brute_force(crumpled, f)
+        assert [tuple(p) for p in self_intersections(crumpled, f)] == expected
+        found += len(expected)
+    assert found > 10
