@@ -5,7 +5,8 @@ import numpy as np
 from pipeline.geometry.mesh import self_intersections
 
 
-def _grid(n=6, z=0.0):
+def grid_sheet(n=6, z=0.0):
+    """An n x n grid of 1 mm squares at height z, two triangles each: (n^2, 3) vertices, faces."""
     x, y = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
     v = np.column_stack([x.ravel(), y.ravel(), np.full(n * n, z)])
     i = np.arange(n * n).reshape(n, n)
@@ -14,15 +15,15 @@ def _grid(n=6, z=0.0):
 
 
 def test_a_flat_grid_and_two_parallel_sheets_do_not_intersect():
-    v, f = _grid()
+    v, f = grid_sheet()
     assert len(self_intersections(v, f)) == 0
-    v2, f2 = _grid(z=1.0)
+    v2, f2 = grid_sheet(z=1.0)
     assert len(self_intersections(np.vstack([v, v2]), np.vstack([f, f2 + len(v)]))) == 0
 
 
 def test_a_sheet_folded_through_another_is_found():
-    v, f = _grid()
-    v2, f2 = _grid(z=-0.5)
+    v, f = grid_sheet()
+    v2, f2 = grid_sheet(z=-0.5)
     v2 = v2[:, [0, 2, 1]] + [0.0, 2.2, -2.5]  # a vertical sheet (y = 1.7, z -2.5..2.5) through the grid
     hits = self_intersections(np.vstack([v, v2]), np.vstack([f, f2 + len(v)]))
     assert len(hits) > 0
@@ -54,7 +55,7 @@ def _brute_force(v, f):
 
 
 def test_the_bounding_sphere_search_finds_exactly_the_pairs_every_edge_against_every_triangle_finds():
-    v, f = _grid(8)
+    v, f = grid_sheet(8)
     found = 0
     for seed in range(5):
         crumpled = v + np.random.default_rng(seed).normal(0, [0.3, 0.3, 1.5], v.shape)   # folds through itself
