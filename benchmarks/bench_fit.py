@@ -25,7 +25,9 @@ pose (neutral and each of AU25, AU26, AU27, AU25+AU26 and each with AU12, those 
 weight 1), the triangle pairs of the mouth region that pierce each other
 (:func:`pipeline.geometry.mesh.self_intersections` over :func:`pipeline.model.rig.mouth_triangles`,
 as tests/stages/test_rig.py checks), split into pairs of the lips (both triangles below the generic
-model's subnasale, ``lips_only``) and the rest (the nostrils).
+model's subnasale, ``lips_only``) and the rest (the nostrils); the neutral head's distance from
+the face over the fit's face-region inside vertices (mean, max); and what the rig stage untangled
+(its report's ``untangled``: per pose, the piercing pairs before and after and the vertices moved).
 
 Target (issue 8 item 2): the sample's fitted head matches its resampled surface, mean distance
 <= 0.5 mm over the face region. ``rows(argv)`` returns the figures (benchmarks/_table.py).
@@ -126,9 +128,14 @@ def lip_rows(project: Project, models: list[str], faces: list[str]) -> list[Row]
         out.append(Row(f"lips {label}", f"fit through {c.sample}: seconds / residual mean / p95 (face region)",
                        f"{report.seconds:.1f} s / {c.residual.mean_mm:.3f} / {c.residual.p95_mm:.3f} mm", TARGET))
         generic = load_expression_model(path)
+        region = c.inside[c.face_region[c.inside]]
         for name in faces:
             done = rig.run(project, name, rig.Config(model=path, eyes=False, texture_size=64), force=True)
             head = read_rig_layer(project.rig_layer(name)).head
+            layer = project.face_layer(name) if project.face_layer(name).is_file() else project.resample_layer(name)
+            face = read_face_layer(layer)
+            distance = distance_to_surface(head.vertices[region].astype(np.float64), face.points, face.layout.faces)
+            untangled = done.details[str(project.rig_layer(name))].get("untangled", {})
             mouth = mouth_triangles(head.vertices, head.faces, generic)
             lips = mouth_triangles(head.vertices, head.faces, generic, lips_only=True)
             counts = []
@@ -137,6 +144,10 @@ def lip_rows(project: Project, models: list[str], faces: list[str]) -> list[Row]
                 at_lips = np.isin(pairs, lips).all(axis=1).sum()
                 counts.append(f"{'+'.join(pose) or 'neutral'} {at_lips}+{len(pairs) - at_lips}")
             out += [Row(f"lips {label}", f"{name}: rig seconds (no eyes, 64^2 texture)", f"{done.seconds:.1f} s"),
+                    Row(f"lips {label}", f"{name}: neutral head from the face, mean / max (face region)",
+                        f"{distance.mean():.3f} / {distance.max():.2f} mm", TARGET),
+                    Row(f"lips {label}", f"{name}: untangled (pose: pairs before > after, vertices moved)",
+                        ", ".join(f"{k} {b}>{a}, {m}" for k, (b, a, m) in untangled.items()) or "none"),
                     Row(f"lips {label}", f"{name}: piercing pairs, lips (below the subnasale) + the rest of the "
                         f"{len(mouth)} mouth-region triangles", ", ".join(counts), "0 at AU25/26/27")]
     return out

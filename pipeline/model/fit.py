@@ -44,12 +44,18 @@ layout (a subject, an average, a caricature) yields a fitted wireframe. Here:
    itself, outside vertices that a frontal view would see in front of its scanned surface (a
    generic nose larger than the sample's) are held just behind it, as inside vertices with a
    small negative offset, in the sample's head only: the correspondence leaves them to follow on
-   other faces (:class:`FitRules`).
+   other faces (:class:`FitRules`). Where the sample's head then pierces itself around the mouth
+   and nose (the generic's mouth-corner crease pressed onto a flatter sample), the deformation of
+   the piercing triangles and two rings around them is re-interpolated from around them
+   (:mod:`pipeline.geometry.untangle`), and the correspondence carries those vertices as
+   neither inside nor shell vertices.
 
 :func:`fitted_head` repeats steps 3-4 for any face in the layout: inside vertices are placed on
 that face by the stored rule (their displacement from the sample's head, beyond the best affine
 map, averaged over :data:`PLACEMENT_SIGMA_MM`) and the rest follow the same way, starting from the sample's fitted
-head (:attr:`FitCorrespondence.head`), so ``fitted_head(c, sample_points)`` returns that head.
+head (:attr:`FitCorrespondence.head`), so ``fitted_head(c, sample_points)`` returns that head;
+:func:`untangled_head` then undoes what pierces itself around that face's mouth and nose (the rig
+stage does).
 
 **Frame**: the fit is made in the frame of the sample face's points as given -- for a subject's
 ``resample.usdc`` the paper's normalised frame (mm, mouth width 49.32 mm,
@@ -76,7 +82,9 @@ from pipeline.errors import InputError
 from pipeline.geometry.layout import GridLayout
 from pipeline.geometry.mesh import vertex_normals
 from pipeline.geometry.registration import RegistrationRules, Surface, register, similarity, smoothness_operator
+from pipeline.geometry.untangle import Untangled, untangled
 from pipeline.model.expression import GenericExpressionModel
+from pipeline.model.rig import mouth_triangles
 from pipeline.tolerances import FIT_MAX_RESIDUAL_MM, FIT_MIN_COVERAGE
 
 log = logging.getLogger(__name__)
@@ -425,6 +433,27 @@ def fitted_head(correspondence: FitCorrespondence, face_points: np.ndarray, rule
     return c._follower(smoothed_placement(c.head[c.inside], placed(c, face_points, rule), c._smoothing))
 
 
+#: Rings of neighbours around the piercing triangles that :func:`untangled_head` (and the fit, on
+#: the sample's own head) re-interpolates (:func:`pipeline.geometry.untangle.untangled`; one more
+#: each further round). Chosen on the one cohort whose sample pierced itself (CC0, seed 11, sample
+#: s001: 6 lip pairs at a mouth corner): untangling the sample's head alone, the lip check over
+#: the cohort's 12 faces gave 96 -> 46 pairs with 1 ring, 33 with 2 (one round each).
+UNTANGLE_RINGS = 2
+
+
+def untangled_head(correspondence: FitCorrespondence, model: GenericExpressionModel, head: np.ndarray) -> Untangled:
+    """A fitted head (:func:`fitted_head`, (n, 3) mm) with its self-intersections around the mouth
+    and nose undone (:func:`pipeline.model.rig.mouth_triangles`, the lip check's region): the
+    deformation from the sample's fitted head (which does not pierce itself there) of the piercing
+    triangles' vertices and ``UNTANGLE_RINGS`` rings around them is re-interpolated from around
+    them (:func:`pipeline.geometry.untangle.untangled`; rigid parts stay). Where the layout's
+    correspondence carries neighbouring inside vertices of the nostrils or the mouth corners to
+    places that fold the head through itself, those vertices leave the face's surface and take the
+    sample's shape, moved like their surroundings."""
+    c = correspondence
+    return untangled(c.head, head, c.faces, mouth_triangles(head, c.faces, model), c.groups < 0, UNTANGLE_RINGS)
+
+
 #: Gaussian sigma (mm) over which :func:`fitted_head` averages the inside vertices' displacement
 #: from the sample's fitted head (after the best affine map): where the layout's triangles are
 #: small and skewed (the mouth corners), neighbouring inside vertices a fraction of a millimetre
@@ -754,18 +783,26 @@ def fit_generic_model(model: GenericExpressionModel, face_points: np.ndarray, la
         bary = np.concatenate([bary, out.bary[poking]])[order]
         offsets = np.concatenate([offsets, np.full(int(poking.sum()), -rules.poke_depth_mm)])[order]
         nearest = np.concatenate([nearest, tree.query(out.point[poking])[1].astype(np.int64)])[order]
+    # 1b. where the sample's head pierces itself around the mouth and nose (the generic's mouth
+    # corner crease pressed onto a flatter sample), the deformation there is re-interpolated from
+    # around it (untangled_head); those vertices are carried as neither inside nor shell
+    tangle = untangled(x, head, faces, mouth_triangles(head, faces, model), groups < 0, UNTANGLE_RINGS)
+    head = tangle.vertices
+    if tangle.pairs_before:
+        log.info("%sthe fitted head pierced itself %d times around the mouth and nose: %d vertices re-interpolated "
+                 "(%d left)", who, tangle.pairs_before, int(tangle.moved.sum()), tangle.pairs_after)
     # 2. the correspondence's shell: vertices under the sample's resampled surface keep their
     # offset from the surface point in front of them on every face (under the lips, the shallower
     # the looser: FitRules.lip_shell_rise_mm). The vertices held behind the sample's surface are
     # neither inside nor shell: that hold is the sample's alone (FitRules.poke_mm), and on other
     # faces they follow the rest of the outside.
-    candidates = np.flatnonzero((groups < 0) & ~np.isin(np.arange(n), inside))
+    candidates = np.flatnonzero((groups < 0) & ~np.isin(np.arange(n), inside) & ~tangle.moved)
     keep, under, weight = _under(surface, head[candidates], rules)
     shell = candidates[keep]
     if rules.lip_shell_rise_mm > 0:
         rise = np.clip(under.distance[keep] / rules.lip_shell_rise_mm, 0.0, 1.0)
         weight = np.where(model.below_nose()[shell], weight * rise, weight)
-    carried = np.isin(inside, paired)
+    carried = np.isin(inside, paired) & ~tangle.moved[inside]
     return FitCorrespondence(**{**_fields(provisional), "head": head, "inside": inside[carried],
                                 "triangles": triangles[carried], "barycentric": bary[carried],
                                 "offsets": offsets[carried], "nearest": nearest[carried], "shell": shell,

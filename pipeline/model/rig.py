@@ -491,6 +491,18 @@ def large_motion_aus(model: GenericExpressionModel) -> list[str]:
             if float(np.linalg.norm(np.asarray(d, np.float64), axis=1).max()) > limit]
 
 
+#: The AUs that part the lips (FACS 25 lips part, 26 jaw drop, 27 mouth stretch): the issue's lip
+#: check poses them, and the rig stage untangles their poses (:func:`mouth_opening_aus`).
+LIPS_PART_AUS = ("AU25", "AU26", "AU27")
+
+
+def mouth_opening_aus(model: GenericExpressionModel) -> list[str]:
+    """The tokens of the model's AUs that open the mouth: its large motions
+    (:func:`large_motion_aus`) and those of :data:`LIPS_PART_AUS` it has, in the model's order."""
+    large = set(large_motion_aus(model))
+    return [token for token in model.aus if token in large or token in LIPS_PART_AUS]
+
+
 def _triangle_frames(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(m, 3, 3) columns e1, e2 and the normal scaled by sqrt(|e1 x e2|) (Sumner & Popovic's fourth
     vertex) of each triangle, and (m,) areas."""
@@ -551,6 +563,32 @@ def transfer_by_triangles(source: np.ndarray, target: np.ndarray, faces: np.ndar
         x = np.column_stack([lu.solve(np.ascontiguousarray(rhs[:, k])) for k in range(3)])
         out[token] = (x - tgt).astype(np.float32)
     return out
+
+
+def untangled_poses(source: np.ndarray, target: np.ndarray, faces: np.ndarray, triangles: np.ndarray,
+                    source_offsets: Mapping[str, np.ndarray], offsets: Mapping[str, np.ndarray],
+                    movable: np.ndarray, rings: int) -> tuple[dict[str, np.ndarray], dict[str, tuple[int, int, int]]]:
+    """Transferred AU offsets with the self-intersections of each AU's pose at weight 1 undone.
+
+    source : (n, 3) float64 the generic neutral in the target's frame; target : (n, 3) the
+    identity's neutral; faces : (m, 3); triangles : (t,) the triangles tested (the lip check's,
+    :func:`mouth_triangles`); source_offsets : token -> (n, 3) the generic offsets in the same
+    frame; offsets : token -> (n, 3) their transfer; movable : (n,) bool. Each pose ``target +
+    offsets[token]`` is untangled (:func:`pipeline.geometry.untangle.untangled`) against the
+    generic's pose ``source + source_offsets[token]``, which does not pierce itself. Returns
+    (token -> (n, 3) float32 offsets, token -> (piercing pairs before, after, vertices moved) for
+    the poses that pierced)."""
+    from pipeline.geometry.untangle import untangled
+
+    tgt = np.asarray(target, np.float64)
+    out, report = {}, {}
+    for token, d in offsets.items():
+        result = untangled(np.asarray(source, np.float64) + np.asarray(source_offsets[token], np.float64),
+                           tgt + np.asarray(d, np.float64), faces, triangles, movable, rings)
+        out[token] = np.asarray(d, np.float32) if not result.rounds else (result.vertices - tgt).astype(np.float32)
+        if result.pairs_before:
+            report[token] = (result.pairs_before, result.pairs_after, int(result.moved.sum()))
+    return out, report
 
 
 def remove_vertices(head: RigHead, remove: np.ndarray) -> tuple[RigHead, np.ndarray]:

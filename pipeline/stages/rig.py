@@ -23,6 +23,14 @@ triangles instead (:func:`pipeline.model.rig.transfer_by_triangles`: each triang
 identity turns as the generic's does, the per-vertex result as a soft positional prior), so the
 lower lip's small triangles rotate with the jaw instead of folding.
 
+**Untangling**: where the fitted head (after the scan conform) pierces itself around the mouth and
+nose, the deformation there is re-interpolated from around it before the AUs are transferred
+(:func:`pipeline.model.fit.untangled_head`), and so is the pose at weight 1 of each AU that opens
+the mouth (:func:`pipeline.model.rig.mouth_opening_aus`: the jaw opening and AU25/26/27) against
+the generic's own pose (:func:`pipeline.model.rig.untangled_poses`). The report's
+``untangled`` gives, for the neutral head and each such AU, the piercing pairs before and after and
+the vertices moved.
+
 **Texture**: each inside vertex of the fit (on the resampled surface) gets the (row, col) of its
 barycentric point on the layout's global grid, the others NaN; the face's colours are baked at
 ``texture_size`` (:func:`pipeline.render.bake.bake_albedo`) with the face's filled points left out
@@ -219,10 +227,10 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
     report.details[<rig path>]: seconds, seam_percent, aus, vertices, texture_size, face layer, and
     with eyes (:func:`rig_eyes`) ipd_mm, eye_scale, min_clearance_mm, max_lid_push_mm, ..."""
     from pipeline.assets.expression import load_expression_model
-    from pipeline.model.fit import fitted_head
+    from pipeline.model.fit import UNTANGLE_RINGS, fitted_head, untangled_head
     from pipeline.model.pca import eye_region_mask
-    from pipeline.model.rig import (RigHead, deformation_gradients, large_motion_aus, transfer_by_triangles,
-                                    transfer_offsets)
+    from pipeline.model.rig import (RigHead, deformation_gradients, large_motion_aus, mouth_opening_aus,
+                                    mouth_triangles, transfer_by_triangles, transfer_offsets, untangled_poses)
     from pipeline.render.bake import bake_albedo, seam_step, to_png
     from pipeline.stages.face import projected_face
     from pipeline.stages.fit import model_digest
@@ -284,6 +292,8 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
             head_fit, conform_details = conform_head(c, generic, head_fit, face.points * to_fit, scanned)
             recorded = {k: v for k, v in conform_details.items() if k != "seconds"}   # the layer's bytes: no timing
             provenance = dataclasses.replace(provenance, notes={**provenance.notes, "scanConform": json.dumps(recorded)})
+        tangle = untangled_head(c, generic, head_fit)   # where the head pierces itself at the mouth and nose
+        head_fit = tangle.vertices
         generic_fit = (generic.vertices.astype(np.float64) @ c.generic_to_fit[:3, :3].T) + c.generic_to_fit[:3, 3]
         gradients = deformation_gradients(generic_fit, head_fit, generic.faces)
         linear = c.generic_to_fit[:3, :3]
@@ -293,6 +303,12 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
             aus.update(transfer_by_triangles(generic_fit, head_fit, generic.faces,
                                              {k: generic.aus[k].astype(np.float64) @ linear.T for k in large},
                                              {k: aus[k] for k in large}))
+        opening = mouth_opening_aus(generic)   # their poses at weight 1 must not pierce either
+        opened, pose_tangles = untangled_poses(generic_fit, head_fit, generic.faces,
+                                               mouth_triangles(head_fit, generic.faces, generic),
+                                               {k: generic.aus[k].astype(np.float64) @ linear.T for k in opening},
+                                               {k: aus[k] for k in opening}, c.groups < 0, UNTANGLE_RINGS)
+        aus.update(opened)
         head = head_fit / to_fit
         aus = {k: (v / np.float32(to_fit)).astype(np.float32) for k, v in aus.items()}
 
@@ -333,5 +349,9 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
                                     "seam_percent": 100 * seam_step(baked), "to_fit": to_fit, **eye_details}
         if conform_details:
             report.details[str(out)]["scan_conform"] = conform_details
+        if tangle.pairs_before or pose_tangles:
+            report.details[str(out)]["untangled"] = {
+                "neutral": [tangle.pairs_before, tangle.pairs_after, int(tangle.moved.sum())],
+                **{k: list(v) for k, v in pose_tangles.items()}}
     report.details[str(out)]["seconds"] = report.seconds
     return report

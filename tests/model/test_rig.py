@@ -219,3 +219,25 @@ def test_transfer_by_triangles_turns_the_identitys_own_shape_where_the_generic_p
     assert np.percentile(edge_error(target + mapped["AU26"]), 95) > 0.2
     assert edge_error(target + out).max() < 0.005
     np.testing.assert_allclose(out[-1], mapped["AU26"][-1], atol=1e-5)
+
+
+def test_a_pose_that_pierces_itself_is_untangled_and_a_clean_one_kept():
+    """untangled_poses on two parallel sheets 0.5 mm apart (the lips' contact line): an AU whose
+    transfer pushes a lower-sheet vertex through the upper sheet, while the generic's own pose only
+    lifts it 0.2 mm, comes back clean; an AU whose pose does not pierce keeps its offsets exactly."""
+    from pipeline.geometry.mesh import self_intersections
+    from pipeline.model.rig import untangled_poses
+    from tests.geometry.test_self_intersections import grid_sheet
+
+    sheet, f = grid_sheet(9)
+    neutral = np.vstack([sheet, sheet + [0.37, 0.21, 0.5]])
+    faces = np.vstack([f, f + 81])
+    lift = np.zeros_like(neutral)
+    lift[40] = [0.0, 0.0, 0.2]
+    through, kept = lift * 7.5, lift * 1.5                    # 1.5 mm: through the upper sheet; 0.3 mm: not
+    out, report = untangled_poses(neutral, neutral, faces, np.arange(len(faces)), {"AU25": lift, "AU26": lift},
+                                  {"AU25": through, "AU26": kept}, np.ones(len(neutral), bool), rings=2)
+    assert set(report) == {"AU25"} and report["AU25"][0] > 0 and report["AU25"][1] == 0
+    assert len(self_intersections(neutral + out["AU25"], faces, np.arange(len(faces)))) == 0
+    assert abs(out["AU25"][40, 2] - 0.2) < 0.1                # back near the generic's own lift
+    np.testing.assert_array_equal(out["AU26"], kept.astype(np.float32))

@@ -253,10 +253,14 @@ def test_the_lips_do_not_pass_through_each_other_when_the_mouth_opens(project):
         assert len(self_intersections(posed, head.faces, mouth)) == 0, weights
 
 
-def _cohort_rig(tmp_path, seed: int, texture_size: int, sample: str, subject: str, together: bool):
+def _cohort_rig(tmp_path, seed: int, texture_size: int, sample: str, subject: str, together: bool,
+                untangling: bool = False):
     """One subject's own rig head from a 10-subject default cohort of ``seed`` (``texture_size``
     texels), fitted through ``sample``, no eyes. together: the whole cohort resampled (build
-    through resample: the group refinement shapes each face), else only the two."""
+    through resample: the group refinement shapes each face), else only the two. Unless
+    ``untangling``, the head must have needed no untangling (the rig report's ``untangled``): a
+    test of another rule then checks that rule, not the untangling that would hide its failure.
+    With it, returns (head, the report's details)."""
     from pipeline.build import build
     from pipeline.cohort.config import CohortConfig
     from pipeline.cohort.writer import write_cohort
@@ -271,8 +275,12 @@ def _cohort_rig(tmp_path, seed: int, texture_size: int, sample: str, subject: st
         for stage in (scan, normalize, resample):
             stage.run(project, stage.Config(), [sample, subject])
     fit.run(project, fit.Config(sample=sample))
-    rig.run(project, subject, rig.Config(texture_size=64, eyes=False))
-    return read_rig_layer(project.rig_layer(subject)).head
+    details = rig.run(project, subject, rig.Config(texture_size=64, eyes=False)).details[str(project.rig_layer(subject))]
+    head = read_rig_layer(project.rig_layer(subject)).head
+    if untangling:
+        return head, details
+    assert "untangled" not in details, details["untangled"]
+    return head
 
 
 def _lip_pairs_of_a_cohort_rig(tmp_path, seed: int, texture_size: int, sample: str, subject: str,
@@ -352,3 +360,42 @@ def test_the_lower_lip_border_keeps_its_shape_on_a_face_whose_lip_does_not_overh
     triangles, pairs = _lip_pairs_of_a_cohort_rig(tmp_path, 8, 256, "s007", "s008", together=True)
     assert triangles > 200
     assert pairs == [0, 0, 0, 0], pairs
+
+
+def test_a_head_that_pierces_itself_at_the_mouth_and_nose_is_untangled(tmp_path, caplog):
+    """A 10-subject default cohort of seed 11 (all resampled together, 256 texels), fitted through
+    s001 (the sample the cohort picks), and s002's rig. The generic's mouth-corner crease, pressed
+    onto s001's flatter corner, folds the sample's own fitted head through itself (6 lip pairs),
+    and that fold carried to 8 of the 11 other faces; on s002 the correspondence also carries
+    neighbouring nostril vertices to places that cross (21 pairs). Untangled (the fit on the
+    sample's head, the rig stage on s002's): no piercing pair around the mouth and nose in any
+    pose of the lip check, and the neutral head still lies on the face."""
+    import logging
+    import re
+
+    from pipeline.assets.expression import load_expression_model
+    from pipeline.geometry.mesh import self_intersections
+
+    with caplog.at_level(logging.INFO, logger="pipeline.model.fit"):
+        head, details = _cohort_rig(tmp_path, 11, 256, "s001", "s002", together=True, untangling=True)
+    fitted = [re.search(r"pierced itself (\d+) times .*: (\d+) vertices re-interpolated \((\d+) left\)", r.getMessage())
+              for r in caplog.records]
+    fitted = [tuple(int(g) for g in m.groups()) for m in fitted if m]
+    assert len(fitted) == 1 and fitted[0][0] > 0 and fitted[0][2] == 0, fitted     # the sample's own head
+    before, after, moved = details["untangled"]["neutral"]
+    assert before > 0 and after == 0 and 0 < moved < 300, details["untangled"]
+    model = load_expression_model(None)
+    mouth = mouth_triangles(head.vertices, head.faces, model)
+    assert len(mouth) > 1000
+    for weights in ({}, {"AU26": 1.0}, {"AU27": 1.0}, {"AU26": 1.0, "AU12": 1.0}):
+        assert len(self_intersections(evaluate_rig(head, weights), head.faces, mouth)) == 0, weights
+    project = Project(tmp_path / "p", tmp_path / "scans")
+    c = read_fit_layer(project.fit_layer)
+    assert len(self_intersections(c.head, c.faces, mouth_triangles(c.head, c.faces, model))) == 0
+    face = read_face_layer(project.resample_layer("s002"))
+    region = c.inside[c.face_region[c.inside]]
+    assert head.n_vertices == c.n_vertices                     # no eyes: the generic's vertices as they are
+    distance = distance_to_surface(head.vertices[region].astype(np.float64), face.points, face.layout.faces)
+    print(f"\nsample head: {fitted[0]}; s002: {details['untangled']}; neutral {distance.mean():.3f} mm mean / "
+          f"{distance.max():.3f} mm max from the face over {len(region)} vertices")
+    assert distance.mean() <= VALIDITY_MM
