@@ -28,8 +28,8 @@ nose, the deformation there is re-interpolated from around it before the AUs are
 (:func:`pipeline.model.fit.untangled_head`), and so is the pose at weight 1 of each AU that opens
 the mouth (:func:`pipeline.model.rig.mouth_opening_aus`: the jaw opening and AU25/26/27) against
 the generic's own pose (:func:`pipeline.model.rig.untangled_poses`). The report's
-``untangled`` gives, for the neutral head and each such AU, the piercing pairs before and after and
-the vertices moved.
+``untangled`` (also the layer's provenance note ``untangled``, JSON) gives, for the neutral head and
+each such AU, the piercing pairs before and after and the vertices moved.
 
 **Texture**: each inside vertex of the fit (on the resampled surface) gets the (row, col) of its
 barycentric point on the layout's global grid, the others NaN; the face's colours are baked at
@@ -299,16 +299,22 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
         linear = c.generic_to_fit[:3, :3]
         aus = transfer_offsets(generic.aus, gradients, linear)
         large = large_motion_aus(generic)   # the jaw opening: its triangles' rotation, not mapped offsets
-        if large:
-            aus.update(transfer_by_triangles(generic_fit, head_fit, generic.faces,
-                                             {k: generic.aus[k].astype(np.float64) @ linear.T for k in large},
-                                             {k: aus[k] for k in large}))
         opening = mouth_opening_aus(generic)   # their poses at weight 1 must not pierce either
+        mapped = {k: generic.aus[k].astype(np.float64) @ linear.T for k in {*large, *opening}}
+        if large:
+            aus.update(transfer_by_triangles(generic_fit, head_fit, generic.faces, {k: mapped[k] for k in large},
+                                             {k: aus[k] for k in large}))
         opened, pose_tangles = untangled_poses(generic_fit, head_fit, generic.faces,
                                                mouth_triangles(head_fit, generic.faces, generic),
-                                               {k: generic.aus[k].astype(np.float64) @ linear.T for k in opening},
-                                               {k: aus[k] for k in opening}, c.groups < 0, UNTANGLE_RINGS)
+                                               {k: mapped[k] for k in opening}, {k: aus[k] for k in opening},
+                                               c.groups < 0, UNTANGLE_RINGS)
         aus.update(opened)
+        untangle_details = {}
+        if tangle.pairs_before or pose_tangles:
+            untangle_details = {"neutral": [tangle.pairs_before, tangle.pairs_after, int(tangle.moved.sum())],
+                                **{k: list(v) for k, v in pose_tangles.items()}}
+            provenance = dataclasses.replace(provenance, notes={**provenance.notes,
+                                                                "untangled": json.dumps(untangle_details)})
         head = head_fit / to_fit
         aus = {k: (v / np.float32(to_fit)).astype(np.float32) for k, v in aus.items()}
 
@@ -349,9 +355,7 @@ def run(project: Project, name: str, config: Config = Config(), *, force: bool =
                                     "seam_percent": 100 * seam_step(baked), "to_fit": to_fit, **eye_details}
         if conform_details:
             report.details[str(out)]["scan_conform"] = conform_details
-        if tangle.pairs_before or pose_tangles:
-            report.details[str(out)]["untangled"] = {
-                "neutral": [tangle.pairs_before, tangle.pairs_after, int(tangle.moved.sum())],
-                **{k: list(v) for k, v in pose_tangles.items()}}
+        if untangle_details:
+            report.details[str(out)]["untangled"] = untangle_details
     report.details[str(out)]["seconds"] = report.seconds
     return report

@@ -370,6 +370,7 @@ def test_a_head_that_pierces_itself_at_the_mouth_and_nose_is_untangled(tmp_path,
     neighbouring nostril vertices to places that cross (21 pairs). Untangled (the fit on the
     sample's head, the rig stage on s002's): no piercing pair around the mouth and nose in any
     pose of the lip check, and the neutral head still lies on the face."""
+    import json
     import logging
     import re
 
@@ -384,12 +385,14 @@ def test_a_head_that_pierces_itself_at_the_mouth_and_nose_is_untangled(tmp_path,
     assert len(fitted) == 1 and fitted[0][0] > 0 and fitted[0][2] == 0, fitted     # the sample's own head
     before, after, moved = details["untangled"]["neutral"]
     assert before > 0 and after == 0 and 0 < moved < 300, details["untangled"]
+    project = Project(tmp_path / "p", tmp_path / "scans")
+    notes = recorded_inputs(read_layer_data(project.rig_layer("s002")), "notes")
+    assert json.loads(notes["untangled"]) == details["untangled"]        # the rig file says so too
     model = load_expression_model(None)
     mouth = mouth_triangles(head.vertices, head.faces, model)
     assert len(mouth) > 1000
     for weights in ({}, {"AU26": 1.0}, {"AU27": 1.0}, {"AU26": 1.0, "AU12": 1.0}):
         assert len(self_intersections(evaluate_rig(head, weights), head.faces, mouth)) == 0, weights
-    project = Project(tmp_path / "p", tmp_path / "scans")
     c = read_fit_layer(project.fit_layer)
     assert len(self_intersections(c.head, c.faces, mouth_triangles(c.head, c.faces, model))) == 0
     face = read_face_layer(project.resample_layer("s002"))
