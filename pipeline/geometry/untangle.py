@@ -74,6 +74,8 @@ def untangled(reference: np.ndarray, vertices: np.ndarray, faces: np.ndarray, tr
     f = np.asarray(faces, np.int64)
     n = len(out)
     moved = np.zeros(n, bool)
+    if not len(self_intersections(out, f, triangles)):         # the common case: nothing to look at
+        return Untangled(out, moved, 0, 0, 0)
     adjacency = _adjacency(f, n)
     inherent = np.zeros(n, bool)       # around where the reference pierces itself
     inherent[f[np.unique(self_intersections(ref, f, triangles).ravel())].ravel()] = True
