@@ -163,9 +163,18 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, subset: np.ndarr
     reach = np.linalg.norm(corners - centre[:, None], axis=2).max(axis=1)
     middle = (v[edges[:, 0]] + v[edges[:, 1]]) / 2
     half = np.linalg.norm(v[edges[:, 1]] - v[edges[:, 0]], axis=1) / 2
-    near = cKDTree(centre).query_ball_point(middle, half + reach.max() + eps)
-    ei = np.repeat(np.arange(len(edges)), [len(h) for h in near])
-    ti = np.concatenate([np.asarray(h, np.int64) for h in near]) if len(ei) else np.zeros(0, np.int64)
+    # candidates by bins of triangle size, so a few large triangles do not widen every search
+    ei, ti, low = [], [], -np.inf
+    for bound in np.unique(np.quantile(reach, [0.5, 0.9, 1.0])):
+        members = np.flatnonzero((reach > low) & (reach <= bound))
+        low = bound
+        if not len(members):
+            continue
+        near = cKDTree(centre[members]).query_ball_point(middle, half + bound + eps)
+        ei.append(np.repeat(np.arange(len(edges)), [len(h) for h in near]))
+        ti.append(members[np.concatenate([np.asarray(h, np.int64) for h in near])] if len(ei[-1]) else
+                  np.zeros(0, np.int64))
+    ei, ti = np.concatenate(ei), np.concatenate(ti)
     close = np.linalg.norm(middle[ei] - centre[ti], axis=1) <= half[ei] + reach[ti] + eps
     ei, ti = ei[close], ti[close]
     shares = (tris[ti] == edges[ei, 0:1]).any(axis=1) | (tris[ti] == edges[ei, 1:2]).any(axis=1)

@@ -581,10 +581,14 @@ def untangled_poses(source: np.ndarray, target: np.ndarray, faces: np.ndarray, t
     from pipeline.geometry.untangle import untangled
 
     tgt = np.asarray(target, np.float64)
-    out, report = {}, {}
+    out, report, done = {}, {}, []
     for token, d in offsets.items():
-        result = untangled(np.asarray(source, np.float64) + np.asarray(source_offsets[token], np.float64),
-                           tgt + np.asarray(d, np.float64), faces, triangles, movable, rings)
+        same = [r for t, r in done if np.array_equal(offsets[t], d) and np.array_equal(source_offsets[t],
+                                                                                   source_offsets[token])]
+        result = same[0] if same else untangled(   # CC0's AU26 and AU27 are both jawOpen: one pose
+            np.asarray(source, np.float64) + np.asarray(source_offsets[token], np.float64),
+            tgt + np.asarray(d, np.float64), faces, triangles, movable, rings)
+        done.append((token, result))
         out[token] = np.asarray(d, np.float32) if not result.rounds else (result.vertices - tgt).astype(np.float32)
         if result.pairs_before:
             report[token] = (result.pairs_before, result.pairs_after, int(result.moved.sum()))
