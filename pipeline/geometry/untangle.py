@@ -31,8 +31,8 @@ class Untangled:
     vertices : (n, 3) float64, the mesh with its piercing patches re-interpolated; moved : (n,)
     bool, the vertices whose position was re-interpolated; pairs_before, pairs_after : piercing
     (edge-owner, triangle) pairs among the tested triangles, before and after, away from where
-    the reference pierces itself; rounds : how many
-    re-interpolations were made (0: nothing pierced).
+    the reference pierces itself; rounds : how many re-interpolations were made (0: nothing
+    pierced, or nothing around the piercing could move).
     """
 
     vertices: np.ndarray
