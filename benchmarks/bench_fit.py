@@ -132,8 +132,7 @@ def lip_rows(project: Project, models: list[str], faces: list[str]) -> list[Row]
         for name in faces:
             done = rig.run(project, name, rig.Config(model=path, eyes=False, texture_size=64), force=True)
             head = read_rig_layer(project.rig_layer(name)).head
-            layer = project.face_layer(name) if project.face_layer(name).is_file() else project.resample_layer(name)
-            face = read_face_layer(layer)
+            face = read_face_layer(rig.face_source(project, name)[0])
             distance = distance_to_surface(head.vertices[region].astype(np.float64), face.points, face.layout.faces)
             untangled = done.details[str(project.rig_layer(name))].get("untangled", {})
             mouth = mouth_triangles(head.vertices, head.faces, generic)

@@ -18,10 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
-from scipy.sparse.linalg import splu
 
 from pipeline.geometry.mesh import self_intersections
-from pipeline.geometry.registration import affine, apply_affine
+from pipeline.geometry.registration import affine, apply_affine, smooth_extension
 
 
 @dataclass(frozen=True)
@@ -50,6 +49,21 @@ def _adjacency(faces: np.ndarray, n: int) -> sp.csr_matrix:
     return a
 
 
+def _vertices_of(faces: np.ndarray, pairs: np.ndarray, n: int) -> np.ndarray:
+    """(n,) bool: the corners of the triangles named in ``pairs`` (p, 2)."""
+    mask = np.zeros(n, bool)
+    mask[faces[np.unique(pairs.ravel())].ravel()] = True
+    return mask
+
+
+def _grown(mask: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray:
+    """``mask`` (n,) bool grown by ``rings`` rings of mesh neighbours."""
+    mask = mask.copy()
+    for _ in range(rings):
+        mask |= (adjacency @ mask.astype(np.float64)) > 0
+    return mask
+
+
 def untangled(reference: np.ndarray, vertices: np.ndarray, faces: np.ndarray, triangles: np.ndarray,
               movable: np.ndarray, rings: int = 2, max_rounds: int = 6) -> Untangled:
     """Undo the self-intersections among ``triangles`` of a deformed mesh (module docstring).
@@ -64,8 +78,8 @@ def untangled(reference: np.ndarray, vertices: np.ndarray, faces: np.ndarray, tr
     The deformation is the vertices minus the best affine map of the reference onto them (over
     the whole mesh). Each round, the vertices of every piercing triangle, grown by ``rings``
     rings of neighbours (one more ring each round) and limited to ``movable``, join the patch; the
-    patch's deformation is then the harmonic interpolation (uniform graph Laplacian) of the
-    deformation of the vertices around it. Stops when nothing pierces or after ``max_rounds``
+    patch's deformation is then the harmonic interpolation (uniform graph Laplacian,
+    :func:`pipeline.geometry.registration.smooth_extension`) of the deformation around it. Stops when nothing pierces or after ``max_rounds``
     rounds. A piece of the mesh that the patch would cover whole (nothing around it to
     interpolate from) is left as it is. A mesh that does not pierce itself comes back unchanged.
     """
@@ -74,21 +88,18 @@ def untangled(reference: np.ndarray, vertices: np.ndarray, faces: np.ndarray, tr
     f = np.asarray(faces, np.int64)
     n = len(out)
     moved = np.zeros(n, bool)
-    if not len(self_intersections(out, f, triangles)):         # the common case: nothing to look at
+    tested = np.asarray(triangles, np.int64)
+    hit = self_intersections(out, f, tested)
+    if not len(hit):                                              # the common case: nothing to look at
         return Untangled(out, moved, 0, 0, 0)
     adjacency = _adjacency(f, n)
-    inherent = np.zeros(n, bool)       # around where the reference pierces itself
-    inherent[f[np.unique(self_intersections(ref, f, triangles).ravel())].ravel()] = True
-    for _ in range(rings if inherent.any() else 0):
-        inherent |= (adjacency @ inherent.astype(np.float64)) > 0
-    tested = np.asarray(triangles, np.int64)
-    tested = tested[~inherent[f[tested]].any(axis=1)]
-
-    def piercing(points):
-        return self_intersections(points, f, tested)
-
-    first = len(piercing(out))
-    pairs, rounds = first, 0
+    known = self_intersections(ref, f, tested)
+    if len(known):                                                # leave where the reference pierces itself
+        inherent = _grown(_vertices_of(f, known, n), adjacency, rings)
+        tested = tested[~inherent[f[tested]].any(axis=1)]
+        hit = self_intersections(out, f, tested)
+    first = pairs = len(hit)
+    rounds = 0
     if not first:
         return Untangled(out, moved, 0, 0, 0)
     laplacian = (sp.diags(np.asarray(adjacency.sum(axis=1)).ravel()) - adjacency).tocsr()
@@ -97,23 +108,14 @@ def untangled(reference: np.ndarray, vertices: np.ndarray, faces: np.ndarray, tr
     movable = np.asarray(movable, bool)
     _, component = connected_components(adjacency, directed=False)
     while pairs and rounds < max_rounds:
-        hit = piercing(out)
-        grow = np.zeros(n, bool)
-        grow[f[np.unique(hit.ravel())].ravel()] = True
-        for _ in range(rings + rounds):
-            grow |= (adjacency @ grow.astype(np.float64)) > 0
-        moved |= grow & movable
+        moved |= _grown(_vertices_of(f, hit, n), adjacency, rings + rounds) & movable
         # a piece of the mesh the patch would cover whole has nothing to interpolate from: it stays
-        anchored = np.unique(component[~moved])
-        moved &= np.isin(component, anchored)
+        moved &= np.isin(component, np.unique(component[~moved]))
         if not moved.any():
             break
-        patch, fixed = np.flatnonzero(moved), np.flatnonzero(~moved)
-        solve = splu(laplacian[patch][:, patch].tocsc())
-        rhs = -(laplacian[patch][:, fixed] @ deformation[fixed])
-        interpolated = deformation.copy()
-        interpolated[patch] = solve.solve(np.asarray(rhs))
-        out = base + interpolated
+        fixed = np.flatnonzero(~moved)
+        out = base + smooth_extension(laplacian, fixed, deformation[fixed], free=moved)
         rounds += 1
-        pairs = len(piercing(out))
+        hit = self_intersections(out, f, tested)
+        pairs = len(hit)
     return Untangled(out, moved, first, pairs, rounds)

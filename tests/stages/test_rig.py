@@ -253,14 +253,11 @@ def test_the_lips_do_not_pass_through_each_other_when_the_mouth_opens(project):
         assert len(self_intersections(posed, head.faces, mouth)) == 0, weights
 
 
-def _cohort_rig(tmp_path, seed: int, texture_size: int, sample: str, subject: str, together: bool,
-                untangling: bool = False):
+def _cohort_rig(tmp_path, seed: int, texture_size: int, sample: str, subject: str, together: bool):
     """One subject's own rig head from a 10-subject default cohort of ``seed`` (``texture_size``
-    texels), fitted through ``sample``, no eyes. together: the whole cohort resampled (build
-    through resample: the group refinement shapes each face), else only the two. Unless
-    ``untangling``, the head must have needed no untangling (the rig report's ``untangled``): a
-    test of another rule then checks that rule, not the untangling that would hide its failure.
-    With it, returns (head, the report's details)."""
+    texels), fitted through ``sample``, no eyes, and the rig report's details. together: the whole
+    cohort resampled (build through resample: the group refinement shapes each face), else only
+    the two."""
     from pipeline.build import build
     from pipeline.cohort.config import CohortConfig
     from pipeline.cohort.writer import write_cohort
@@ -276,11 +273,13 @@ def _cohort_rig(tmp_path, seed: int, texture_size: int, sample: str, subject: st
             stage.run(project, stage.Config(), [sample, subject])
     fit.run(project, fit.Config(sample=sample))
     details = rig.run(project, subject, rig.Config(texture_size=64, eyes=False)).details[str(project.rig_layer(subject))]
-    head = read_rig_layer(project.rig_layer(subject)).head
-    if untangling:
-        return head, details
+    return read_rig_layer(project.rig_layer(subject)).head, details
+
+
+def _untangled_nothing(details: dict) -> None:
+    """The rig needed no untangling: a test of another rule checks that rule, not the untangling
+    that would hide its failure."""
     assert "untangled" not in details, details["untangled"]
-    return head
 
 
 def _lip_pairs_of_a_cohort_rig(tmp_path, seed: int, texture_size: int, sample: str, subject: str,
@@ -290,7 +289,8 @@ def _lip_pairs_of_a_cohort_rig(tmp_path, seed: int, texture_size: int, sample: s
     from pipeline.assets.expression import load_expression_model
     from pipeline.geometry.mesh import self_intersections
 
-    head = _cohort_rig(tmp_path, seed, texture_size, sample, subject, together)
+    head, details = _cohort_rig(tmp_path, seed, texture_size, sample, subject, together)
+    _untangled_nothing(details)
     mouth = mouth_triangles(head.vertices, head.faces, load_expression_model(None), lips_only=True)
     poses = ({}, {"AU26": 1.0}, {"AU27": 1.0}, {"AU26": 1.0, "AU12": 1.0})
     return len(mouth), [len(self_intersections(evaluate_rig(head, w), head.faces, mouth)) for w in poses]
@@ -306,7 +306,8 @@ def test_the_nostrils_stay_apart_where_the_sample_held_a_larger_generic_nose_beh
     from pipeline.assets.expression import load_expression_model
     from pipeline.geometry.mesh import self_intersections
 
-    head = _cohort_rig(tmp_path, 4, 256, "s004", "s005", together=True)
+    head, details = _cohort_rig(tmp_path, 4, 256, "s004", "s005", together=True)
+    _untangled_nothing(details)
     model = load_expression_model(None)
     lips = mouth_triangles(head.vertices, head.faces, model, lips_only=True)
     nose = np.setdiff1d(mouth_triangles(head.vertices, head.faces, model), lips)
@@ -378,7 +379,7 @@ def test_a_head_that_pierces_itself_at_the_mouth_and_nose_is_untangled(tmp_path,
     from pipeline.geometry.mesh import self_intersections
 
     with caplog.at_level(logging.INFO, logger="pipeline.model.fit"):
-        head, details = _cohort_rig(tmp_path, 11, 256, "s001", "s002", together=True, untangling=True)
+        head, details = _cohort_rig(tmp_path, 11, 256, "s001", "s002", together=True)
     fitted = [re.search(r"pierced itself (\d+) times .*: (\d+) vertices re-interpolated \((\d+) left\)", r.getMessage())
               for r in caplog.records]
     fitted = [tuple(int(g) for g in m.groups()) for m in fitted if m]
