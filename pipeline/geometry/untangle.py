@@ -64,8 +64,18 @@ def _grown(mask: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray
     return mask
 
 
+#: Rounds :func:`untangled` runs at most. Each round can cross new pairs where the grown patch's
+#: edge falls between two sheets (the upper and lower lip); the patch grows a ring more each round,
+#: so enough rounds take the whole region to the reference's shape. FACSHuman, seed 9, s001 at
+#: AU25 (2 rings; 83 pairs): 19 / 48 / 51 / 21 / - / 5 pairs left after rounds 1-4 and 6, none
+#: after 7 (744 vertices moved; 595 after 6). That was the only case, over 17 CC0 and 11
+#: FACSHuman cohorts (neutral heads and the mouth-opening poses), that 6 rounds left unfinished;
+#: a round is only run while pairs remain, so the cap changes nothing else.
+MAX_ROUNDS = 10
+
+
 def untangled(reference: np.ndarray, vertices: np.ndarray, faces: np.ndarray, triangles: np.ndarray,
-              movable: np.ndarray, rings: int = 2, max_rounds: int = 6) -> Untangled:
+              movable: np.ndarray, rings: int = 2, max_rounds: int = MAX_ROUNDS) -> Untangled:
     """Undo the self-intersections among ``triangles`` of a deformed mesh (module docstring).
 
     reference : (n, 3) float64, the undeformed mesh (it should not pierce itself there);
