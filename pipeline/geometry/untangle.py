@@ -70,7 +70,8 @@ def _grown(mask: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray
 #: AU25 (2 rings; 83 pairs): 19 / 48 / 51 / 21 / - / 5 pairs left after rounds 1-4 and 6, none
 #: after 7 (744 vertices moved; 595 after 6). That was the only case, over 17 CC0 and 11
 #: FACSHuman cohorts (neutral heads and the mouth-opening poses), that 6 rounds left unfinished;
-#: a round is only run while pairs remain, so the cap changes nothing else.
+#: a round is only run while pairs remain, so the cap changes nothing else. On seeds 17 and 18,
+#: built afterwards, every pose finishes (CC0 and FACSHuman).
 MAX_ROUNDS = 10
 
 
