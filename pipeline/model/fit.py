@@ -451,7 +451,15 @@ def untangled_head(correspondence: FitCorrespondence, model: GenericExpressionMo
     places that fold the head through itself, those vertices leave the face's surface and take the
     sample's shape, moved like their surroundings."""
     c = correspondence
-    return untangled(c.head, head, c.faces, mouth_triangles(head, c.faces, model), c.groups < 0, UNTANGLE_RINGS)
+    return untangled_mouth(c.head, head, c.faces, model, c.groups < 0)
+
+
+def untangled_mouth(reference: np.ndarray, head: np.ndarray, faces: np.ndarray, model: GenericExpressionModel,
+                    movable: np.ndarray) -> Untangled:
+    """:func:`pipeline.geometry.untangle.untangled` of a head (n, 3) mm against a reference that
+    does not pierce itself, over the lip check's triangles (:func:`pipeline.model.rig.mouth_triangles`)
+    with ``UNTANGLE_RINGS`` rings; movable : (n,) bool (not a rigid part)."""
+    return untangled(reference, head, faces, mouth_triangles(head, faces, model), movable, UNTANGLE_RINGS)
 
 
 #: Gaussian sigma (mm) over which :func:`fitted_head` averages the inside vertices' displacement
@@ -786,7 +794,7 @@ def fit_generic_model(model: GenericExpressionModel, face_points: np.ndarray, la
     # 1b. where the sample's head pierces itself around the mouth and nose (the generic's mouth
     # corner crease pressed onto a flatter sample), the deformation there is re-interpolated from
     # around it (untangled_head); those vertices are carried as neither inside nor shell
-    tangle = untangled(x, head, faces, mouth_triangles(head, faces, model), groups < 0, UNTANGLE_RINGS)
+    tangle = untangled_mouth(x, head, faces, model, groups < 0)
     head = tangle.vertices
     if tangle.pairs_before:
         log.info("%sthe fitted head pierced itself %d times around the mouth and nose: %d vertices re-interpolated "
