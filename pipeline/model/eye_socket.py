@@ -340,22 +340,45 @@ _CHUNK = 256
 
 
 def _gaps(vertices: np.ndarray, aus: Mapping[str, np.ndarray], centres: Mapping[str, np.ndarray],
-          profiles: Mapping[str, EyeProfile], poses: Poses, ids: np.ndarray, chunk: int = _CHUNK):
-    """Yield (pose slice, posed points (c, k, 3), side, gaps (c, k)) over the poses."""
+          profiles: Mapping[str, EyeProfile], poses: Poses, ids: np.ndarray, chunk: int = _CHUNK,
+          below: float = np.inf, only: np.ndarray | None = None):
+    """Yield (pose slice, side, gaps (c, k), posed) over the poses; ``posed(rows, points)`` gives
+    the posed positions (len, 3) of points (indices into ``ids``) in poses ``rows`` (global rows).
+
+    below : mm; a point that cannot come nearer than this to a side's eyeball in any pose (its
+    neutral distance from the centre, less the longest path a pose can move it -- over the poses,
+    the largest sum over tokens of its offset length times the token's weight --, less the outline's apex
+    radius) gets gap +inf for that side without being evaluated. Gaps below ``below`` are exactly
+    those of ``below = inf`` (every point evaluated). only : (len(ids),) bool or None: the points
+    evaluated at all (the rest +inf; a caller's repeat round passes the points that moved)."""
     base = np.asarray(vertices, np.float64)[ids]
     offsets = np.stack([np.asarray(aus[t], np.float64)[ids] for t in poses.tokens]) if poses.tokens else \
         np.zeros((0, len(ids), 3))
+    reach = (np.abs(poses.weights) @ np.linalg.norm(offsets, axis=2)).max(axis=0) if len(poses) and poses.tokens \
+        else np.zeros(len(ids))
+    evaluated = np.ones(len(ids), bool) if only is None else np.asarray(only, bool)
     z = np.array([0.0, 0.0, 1.0])
-    for start in range(0, len(poses), chunk):
-        sl = slice(start, min(start + chunk, len(poses)))
-        p = base[None] + np.einsum("pt,tkd->pkd", poses.weights[sl], offsets)
-        for side, centre in centres.items():
-            q = poses.rotations.get(side)
-            axes = np.broadcast_to(z, (sl.stop - sl.start, 3)) if q is None else rotate(q[sl], z)
-            d = p - centre
-            r = np.linalg.norm(d, axis=2)
-            cos = np.divide(np.einsum("pkd,pd->pk", d, axes), r, out=np.ones_like(r), where=r > 0)
-            yield sl, p, side, r - profiles[side].radius_at(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+    def posed(rows: np.ndarray, points: np.ndarray) -> np.ndarray:
+        return base[points] + np.einsum("it,tid->id", poses.weights[rows], offsets[:, points])
+
+    for side, centre in centres.items():
+        cols = np.flatnonzero(evaluated & (np.linalg.norm(base - centre, axis=1) - reach - profiles[side].apex_mm
+                                           < below + 1e-6))
+        rest = base[cols] - centre
+        moves = offsets[:, cols].reshape(len(offsets), -1)
+        for start in range(0, len(poses), chunk):
+            sl = slice(start, min(start + chunk, len(poses)))
+            gap = np.full((sl.stop - sl.start, len(ids)), np.inf)
+            if len(cols):
+                q = poses.rotations.get(side)
+                axes = np.broadcast_to(z, (sl.stop - sl.start, 3)) if q is None else rotate(q[sl], z)
+                d = rest[None] + (poses.weights[sl] @ moves).reshape(-1, len(cols), 3) if len(offsets) else \
+                    np.repeat(rest[None], sl.stop - sl.start, axis=0)
+                r = np.sqrt(np.einsum("pkd,pkd->pk", d, d))
+                cos = np.divide(np.matmul(d, axes[:, :, None])[..., 0], r, out=np.ones_like(r), where=r > 0)
+                gap[:, cols] = r - profiles[side].radius_at(np.arccos(np.clip(cos, -1.0, 1.0)))
+            yield sl, side, gap, posed
 
 
 def near_eye_vertices(vertices: np.ndarray, centres: Mapping[str, np.ndarray], radius: float = NEAR_EYE_MM) -> np.ndarray:
@@ -386,13 +409,14 @@ def min_clearance(vertices: np.ndarray, aus: Mapping[str, np.ndarray], centres: 
     if ids is None:
         ids = near_eye_vertices(v, centres)
     per_vertex = np.full(len(ids), np.inf)
-    for _, _, _, gap in _gaps(v, aus, centres, profiles, poses, ids):
+    for _, _, gap, _ in _gaps(v, aus, centres, profiles, poses, ids):
         per_vertex = np.minimum(per_vertex, gap.min(axis=0))
     best = float(per_vertex.min()) if len(ids) else np.inf
     if faces is not None:
         edges = _local_edges(np.asarray(faces, np.int64), ids, len(v))
         mids = 0.5 * (v[ids[edges[:, 0]]] + v[ids[edges[:, 1]]])
-        for _, _, _, gap in _gaps(mids, _edge_aus(aus, poses, ids, edges), centres, profiles, poses, np.arange(len(mids))):
+        for _, _, gap, _ in _gaps(mids, _edge_aus(aus, poses, ids, edges), centres, profiles, poses, np.arange(len(mids)),
+                                  below=best):
             best = min(best, float(gap.min()))
     return best, per_vertex
 
@@ -419,22 +443,24 @@ def conform_lids(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, np.n
     e = _local_edges(faces, ids, len(v))
     total = np.zeros((len(ids), 3))
     rounds = 0
+    pushed = None       # after the first round only the points pushed can have come short
     for rounds in range(1, max_rounds + 1):
         deficit = np.zeros(len(ids))
         direction = np.zeros((len(ids), 3))
-        for sl, p, side, gap in _gaps(v, aus, centres, profiles, poses, ids):
+        for sl, side, gap, posed in _gaps(v, aus, centres, profiles, poses, ids, below=clearance, only=pushed):
             need = clearance - gap                              # (c, k)
             worst = np.argmax(need, axis=0)
             value = need[worst, np.arange(len(ids))]
             better = value > deficit
             if better.any():
                 k = np.flatnonzero(better)
-                d = p[worst[k], k] - centres[side]
+                d = posed(sl.start + worst[k], k) - centres[side]
                 deficit[k] = value[k]
                 direction[k] = d / np.linalg.norm(d, axis=1, keepdims=True)
         # an edge whose midpoint is short pushes both its ends (a chord can dip under the cornea)
-        for sl, p, side, gap in _gaps(0.5 * (v[ids[e[:, 0]]] + v[ids[e[:, 1]]]), _edge_aus(aus, poses, ids, e),
-                                      centres, profiles, poses, np.arange(len(e))):
+        for sl, side, gap, _ in _gaps(0.5 * (v[ids[e[:, 0]]] + v[ids[e[:, 1]]]), _edge_aus(aus, poses, ids, e),
+                                      centres, profiles, poses, np.arange(len(e)), below=clearance,
+                                      only=None if pushed is None else pushed[e].any(axis=1)):
             need = (clearance - gap).max(axis=0)
             for end in (0, 1):
                 k = e[:, end]
@@ -464,6 +490,7 @@ def conform_lids(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, np.n
         step = smooth[:, None] * direction
         v[ids] += step
         total += step
+        pushed = (step != 0).any(axis=1)
     gap, _ = min_clearance(v, aus, centres, profiles, poses, ids, faces)
     moved = np.linalg.norm(total, axis=1) > 0
     return LidFit(v.astype(np.float32), ids[moved], np.linalg.norm(total[moved], axis=1), gap, rounds)
@@ -530,14 +557,15 @@ def _blame(state, k: np.ndarray, need: np.ndarray, direction: np.ndarray, weight
     step[k] = (need / wj)[:, None] * direction
 
 
-def _shortest(sl: slice, p: np.ndarray, gap: np.ndarray, centre: np.ndarray, clearance: float):
-    """Of a chunk of poses: the points short of ``clearance`` in some pose, their worst deficit,
-    the unit radial direction of their posed position there and that pose's row."""
+def _shortest(sl: slice, posed, gap: np.ndarray, centre: np.ndarray, clearance: float):
+    """Of a chunk of poses (``posed``: :func:`_gaps`'): the points short of ``clearance`` in some
+    pose, their worst deficit, the unit radial direction of their posed position there and that
+    pose's row."""
     need = clearance - gap
     worst = np.argmax(need, axis=0)
     value = need[worst, np.arange(need.shape[1])]
     k = np.flatnonzero(value > 0)
-    d = p[worst[k], k] - centre
+    d = posed(sl.start + worst[k], k) - centre
     return k, value[k], d / np.linalg.norm(d, axis=1, keepdims=True), sl.start + worst[k]
 
 
@@ -563,7 +591,11 @@ def correct_offsets(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, n
     movable = [j for j, t in enumerate(poses.tokens) if t not in set(fixed)]
     total = {t: np.zeros((len(ids), 3)) for t in out}
     rounds = 0
+    before = None       # the checked offsets a round started from: only the points they moved are re-checked
     for rounds in range(1, max_rounds + 1):
+        now = np.stack([out[t][ids] for t in poses.tokens]) if poses.tokens else np.zeros((0, len(ids), 3))
+        moved = None if before is None else (now != before).any(axis=(0, 2))
+        before = now
         deficit = np.zeros(len(ids))
         step = np.zeros((len(ids), 3))
         token = np.full(len(ids), -1)
@@ -571,13 +603,14 @@ def correct_offsets(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, n
         state = (deficit, step, token)
         moves = np.stack([np.linalg.norm(out[poses.tokens[j]][ids], axis=1) for j in movable], axis=1) \
             if movable else np.zeros((len(ids), 0))
-        for sl, p, side, gap in _gaps(v, out, centres, profiles, poses, ids):
-            k, value, d, rows = _shortest(sl, p, gap, centres[side], clearance)
+        for sl, side, gap, posed in _gaps(v, out, centres, profiles, poses, ids, below=clearance, only=moved):
+            k, value, d, rows = _shortest(sl, posed, gap, centres[side], clearance)
             _blame(state, k, value, d, poses.weights[rows], movable, moves)
         mids = 0.5 * (v[ids[e[:, 0]]] + v[ids[e[:, 1]]])
-        for sl, p, side, gap in _gaps(mids, _edge_aus(out, poses, ids, e), centres, profiles, poses,
-                                      np.arange(len(e))):
-            short, value, d, rows = _shortest(sl, p, gap, centres[side], clearance)
+        for sl, side, gap, posed in _gaps(mids, _edge_aus(out, poses, ids, e), centres, profiles, poses,
+                                          np.arange(len(e)), below=clearance,
+                                          only=None if moved is None else moved[e].any(axis=1)):
+            short, value, d, rows = _shortest(sl, posed, gap, centres[side], clearance)
             for end in (0, 1):
                 _blame(state, e[short, end], value, d, poses.weights[rows], movable, moves)
         if not (deficit > 0).any():

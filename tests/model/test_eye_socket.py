@@ -156,6 +156,40 @@ def _random_poses(eyes, tokens, weight_sets, n: int, seed: int, rules=DEFAULT_RU
     return es.Poses.build({s: np.array(q) for s, q in rotations.items()}, weights)
 
 
+def test_the_gap_search_skips_only_points_that_cannot_come_short(fitted):
+    """conform_lids and correct_offsets evaluate only the points that can come nearer than the
+    clearance to an eyeball in some pose (and, after their first round, only the points that
+    moved): every gap below that limit is the full evaluation's, and the posed points are the
+    blend-shape sum."""
+    _, bare, eyes = fitted
+    profiles = {s: es.EyeProfile.from_meshes(eye_meshes(eyes.anatomy[s])) for s in "LR"}
+    poses = _random_poses(eyes, bare.tokens, [{}, {"AU45": 1.0}, {"AU05": 1.0}, {"AU45_L": 0.5}], 70, seed=3)
+    ids = es.near_eye_vertices(bare.vertices, eyes.centres)
+
+    def gaps(**kw):
+        out = {}
+        for sl, side, gap, posed in es._gaps(bare.vertices, bare.aus, eyes.centres, profiles, poses, ids, **kw):
+            out.setdefault(side, []).append(gap)
+        return {side: np.concatenate(g) for side, g in out.items()}, posed
+
+    full, posed = gaps()
+    limit = 1.0
+    pruned, _ = gaps(below=limit)
+    only = np.random.default_rng(0).random(len(ids)) < 0.5
+    some, _ = gaps(below=limit, only=only)
+    for side in "LR":
+        near = full[side] < limit
+        assert 0 < near.sum() and np.isinf(pruned[side]).sum() > 0.3 * pruned[side].size   # it skips most points
+        assert np.array_equal(pruned[side][near], full[side][near])
+        skipped = pruned[side][~near]
+        assert (np.isinf(skipped) | (skipped == full[side][~near])).all()
+        assert np.array_equal(some[side][:, only], pruned[side][:, only]) and np.isinf(some[side][:, ~only]).all()
+    rows, points = np.array([5, 100, 250]), np.array([0, 7, len(ids) - 1])
+    expected = bare.vertices[ids[points]] + sum(poses.weights[rows, j, None] * bare.aus[t][ids[points]]
+                                                for j, t in enumerate(poses.tokens))
+    assert np.allclose(posed(rows, points), expected, atol=1e-9)
+
+
 def test_no_lid_touches_an_eyeball_anywhere_in_the_gaze_range(fitted):
     """Issue 9 item 3: every lid/skin vertex and edge midpoint near the eyes lies outside the
     sclera and cornea, for random gaze in the supported range (the cornea sweeping under the lids),
