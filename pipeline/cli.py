@@ -221,7 +221,9 @@ def cmd_demo(args) -> int:
     cmd_build(args)
     lap("build")
     project = _project(args)
-    written = write_figures(project.root, project.figures_dir)
+    # a small preview demo (--size below the panels' 256 px) gets panels of that size too
+    panel = 256 if args.size is None else max(32, min(256, args.size))
+    written = write_figures(project.root, project.figures_dir, size=panel)
     log.info("wrote %d figures to %s", len(written), project.figures_dir)
     lap("figures")
     rigs = demo_rigs(project)
@@ -911,7 +913,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--jobs", type=_positive_int, default=1, metavar="N",
                       help="render processes (default 1: Mitsuba's LLVM backend already uses every core)")
     demo.add_argument("--size", type=_positive_int, metavar="PX",
-                      help="render the demo design at PX x PX pixels (default: the design's 512)")
+                      help="render the demo design at PX x PX pixels (default: the design's 512); below 256, "
+                           "the model figures' face panels are PX (at least 32) instead of 256")
     demo.add_argument("--spp", type=_positive_int, help="samples per pixel of the demo renders (default: the design's 32)")
     _add_cohort_options(demo)
     with_build_options(demo)

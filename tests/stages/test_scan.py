@@ -155,7 +155,7 @@ def test_demo_builds_a_model_and_its_scan_landmarks_lie_on_the_surface(tmp_path)
     """The README's main command, on a 3-subject cohort and at 48 px, 2 spp (the design's 512 px,
     32 spp took 2/3 of this test's 4.5 min): every stage's layer validates, and the demo design's
     84 images (2 faces x 7 expressions x 3 gazes x 2 views) come out at that size, as EXR and PNG,
-    with the manifest and the contact sheet."""
+    with the manifest and the contact sheet; the model figures' panels shrink to that size too."""
     from PIL import Image
 
     assert run_cli("demo", "--project", tmp_path / "p", "--women", 2, "--men", 1, "--size", 48, "--spp", 2) == 0
@@ -171,6 +171,7 @@ def test_demo_builds_a_model_and_its_scan_landmarks_lie_on_the_surface(tmp_path)
     assert validation_errors(project / "model.usdc") == []
     assert {"scree.png", "components_shape.png", "components_texture.png"} <= {
         p.name for p in (project / "figures").glob("*.png")}
+    assert Image.open(project / "figures/components_shape.png").size[0] < 3 * 256   # 48 px panels, not 256
     for sex in ("female", "male"):                 # the demo's last step: the average faces' rigs
         rig = project / f"faces/average_{sex}/rig.usdc"
         assert validation_errors(rig) == [] and (project / f"faces/average_{sex}/textures/rig_albedo.png").is_file()
