@@ -688,7 +688,8 @@ def gaze_poses(centres: Mapping[str, np.ndarray], tokens: Sequence[str], rules=N
         kept = {t: x for t, x in w.items() if t in have}
         if kept or not w:
             sets.append(kept)
-    sets = [dict(x) for x in {tuple(sorted(w.items())) for w in sets}]
+    # duplicates dropped in first-seen order (a set's order would follow the process's string hashing)
+    sets = [dict(x) for x in dict.fromkeys(tuple(sorted(w.items())) for w in sets)]
     rotations = {s: [] for s in centres}
     weights = []
     for a in az:

@@ -4,6 +4,9 @@ no-intersection check over the supported gaze range with and without the lid AUs
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -188,6 +191,20 @@ def test_the_gap_search_skips_only_points_that_cannot_come_short(fitted):
     expected = bare.vertices[ids[points]] + sum(poses.weights[rows, j, None] * bare.aus[t][ids[points]]
                                                 for j, t in enumerate(poses.tokens))
     assert np.allclose(posed(rows, points), expected, atol=1e-9)
+
+
+def test_the_checked_poses_do_not_depend_on_the_processes_string_hashing():
+    """gaze_poses drops duplicate weight sets in first-seen order, so the poses -- and with them
+    the rig's eye fit -- are the same in every process (a set's order, which follows
+    PYTHONHASHSEED, made the same face's rig differ between runs by up to 0.19 mm in its blink
+    offsets)."""
+    code = ("import hashlib, numpy as np; from pipeline.model.eye_socket import gaze_poses; "
+            "p = gaze_poses({'L': np.array([31.0, 0.0, 0.0]), 'R': np.array([-31.0, 0.0, 0.0])}, "
+            "('AU05', 'AU05_L', 'AU05_R', 'AU07', 'AU43', 'AU45', 'AU45_L', 'AU45_R', 'AU64_L', 'AU64_R')); "
+            "print(len(p), p.tokens, hashlib.sha256(p.weights.tobytes()).hexdigest())")
+    runs = {subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONHASHSEED": str(seed)},
+                           capture_output=True, text=True, check=True).stdout for seed in (1, 2, 3)}
+    assert len(runs) == 1, runs
 
 
 def test_no_lid_touches_an_eyeball_anywhere_in_the_gaze_range(fitted):
