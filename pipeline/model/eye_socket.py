@@ -362,19 +362,22 @@ def _gaps(vertices: np.ndarray, aus: Mapping[str, np.ndarray], centres: Mapping[
     def posed(rows: np.ndarray, points: np.ndarray) -> np.ndarray:
         return base[points] + np.einsum("it,tid->id", poses.weights[rows], offsets[:, points])
 
-    for side, centre in centres.items():
-        cols = np.flatnonzero(evaluated & (np.linalg.norm(base - centre, axis=1) - reach - profiles[side].apex_mm
-                                           < below + 1e-6))
-        rest = base[cols] - centre
-        moves = offsets[:, cols].reshape(len(offsets), -1)
-        for start in range(0, len(poses), chunk):
-            sl = slice(start, min(start + chunk, len(poses)))
+    columns = {side: np.flatnonzero(evaluated & (np.linalg.norm(base - centre, axis=1) - reach
+                                                 - profiles[side].apex_mm < below + 1e-6))
+               for side, centre in centres.items()}
+    rest = {side: base[columns[side]] - centre for side, centre in centres.items()}
+    moves = {side: offsets[:, cols].reshape(len(offsets), -1) for side, cols in columns.items()}
+    for start in range(0, len(poses), chunk):
+        sl = slice(start, min(start + chunk, len(poses)))
+        for side, centre in centres.items():
+            cols = columns[side]
             gap = np.full((sl.stop - sl.start, len(ids)), np.inf)
             if len(cols):
                 q = poses.rotations.get(side)
                 axes = np.broadcast_to(z, (sl.stop - sl.start, 3)) if q is None else rotate(q[sl], z)
-                d = rest[None] + (poses.weights[sl] @ moves).reshape(-1, len(cols), 3) if len(offsets) else \
-                    np.repeat(rest[None], sl.stop - sl.start, axis=0)
+                d = np.repeat(rest[side][None], sl.stop - sl.start, axis=0)
+                if len(offsets):    # the blend-shape sum as one BLAS product (einsum's loops took most of the time)
+                    d += (poses.weights[sl] @ moves[side]).reshape(d.shape)
                 r = np.sqrt(np.einsum("pkd,pkd->pk", d, d))
                 cos = np.divide(np.matmul(d, axes[:, :, None])[..., 0], r, out=np.ones_like(r), where=r > 0)
                 gap[:, cols] = r - profiles[side].radius_at(np.arccos(np.clip(cos, -1.0, 1.0)))
