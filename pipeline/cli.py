@@ -204,7 +204,7 @@ def cmd_build(args) -> int:
 
 def cmd_demo(args) -> int:
     from pipeline.project import Project
-    from pipeline.render.figures import write_figures
+    from pipeline.render.figures import MIN_PANEL_SIZE, PANEL_SIZE, write_figures
 
     split = {}
     start = last = time.perf_counter()
@@ -221,8 +221,8 @@ def cmd_demo(args) -> int:
     cmd_build(args)
     lap("build")
     project = _project(args)
-    # a small preview demo (--size below the panels' 256 px) gets panels of that size too
-    panel = 256 if args.size is None else max(32, min(256, args.size))
+    # a small preview demo (--size below the panels' size) gets panels of its size too
+    panel = PANEL_SIZE if args.size is None else max(MIN_PANEL_SIZE, min(PANEL_SIZE, args.size))
     written = write_figures(project.root, project.figures_dir, size=panel)
     log.info("wrote %d figures to %s", len(written), project.figures_dir)
     lap("figures")

@@ -384,6 +384,11 @@ def _gaps(vertices: np.ndarray, aus: Mapping[str, np.ndarray], centres: Mapping[
             yield sl, side, gap, posed
 
 
+def _edges_touching(points: np.ndarray | None, edges: np.ndarray) -> np.ndarray | None:
+    """(e,) bool: the edges with an end among ``points`` ((k,) bool; None: every edge, as None)."""
+    return None if points is None else points[edges].any(axis=1)
+
+
 def near_eye_vertices(vertices: np.ndarray, centres: Mapping[str, np.ndarray], radius: float = NEAR_EYE_MM) -> np.ndarray:
     """(k,) int64 ids of the vertices within ``radius`` mm of a rotation centre."""
     v = np.asarray(vertices, np.float64)
@@ -463,7 +468,7 @@ def conform_lids(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, np.n
         # an edge whose midpoint is short pushes both its ends (a chord can dip under the cornea)
         for sl, side, gap, _ in _gaps(0.5 * (v[ids[e[:, 0]]] + v[ids[e[:, 1]]]), _edge_aus(aus, poses, ids, e),
                                       centres, profiles, poses, np.arange(len(e)), below=clearance,
-                                      only=None if pushed is None else pushed[e].any(axis=1)):
+                                      only=_edges_touching(pushed, e)):
             need = (clearance - gap).max(axis=0)
             for end in (0, 1):
                 k = e[:, end]
@@ -611,8 +616,7 @@ def correct_offsets(vertices: np.ndarray, faces: np.ndarray, aus: Mapping[str, n
             _blame(state, k, value, d, poses.weights[rows], movable, moves)
         mids = 0.5 * (v[ids[e[:, 0]]] + v[ids[e[:, 1]]])
         for sl, side, gap, posed in _gaps(mids, _edge_aus(out, poses, ids, e), centres, profiles, poses,
-                                          np.arange(len(e)), below=clearance,
-                                          only=None if moved is None else moved[e].any(axis=1)):
+                                          np.arange(len(e)), below=clearance, only=_edges_touching(moved, e)):
             short, value, d, rows = _shortest(sl, posed, gap, centres[side], clearance)
             for end in (0, 1):
                 _blame(state, e[short, end], value, d, poses.weights[rows], movable, moves)

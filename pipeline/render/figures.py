@@ -57,6 +57,9 @@ TEXTURE_INK = (200, 90, 40)
 #: noise, seed to seed, is ~2 % of a panel's mean at 64 spp; the independent sampler: ~7 % at 64,
 #: ~4.5 % at 256) and seed.
 PANEL_SPP = 64
+#: Face panel edge (pixels) by default, and the smallest :func:`write_figures` accepts.
+PANEL_SIZE = 256
+MIN_PANEL_SIZE = 32
 PANEL_SAMPLER = "ldsampler"
 PANEL_SEED = 0
 #: Path depth: 2 is direct light only (camera -> face -> environment); the face's interreflection
@@ -197,7 +200,7 @@ def panel_grid(panels: list[list[np.ndarray]], row_labels: list[str], col_labels
     return image
 
 
-def component_figure(model: MorphableModel, kind: str, count: int = 3, size: int = 256) -> Image.Image:
+def component_figure(model: MorphableModel, kind: str, count: int = 3, size: int = PANEL_SIZE) -> Image.Image:
     """Fig. 4: components 1..count at -2, 0, +2 SD (eq. 3) for ``kind`` "shape" or "texture"."""
     mean_points, mean_colors = model.mean_face()
     pca = model.shape if kind == "shape" else model.texture
@@ -224,7 +227,7 @@ def component_figure(model: MorphableModel, kind: str, count: int = 3, size: int
 
 
 def face_row_figure(model: MorphableModel, faces: list[synthesis.Coefficients], labels: list[str], title: str,
-                    size: int = 256) -> Image.Image:
+                    size: int = PANEL_SIZE) -> Image.Image:
     """One row of synthesised faces (shape and texture) with labels."""
     rendered = [synthesis.synthesize(model, c) for c in faces]
     render = PanelRenderer(model.layout.faces, np.concatenate([model.mean_face()[0], *(p for p, _ in rendered)]),
@@ -294,7 +297,7 @@ def scree_plot(model: MorphableModel, width: int = 520, height: int = 340) -> Im
     return image
 
 
-def figures(model: MorphableModel, size: int = 256) -> dict[str, Image.Image]:
+def figures(model: MorphableModel, size: int = PANEL_SIZE) -> dict[str, Image.Image]:
     """{file name: image} of every figure the model supports."""
     out = {
         "scree.png": scree_plot(model),
@@ -318,10 +321,10 @@ def figures(model: MorphableModel, size: int = 256) -> dict[str, Image.Image]:
     return out
 
 
-def write_figures(project: str | os.PathLike, out_dir: str | os.PathLike, size: int = 256) -> list[Path]:
+def write_figures(project: str | os.PathLike, out_dir: str | os.PathLike, size: int = PANEL_SIZE) -> list[Path]:
     """Write the model's figures (PNG) into ``out_dir``; returns their paths."""
-    if size < 32:
-        raise InputError(f"panel size must be at least 32 pixels, got {size}")
+    if size < MIN_PANEL_SIZE:
+        raise InputError(f"panel size must be at least {MIN_PANEL_SIZE} pixels, got {size}")
     model = load_model(project)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
